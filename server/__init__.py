@@ -1,0 +1,1 @@
+"""The xrloc daemon and its command line: ports, pipeline, MAC controller, API, stream, store, emulator."""

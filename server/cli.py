@@ -1,0 +1,60 @@
+"""The ``xrloc`` command line. Each subcommand lives in its own module exposing
+``configure(parser)`` and ``run(args) -> int``; modules import their heavy dependencies inside
+``run`` so that ``xrloc replay`` starts without loading the web stack.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from xrloc_core import __version__
+from xrloc_core.errors import XrlocError
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "replay": ("server.replay", "localize recorded measurements (JSONL in, fixes JSONL out)"),
+    "calibrate": ("server.calibrate", "fit hardware biases from blinks at surveyed points"),
+    "emulate": ("server.emulator.cli", "run the hardware emulator on pseudo-terminals"),
+    "serve": ("server.daemon", "run the localization daemon"),
+    "demo": ("server.demo", "run the whole system on the emulator, with a web viewer"),
+    "bench": ("server.bench", "measure speed: core, wire, e2e"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="xrloc", description="Real-time UWB localization server (XRLoc).")
+    parser.add_argument("--version", action="version", version=f"xrloc {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv: debug)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, (modname, help_text) in COMMANDS.items():
+        try:
+            module = importlib.import_module(modname)
+        except ModuleNotFoundError as exc:
+            if exc.name is not None and modname.startswith(exc.name):
+                continue  # command not part of this build
+            raise
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        module.configure(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args._run(args) or 0)
+    except XrlocError as exc:
+        print(f"xrloc {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,166 @@
+"""Measurement and fix records, and their JSON Lines form (the ``xrloc replay`` contract).
+
+A measurement is one blink as the receivers saw it::
+
+    {"tag": "t1", "seq": 17, "t": 12.34, "toa": [6 numbers or null], "phase": [6 numbers or null]}
+
+``t`` in seconds (any epoch, increasing per tag), ``toa`` per receiver in seconds on the receivers'
+shared time base (any common offset), ``phase`` per receiver in radians (any common offset, any wrap),
+``null`` where a receiver missed the blink. Unknown extra fields are ignored (``point`` is kept for
+calibration input). A fix is the filter's answer for one blink::
+
+    {"tag": "t1", "seq": 17, "t": 12.34, "x": 1.512, "y": 2.003, "z": 0.0,
+     "vx": 0.1, "vy": 0.0, "cov": [[.., ..], [.., ..]], "state": "tracking"}
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any, Iterable, Iterator, TextIO
+
+import numpy as np
+
+from .errors import MeasurementError
+
+STATES = ("converging", "tracking", "lost")
+
+
+@dataclass(frozen=True, eq=False)
+class Measurement:
+    """One blink: ``toa`` and ``phase`` are float64 arrays (N,), NaN where a receiver missed it."""
+
+    tag: str
+    seq: int
+    t: float
+    toa: np.ndarray
+    phase: np.ndarray
+    point: str | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_toa(self) -> int:
+        return int(np.count_nonzero(np.isfinite(self.toa)))
+
+    @property
+    def n_phase(self) -> int:
+        return int(np.count_nonzero(np.isfinite(self.phase)))
+
+    def to_json(self) -> dict[str, Any]:
+        doc: dict[str, Any] = {
+            "tag": self.tag, "seq": self.seq, "t": self.t,
+            "toa": [None if not math.isfinite(v) else float(v) for v in self.toa],
+            "phase": [None if not math.isfinite(v) else float(v) for v in self.phase],
+        }
+        if self.point is not None:
+            doc["point"] = self.point
+        return doc
+
+
+@dataclass(frozen=True)
+class Fix:
+    """A position estimate for one blink: metres, m/s, 2x2 covariance (m^2) of (x, y)."""
+
+    tag: str
+    seq: int
+    t: float
+    x: float
+    y: float
+    z: float
+    vx: float
+    vy: float
+    cov: tuple[tuple[float, float], tuple[float, float]]
+    state: str
+
+    def to_json(self) -> dict[str, Any]:
+        r = lambda v: round(float(v), 6)  # micrometres are below any meaningful precision
+        return {
+            "tag": self.tag, "seq": self.seq, "t": self.t,
+            "x": r(self.x), "y": r(self.y), "z": r(self.z), "vx": r(self.vx), "vy": r(self.vy),
+            "cov": [[float(f"{c:.6g}") for c in row] for row in self.cov],
+            "state": self.state,
+        }
+
+
+def _channel(doc: dict[str, Any], key: str, n: int | None, line: int | None) -> np.ndarray:
+    if key not in doc:
+        raise MeasurementError(f"missing field {key!r}", line)
+    raw = doc[key]
+    if not isinstance(raw, list):
+        raise MeasurementError(f"{key!r} must be a list of numbers or null", line)
+    if n is not None and len(raw) != n:
+        raise MeasurementError(f"{key!r} has {len(raw)} entries, the array has {n} receivers", line)
+    out = np.empty(len(raw), dtype=np.float64)
+    for i, v in enumerate(raw):
+        if v is None:
+            out[i] = np.nan
+        elif isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise MeasurementError(f"{key}[{i}] must be a finite number or null, got {v!r}", line)
+        else:
+            out[i] = float(v)
+    return out
+
+
+def measurement_from_json(doc: Any, n_receivers: int | None = None, line: int | None = None) -> Measurement:
+    """Validate one decoded JSON object; raises :class:`MeasurementError` with the reason."""
+    if not isinstance(doc, dict):
+        raise MeasurementError("expected a JSON object", line)
+    tag = doc.get("tag")
+    if isinstance(tag, bool) or not isinstance(tag, (str, int)) or tag == "":
+        raise MeasurementError("'tag' must be a non-empty string", line)
+    seq = doc.get("seq")
+    if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
+        raise MeasurementError(f"'seq' must be a non-negative integer, got {seq!r}", line)
+    t = doc.get("t")
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t):
+        raise MeasurementError(f"'t' must be a finite number of seconds, got {t!r}", line)
+    toa = _channel(doc, "toa", n_receivers, line)
+    phase = _channel(doc, "phase", len(toa), line)
+    point = doc.get("point")
+    if point is not None and not isinstance(point, str):
+        raise MeasurementError("'point' must be a string", line)
+    return Measurement(str(tag), seq, float(t), toa, phase, point)
+
+
+def _reject_constant(name: str) -> float:
+    raise ValueError(f"{name} is not a number")
+
+
+def parse_measurement(text: str, n_receivers: int | None = None, line: int | None = None) -> Measurement:
+    """Parse one JSONL line (NaN and Infinity literals are rejected)."""
+    try:
+        doc = json.loads(text, parse_constant=_reject_constant)
+    except (ValueError, RecursionError) as exc:
+        raise MeasurementError(f"not valid JSON: {exc}", line) from None
+    return measurement_from_json(doc, n_receivers, line)
+
+
+def read_measurements(stream: Iterable[str], n_receivers: int | None = None, *,
+                      skip_bad: bool = False, errors: list[MeasurementError] | None = None
+                      ) -> Iterator[Measurement]:
+    """Yield measurements from JSONL text lines; blank lines are ignored.
+
+    Without ``skip_bad`` the first malformed line raises :class:`MeasurementError` (with its
+    1-based line number); with it, bad lines are appended to ``errors`` (if given) and skipped.
+    """
+    for lineno, text in enumerate(stream, start=1):
+        if not text.strip():
+            continue
+        try:
+            yield parse_measurement(text, n_receivers, lineno)
+        except MeasurementError as exc:
+            if not skip_bad:
+                raise
+            if errors is not None:
+                errors.append(exc)
+
+
+def write_jsonl(records: Iterable[Fix | Measurement], out: TextIO) -> int:
+    """Write records as compact JSON lines; returns the count."""
+    n = 0
+    for r in records:
+        out.write(json.dumps(r.to_json(), separators=(",", ":")))
+        out.write("\n")
+        n += 1
+    return n
