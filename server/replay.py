@@ -1,0 +1,81 @@
+"""``xrloc replay``: localize recorded measurements offline.
+
+    xrloc replay --array ARRAY.toml [--calibration CAL.toml] --input MEAS.jsonl --output FIXES.jsonl
+
+``-`` stands for stdin / stdout. Each tag in the input gets its own filter, created in order of first
+appearance and seeded from ``--seed`` and that order, so a replay is reproducible. A malformed line stops
+the run with its line number and the reason (exit status 2) unless ``--skip-bad`` is given, in which
+case bad lines are counted, reported on stderr, and skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import sys
+from typing import IO, Iterator
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--array", required=True, metavar="ARRAY.toml", help="array, room and noise tables")
+    p.add_argument("--calibration", metavar="CAL.toml", help="hardware-bias calibration for this array")
+    p.add_argument("--input", required=True, metavar="MEAS.jsonl", help="measurements, one blink per line ('-': stdin)")
+    p.add_argument("--output", required=True, metavar="FIXES.jsonl", help="fixes, one per line ('-': stdout)")
+    p.add_argument("--skip-bad", action="store_true", help="count and skip malformed lines instead of stopping")
+    p.add_argument("--seed", type=int, default=0, help="base seed of the per-tag filters (default 0)")
+
+
+@contextlib.contextmanager
+def _open(path: str, mode: str) -> Iterator[IO[str]]:
+    if path == "-":
+        yield sys.stdin if "r" in mode else sys.stdout
+        return
+    try:
+        fh = open(path, mode, encoding="utf-8")
+    except OSError as exc:
+        from xrloc_core.errors import XrlocError
+
+        raise XrlocError(f"cannot open {path}: {exc.strerror}") from None
+    with fh:
+        yield fh
+
+
+def tag_seed(base: int, order: int) -> int:
+    """Seed of the ``order``-th tag's filter (0-based order of first appearance)."""
+    return (base * 1_000_003 + order) % (1 << 63)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+
+    from xrloc_core.filter import TagFilter
+    from xrloc_core.geometry import load_setup
+    from xrloc_core.measurement import MeasurementError, read_measurements
+
+    setup = load_setup(args.array)
+    bias = None
+    if args.calibration:
+        from xrloc_core.calibration import load_calibration
+
+        bias = load_calibration(args.calibration, setup.array)
+
+    filters: dict[str, TagFilter] = {}
+    bad: list[MeasurementError] = []
+    n_in = n_out = 0
+    with _open(args.input, "r") as src, _open(args.output, "w") as dst:
+        line_flush = dst is sys.stdout
+        for m in read_measurements(src, setup.array.n, skip_bad=args.skip_bad, errors=bad):
+            n_in += 1
+            f = filters.get(m.tag)
+            if f is None:
+                f = filters[m.tag] = TagFilter(setup, bias=bias, seed=tag_seed(args.seed, len(filters)), tag=m.tag)
+            fix = f.update(m)
+            if fix is None:
+                continue
+            dst.write(json.dumps(fix.to_json(), separators=(",", ":")) + "\n")
+            n_out += 1
+            if line_flush:
+                dst.flush()
+    if bad:
+        print(f"xrloc replay: skipped {len(bad)} malformed line(s); first: {bad[0]}", file=sys.stderr)
+    return 0
