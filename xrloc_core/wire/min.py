@@ -1,0 +1,304 @@
+"""MIN framing, as the XRLoc receiver firmware writes it on USB CDC (and the LoRa gateway link reuses).
+
+A frame on the wire (byte offsets before stuffing)::
+
+    +------+------+------+---------+-------+--------+-------------------+--------------+------+
+    | 0xAA | 0xAA | 0xAA | ID/ctrl | [seq] | length | payload (0..255)  | CRC-32 (BE)  | 0x55 |
+    +------+------+------+---------+-------+--------+-------------------+--------------+------+
+      0      1      2      3         4       4 or 5   5 or 6 ...          4 bytes        EOF
+                         |<----------------- body: stuffed --------------------------->|
+
+    ID/ctrl  bit 7 set: transport frame, a sequence byte follows; bits 5..0: application id.
+             0xFF is the transport ACK, 0xFE the transport RESET.
+    CRC-32   zlib polynomial (0xEDB88320 reflected), over ID/ctrl, [seq], length and payload,
+             sent most significant byte first.
+    Stuffing after any two consecutive 0xAA inside the body the sender inserts 0x55, which the
+             receiver drops; so three 0xAA never occur inside a body and always mean "new frame".
+             The EOF byte is not stuffed.
+
+The decoder works on ``bytes`` with ``find`` and slicing: a frame whose body contains no two
+consecutive 0xAA (nearly every frame) is located, checked and cut out with a handful of C-level
+calls. Only bodies with a 0xAA 0xAA pair go through the byte-by-byte unstuffing path. It never
+raises: every byte it drops is counted in :class:`MinStats`.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass, field
+
+HEADER_BYTE = 0xAA
+STUFF_BYTE = 0x55
+EOF_BYTE = 0x55
+HEADER = b"\xaa\xaa\xaa"
+_PAIR = b"\xaa\xaa"
+
+TRANSPORT_BIT = 0x80
+ID_MASK = 0x3F
+ACK_ID = 0xFF
+RESET_ID = 0xFE
+
+MAX_PAYLOAD_B = 255
+"""The length byte is 8 bits; a smaller limit can be given to the decoder to reject junk early."""
+
+MAX_FRAME_WIRE_B = 3 + (2 + 1 + MAX_PAYLOAD_B + 4) * 3 // 2 + 1
+"""Worst case on the wire: header, body grown by one stuff byte per 0xAA pair, EOF (397 B)."""
+
+
+@dataclass(frozen=True, slots=True)
+class MinFrame:
+    """One decoded frame. ``min_id`` is the full ID/control byte (ACK 0xFF, RESET 0xFE included);
+    :attr:`app_id` masks it to the 6-bit application id. ``seq`` is ``None`` for non-transport frames.
+    """
+
+    min_id: int
+    payload: bytes
+    seq: int | None = None
+
+    @property
+    def is_transport(self) -> bool:
+        return bool(self.min_id & TRANSPORT_BIT)
+
+    @property
+    def app_id(self) -> int:
+        return self.min_id & ID_MASK
+
+    @property
+    def is_ack(self) -> bool:
+        return self.min_id == ACK_ID
+
+    @property
+    def is_reset(self) -> bool:
+        return self.min_id == RESET_ID
+
+
+@dataclass
+class MinStats:
+    """Counters of one decoder. ``bytes_skipped`` counts every input byte not part of a good frame."""
+
+    frames: int = 0
+    crc_errors: int = 0
+    bad_length: int = 0
+    bad_eof: int = 0
+    bad_stuffing: int = 0
+    aborted: int = 0
+    """Frames cut short by a new header (three 0xAA) before their end."""
+    acks: int = 0
+    resets: int = 0
+    bytes_in: int = 0
+    bytes_skipped: int = 0
+
+    @property
+    def dropped(self) -> int:
+        """Frames started but not delivered."""
+        return self.crc_errors + self.bad_length + self.bad_eof + self.bad_stuffing + self.aborted
+
+    def as_dict(self) -> dict[str, int]:
+        return {k: getattr(self, k) for k in (
+            "frames", "crc_errors", "bad_length", "bad_eof", "bad_stuffing", "aborted", "acks",
+            "resets", "bytes_in", "bytes_skipped")}
+
+
+def _stuff(body: bytes) -> bytes:
+    if _PAIR not in body:
+        return body
+    out = bytearray()
+    run = 0
+    for b in body:
+        out.append(b)
+        if b == HEADER_BYTE:
+            run += 1
+            if run == 2:
+                out.append(STUFF_BYTE)
+                run = 0
+        else:
+            run = 0
+    return bytes(out)
+
+
+def encode_frame(min_id: int, payload: bytes = b"", seq: int | None = None) -> bytes:
+    """One frame ready for the wire. ``seq`` is required for transport ids (bit 7 set) and
+    forbidden otherwise; raises ``ValueError`` on out-of-range arguments.
+    """
+    if not 0 <= min_id <= 0xFF:
+        raise ValueError(f"min_id must be 0..255, got {min_id}")
+    payload = bytes(payload)
+    if len(payload) > MAX_PAYLOAD_B:
+        raise ValueError(f"MIN payload is at most {MAX_PAYLOAD_B} bytes, got {len(payload)}")
+    if min_id & TRANSPORT_BIT:
+        if seq is None or not 0 <= seq <= 0xFF:
+            raise ValueError(f"transport frame 0x{min_id:02X} needs a sequence byte 0..255, got {seq}")
+        head = bytes((min_id, seq, len(payload)))
+    else:
+        if seq is not None:
+            raise ValueError(f"frame 0x{min_id:02X} is not a transport frame (bit 7 clear): no seq")
+        head = bytes((min_id, len(payload)))
+    body = head + payload
+    body += zlib.crc32(body).to_bytes(4, "big")
+    return HEADER + _stuff(body) + b"\x55"
+
+
+class MinDecoder:
+    """Incremental MIN decoder: ``feed(data) -> list[MinFrame]``, any chunking, never raises.
+
+    ``max_payload`` rejects longer frames early (counted as ``bad_length``). The pending buffer
+    holds at most one partial frame, so never more than :data:`MAX_FRAME_WIRE_B` bytes.
+    """
+
+    def __init__(self, max_payload: int = MAX_PAYLOAD_B) -> None:
+        if not 0 <= max_payload <= MAX_PAYLOAD_B:
+            raise ValueError(f"max_payload must be 0..{MAX_PAYLOAD_B}, got {max_payload}")
+        self.max_payload = max_payload
+        self.stats = MinStats()
+        self._buf = b""
+
+    @property
+    def pending(self) -> int:
+        """Bytes held back waiting for the rest of a frame."""
+        return len(self._buf)
+
+    def reset(self) -> None:
+        """Forget a partial frame (e.g. after the port was reopened); counted as skipped."""
+        self.stats.bytes_skipped += len(self._buf)
+        self._buf = b""
+
+    def feed(self, data: bytes) -> list[MinFrame]:
+        """Decode what ``data`` completes; returns the good frames in order."""
+        if not isinstance(data, bytes):
+            data = bytes(memoryview(data))  # bytearray / memoryview; anything else is a TypeError
+        st = self.stats
+        st.bytes_in += len(data)
+        buf = self._buf + data if self._buf else data
+        out: list[MinFrame] = []
+        n = len(buf)
+        pos = 0
+        find = buf.find
+        crc32 = zlib.crc32
+        max_len = self.max_payload
+        while True:
+            h = find(HEADER, pos)
+            if h < 0:
+                # keep a trailing 0xAA or 0xAA 0xAA: it may be the start of the next header
+                keep = 0
+                if n - pos >= 1 and buf[n - 1] == HEADER_BYTE:
+                    keep = 2 if n - pos >= 2 and buf[n - 2] == HEADER_BYTE else 1
+                st.bytes_skipped += n - pos - keep
+                self._buf = buf[n - keep:] if keep else b""
+                return out
+            st.bytes_skipped += h - pos
+            s = h + 3
+            if s + 2 > n:
+                break
+            idc = buf[s]
+            hl = 2 if idc & 0x80 else 1
+            if s + hl >= n:
+                break
+            ln = buf[s + hl]
+            e = s + hl + 1 + ln + 4  # index of EOF if nothing was stuffed
+            if find(_PAIR, s, min(e, n)) >= 0:
+                # stuffing (or a header) inside the body: careful path
+                res = self._slow(buf, s, out)
+                if res < 0:
+                    break
+                pos = res
+                continue
+            if ln > max_len:
+                st.bad_length += 1
+                st.bytes_skipped += 3 + hl + 1
+                pos = s + hl + 1
+                continue
+            if e >= n:
+                break
+            if buf[e] != EOF_BYTE:
+                st.bad_eof += 1
+                st.bytes_skipped += 3
+                pos = s
+                continue
+            if crc32(buf[s:e - 4]) != int.from_bytes(buf[e - 4:e], "big"):
+                st.crc_errors += 1
+                st.bytes_skipped += 3
+                pos = s
+                continue
+            self._deliver(out, idc, buf[s + hl + 1:e - 4], buf[s + 1] if hl == 2 else None)
+            pos = e + 1
+        # incomplete frame from h: hold it; its size is bounded by its length byte
+        self._buf = buf[h:]
+        return out
+
+    def _deliver(self, out: list[MinFrame], idc: int, payload: bytes, seq: int | None) -> None:
+        st = self.stats
+        st.frames += 1
+        if idc == ACK_ID:
+            st.acks += 1
+        elif idc == RESET_ID:
+            st.resets += 1
+        out.append(MinFrame(idc, payload, seq))
+
+    def _slow(self, buf: bytes, s: int, out: list[MinFrame]) -> int:
+        """Unstuff the body starting at ``s`` byte by byte. Returns the index to continue scanning
+        from, or -1 when more data is needed (nothing consumed).
+        """
+        st = self.stats
+        n = len(buf)
+        body = bytearray()
+        need = -1  # unstuffed body length once the length byte is known
+        run = 0
+        i = s
+        while True:
+            if i >= n:
+                return -1
+            b = buf[i]
+            i += 1
+            if run == 2:
+                run = 0
+                if b == STUFF_BYTE:
+                    continue
+                if b == HEADER_BYTE:
+                    # the pair plus this byte form a new header: this frame ends here
+                    st.aborted += 1
+                    st.bytes_skipped += 3 + (i - s) - 3
+                    return i - 3
+                st.bad_stuffing += 1
+                st.bytes_skipped += 3 + (i - s) - 1
+                return i - 1
+            run = run + 1 if b == HEADER_BYTE else 0
+            body.append(b)
+            if need < 0:
+                hl = 2 if body[0] & 0x80 else 1
+                if len(body) == hl + 1:
+                    ln = body[hl]
+                    if ln > self.max_payload:
+                        st.bad_length += 1
+                        st.bytes_skipped += 3 + (i - s)
+                        return i
+                    need = hl + 1 + ln + 4
+            elif len(body) == need:
+                break
+        # EOF: unstuffed; but a stuff byte may follow a CRC ending in 0xAA 0xAA
+        if run == 2:
+            if i >= n:
+                return -1
+            if buf[i] == STUFF_BYTE:
+                i += 1
+            elif buf[i] == HEADER_BYTE:
+                st.aborted += 1
+                st.bytes_skipped += 3 + (i - s) - 2
+                return i - 2
+            else:
+                st.bad_stuffing += 1
+                st.bytes_skipped += 3 + (i - s)
+                return i
+        if i >= n:
+            return -1
+        if buf[i] != EOF_BYTE:
+            st.bad_eof += 1
+            st.bytes_skipped += 3 + (i - s)
+            return i
+        raw = bytes(body)
+        if zlib.crc32(raw[:-4]) != int.from_bytes(raw[-4:], "big"):
+            st.crc_errors += 1
+            st.bytes_skipped += 3 + (i - s) + 1
+            return i + 1
+        hl = 2 if raw[0] & 0x80 else 1
+        self._deliver(out, raw[0], raw[hl + 1:-4], raw[1] if hl == 2 else None)
+        return i + 1
