@@ -1,0 +1,260 @@
+"""The REST API and the WebSocket endpoint (FastAPI; OpenAPI at /openapi.json, docs at /docs).
+
+All routes live under ``/v1`` except ``/metrics`` (Prometheus) and the viewer at ``/``. Reads are
+open; writes need ``Authorization: Bearer <token>`` when a token is configured. Every error is a
+JSON object ``{"error": <code>, "message": <what is wrong, what to do>}`` (validation errors add
+``detail``, FastAPI's list of offending fields). See docs/api.md.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import logging
+import os
+import re
+from typing import TYPE_CHECKING, Annotated, Any
+
+from fastapi import Depends, FastAPI, HTTPException, Path, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, RedirectResponse
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from xrloc_core import __version__
+
+from .stream import Client
+
+if TYPE_CHECKING:
+    from .daemon import Daemon
+
+log = logging.getLogger(__name__)
+
+STATIC_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "static")
+EUI_RE = re.compile(r"^[0-9a-f]{16}$")
+MAX_RATE_HZ = 1000.0
+"""The MAC has 1000 slots of 1 ms per second: one tag can at most own all of them."""
+MIN_RATE_HZ = 0.01
+"""One blink per 100 s: slower tags would miss every time sync and drift out of their slot."""
+MAX_NAME_LEN = 64
+
+
+def normalise_eui(value: str) -> str:
+    """``70:B3:D5:...``, ``70-b3-...`` or ``70b3d5...`` -> 16 lowercase hex digits; ``ValueError`` else."""
+    s = value.strip().lower().replace(":", "").replace("-", "")
+    if not EUI_RE.match(s):
+        raise ValueError(f"tag id must be an EUI-64 (16 hex digits, ':' or '-' separators allowed), got {value!r}")
+    return s
+
+
+class TagCreate(BaseModel):
+    """A tag to register: its EUI-64, a display name, the requested blink rate and whether it may run."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    id: str = Field(description="EUI-64 of the tag, 16 hex digits", examples=["70b3d5499a1c0001"])
+    name: str = Field("", max_length=MAX_NAME_LEN)
+    rate_hz: float = Field(50.0, gt=0, description="requested blink rate (Hz), at most 1000")
+    enabled: bool = True
+
+    @field_validator("id")
+    @classmethod
+    def _id(cls, v: str) -> str:
+        return normalise_eui(v)
+
+    @field_validator("rate_hz")
+    @classmethod
+    def _rate(cls, v: float) -> float:
+        return check_rate(v)
+
+
+class TagPatch(BaseModel):
+    """Fields to change; omitted ones stay as they are."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    name: str | None = Field(None, max_length=MAX_NAME_LEN)
+    rate_hz: float | None = Field(None, gt=0)
+    enabled: bool | None = None
+
+    @field_validator("rate_hz")
+    @classmethod
+    def _rate(cls, v: float | None) -> float | None:
+        return None if v is None else check_rate(v)
+
+
+def check_rate(v: float) -> float:
+    if not (MIN_RATE_HZ <= v <= MAX_RATE_HZ):
+        raise ValueError(f"rate_hz must be between {MIN_RATE_HZ} and {MAX_RATE_HZ:g} Hz, got {v:g}")
+    return float(v)
+
+
+class Slot(BaseModel):
+    slot: int
+    period_slots: int
+    short_id: int
+    rate_hz: float
+    epoch: int
+
+
+class TagOut(BaseModel):
+    """A tag as the API shows it; ``slot`` and ``live`` are read-only (``slot`` null until assigned)."""
+
+    id: str
+    name: str
+    rate_hz: float
+    enabled: bool
+    registered: bool
+    slot: Slot | None
+    live: dict[str, Any] | None
+
+
+class ApiError(Exception):
+    """Raised by the daemon's tag operations; turned into a JSON error response."""
+
+    def __init__(self, status: int, code: str, message: str) -> None:
+        self.status = status
+        self.code = code
+        self.message = message
+        super().__init__(message)
+
+
+def _error(status: int, code: str, message: str, **extra: Any) -> JSONResponse:
+    return JSONResponse({"error": code, "message": message, **extra}, status_code=status)
+
+
+def _validation_message(errors: list[dict[str, Any]]) -> str:
+    parts = []
+    for e in errors[:5]:
+        loc = ".".join(str(p) for p in e.get("loc", ()) if p != "body")
+        if e.get("type") == "json_invalid":
+            parts.append(f"request body is not valid JSON ({e.get('ctx', {}).get('error', 'parse error')})")
+        else:
+            parts.append(f"{loc or 'body'}: {e.get('msg', 'invalid')}")
+    return "; ".join(parts)
+
+
+def create_app(daemon: "Daemon") -> FastAPI:
+    """The ASGI app serving ``daemon``."""
+    app = FastAPI(title="xrloc", version=__version__,
+                  description="Real-time UWB localization server (XRLoc): tags, status, location stream.")
+
+    @app.exception_handler(ApiError)
+    async def _api_error(_: Request, exc: ApiError) -> JSONResponse:
+        return _error(exc.status, exc.code, exc.message)
+
+    @app.exception_handler(HTTPException)
+    async def _http_error(_: Request, exc: HTTPException) -> JSONResponse:
+        code = {401: "unauthorized", 403: "forbidden", 404: "not_found", 405: "method_not_allowed"}.get(
+            exc.status_code, "http_error")
+        return _error(exc.status_code, code, str(exc.detail), )
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = list(exc.errors())
+        detail = [{k: v for k, v in e.items() if k in ("loc", "msg", "type")} for e in errors]
+        return _error(422, "invalid_request", _validation_message(errors), detail=detail)
+
+    def require_token(request: Request) -> None:
+        token = daemon.config.server.api_token
+        if not token:
+            return
+        auth = request.headers.get("authorization", "")
+        scheme, _, given = auth.partition(" ")
+        if scheme.lower() != "bearer" or not hmac.compare_digest(given.strip().encode(), token.encode()):
+            raise HTTPException(401, "this server needs 'Authorization: Bearer <token>' for changes "
+                                     "(the token is XRLOC_API_TOKEN or server.api_token)")
+
+    Auth = Depends(require_token)
+    TagId = Annotated[str, Path(description="EUI-64 of the tag")]
+
+    def tag_id(value: str) -> str:
+        try:
+            return normalise_eui(value)
+        except ValueError as exc:
+            raise ApiError(422, "invalid_request", str(exc)) from None
+
+    @app.get("/v1/status", tags=["status"])
+    async def status() -> dict[str, Any]:
+        """Ports, rates, error counters, event-loop lag, MAC occupancy and filter counts."""
+        return daemon.status()
+
+    @app.get("/v1/array", tags=["status"])
+    async def array() -> dict[str, Any]:
+        """The receiver array and room the daemon localizes in (metres, Hz)."""
+        return daemon.array_info()
+
+    @app.get("/v1/config", tags=["status"])
+    async def config() -> dict[str, Any]:
+        """The running configuration with secrets redacted."""
+        return daemon.config.redacted()
+
+    @app.get("/v1/tags", tags=["tags"], response_model=list[TagOut])
+    async def list_tags() -> list[dict[str, Any]]:
+        return await daemon.list_tags()
+
+    @app.post("/v1/tags", tags=["tags"], status_code=201, response_model=TagOut,
+              dependencies=[Auth], responses={409: {"description": "exists, or no MAC capacity left"}})
+    async def create_tag(body: TagCreate) -> dict[str, Any]:
+        """Register a tag; with the MAC on, slots are reserved for its rate (409 when full)."""
+        return await daemon.create_tag(body.id, name=body.name, rate_hz=body.rate_hz, enabled=body.enabled)
+
+    @app.get("/v1/tags/{eui}", tags=["tags"], response_model=TagOut)
+    async def get_tag(eui: TagId) -> dict[str, Any]:
+        return await daemon.get_tag(tag_id(eui))
+
+    @app.patch("/v1/tags/{eui}", tags=["tags"], response_model=TagOut, dependencies=[Auth],
+               responses={409: {"description": "no MAC capacity for the new rate"}})
+    async def patch_tag(eui: TagId, body: TagPatch) -> dict[str, Any]:
+        """Rename, enable/disable, or change the rate (which re-slots the tag)."""
+        return await daemon.update_tag(tag_id(eui), **body.model_dump(exclude_none=True))
+
+    @app.delete("/v1/tags/{eui}", tags=["tags"], status_code=204, dependencies=[Auth])
+    async def delete_tag(eui: TagId) -> None:
+        """Forget a tag: it is told to leave and its slots are freed."""
+        await daemon.delete_tag(tag_id(eui))
+
+    @app.get("/metrics", tags=["status"], response_class=PlainTextResponse)
+    async def metrics() -> PlainTextResponse:
+        """Prometheus text exposition."""
+        return PlainTextResponse(daemon.metrics_text(), media_type="text/plain; version=0.0.4; charset=utf-8")
+
+    @app.websocket("/v1/stream")
+    async def stream(ws: WebSocket, truth: Annotated[int, Query(ge=0, le=1)] = 0) -> None:
+        """Location stream: a hello, then location (and, in demo mode with ?truth=1, truth) messages."""
+        await ws.accept()
+        want_truth = bool(truth) and daemon.truth_available
+        client = Client(ws.send_text, truth=want_truth, peer=f"{ws.client.host}:{ws.client.port}"
+                        if ws.client else "?")
+        await ws.send_text(daemon.hello_text(truth=want_truth))
+        daemon.hub.add(client)
+        cid = daemon.next_client_id()
+        sender = daemon.tasks.spawn(f"ws{cid}:send", client.run())
+        receiver = daemon.tasks.spawn(f"ws{cid}:recv", _drain(ws))
+        try:
+            await asyncio.wait({sender, receiver}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            daemon.hub.remove(client)
+            for t in (sender, receiver):
+                t.cancel()
+            await asyncio.gather(sender, receiver, return_exceptions=True)
+
+    if os.path.isdir(STATIC_DIR):
+        app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+
+        @app.get("/", include_in_schema=False)
+        async def index() -> FileResponse:
+            return FileResponse(os.path.join(STATIC_DIR, "index.html"))
+    else:
+        @app.get("/", include_in_schema=False)
+        async def index_missing() -> RedirectResponse:
+            return RedirectResponse("/docs")
+
+    return app
+
+
+async def _drain(ws: WebSocket) -> None:
+    """Read (and ignore, for now) client messages until the client goes away."""
+    try:
+        while True:
+            await ws.receive_text()
+    except (WebSocketDisconnect, RuntimeError):
+        return

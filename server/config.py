@@ -1,0 +1,257 @@
+"""The daemon's configuration file (``/etc/xrloc/xrloc.toml``), validated into frozen records.
+
+The ``[array]``, ``[room]`` and ``[noise]`` tables are those of ``xrloc replay``
+(:func:`xrloc_core.geometry.setup_from_mapping`). The daemon adds::
+
+    [[receivers]]                  # one per antenna, in [array] order
+    port = "/dev/serial/by-id/usb-XRLoc_EVB1000_0001-if00"
+    baudrate = 921600              # optional (USB CDC ignores it)
+
+    [gateway]                      # optional: without it the MAC is off, tags blink unscheduled
+    port = "/dev/serial/by-id/usb-XRLoc_LoRa_GW-if00"
+    baudrate = 115200
+
+    [server]
+    host = "127.0.0.1"
+    port = 8000
+    state_dir = "/var/lib/xrloc"
+    api_token = ""                 # prefer the XRLOC_API_TOKEN environment variable
+    dispatch = "inline"            # "inline" or "pool": where the particle filters run
+    pool_workers = 2
+
+    [assembly]
+    timeout_s = 0.005              # a blink is complete when all receivers reported or this passed
+
+    [mac]
+    join = "open"                  # or "registered": only tags created through the API may join
+    sync_period_s = 100.0          # other keys go to the MAC controller's MacConfig
+
+    [calibration]
+    file = "/etc/xrloc/calibration.toml"   # optional
+
+Every error is a :class:`~xrloc_core.errors.ConfigError` naming the file and the dotted key.
+Environment: ``XRLOC_API_TOKEN`` overrides ``server.api_token``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+from xrloc_core.errors import ConfigError
+from xrloc_core.geometry import Setup, load_toml, setup_from_mapping
+
+DEFAULT_CONFIG_PATH = "/etc/xrloc/xrloc.toml"
+TOKEN_ENV = "XRLOC_API_TOKEN"
+DEFAULT_RECEIVER_BAUD = 921600
+"""The EVB1000 firmware's USB CDC port; the rate is nominal on USB but a real UART bridge needs it."""
+DEFAULT_GATEWAY_BAUD = 115200
+"""Typical USB-UART bridge rate of an SX1272 host board; the MAC traffic is a few hundred B/s."""
+DEFAULT_ASSEMBLY_TIMEOUT_S = 0.005
+"""All six reports of one blink arrive within ~1 ms over USB; 5 ms keeps a missing receiver cheap
+and still below the 10 ms blink period of a 100 Hz tag."""
+MAX_POOL_WORKERS = 16
+"""More filter threads than this only contend on a small machine; the GIL-free kernels scale to cores."""
+SECRET_KEYS = frozenset({"server.api_token"})
+
+
+@dataclass(frozen=True)
+class PortConfig:
+    """One serial device: ``port`` is a path or a pyserial URL, ``baudrate`` in bit/s."""
+
+    port: str
+    baudrate: int
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    host: str = "127.0.0.1"
+    port: int = 8000
+    state_dir: str = "/var/lib/xrloc"
+    api_token: str = ""
+    dispatch: str = "inline"
+    pool_workers: int = 2
+
+
+@dataclass(frozen=True)
+class MacSettings:
+    """``join`` is the daemon's admission policy; ``options`` are handed to ``MacConfig`` as is."""
+
+    join: str = "open"
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    """The whole validated file. ``path`` is where it came from (``None`` when built in memory)."""
+
+    setup: Setup
+    receivers: tuple[PortConfig, ...]
+    gateway: PortConfig | None
+    server: ServerConfig
+    mac: MacSettings
+    assembly_timeout_s: float = DEFAULT_ASSEMBLY_TIMEOUT_S
+    calibration_file: str | None = None
+    path: str | None = None
+
+    @property
+    def token_required(self) -> bool:
+        return bool(self.server.api_token)
+
+    def redacted(self) -> dict[str, Any]:
+        """A JSON-able view for GET /v1/config, with secrets replaced by ``"***"``."""
+        arr = self.setup.array
+        room = self.setup.room
+        return {
+            "path": self.path,
+            "array": {"frequency_hz": arr.frequency_hz, "antennas": arr.antennas.tolist(),
+                      "fingerprint": arr.fingerprint()},
+            "room": {"min": list(room.min), "max": list(room.max), "tag_z": room.tag_z},
+            "noise": {"sigma_tdoa_ps": self.setup.noise.sigma_tdoa_s * 1e12,
+                      "sigma_pdoa_deg": math.degrees(self.setup.noise.sigma_pdoa_rad)},
+            "receivers": [dataclasses.asdict(r) for r in self.receivers],
+            "gateway": None if self.gateway is None else dataclasses.asdict(self.gateway),
+            "server": {**dataclasses.asdict(self.server),
+                       "api_token": "***" if self.server.api_token else ""},
+            "assembly": {"timeout_s": self.assembly_timeout_s},
+            "mac": {"join": self.mac.join, **dict(self.mac.options)},
+            "calibration": {"file": self.calibration_file},
+        }
+
+
+# -- validation helpers ----------------------------------------------------------------------------
+
+def _table(doc: Mapping[str, Any], name: str, path: str | None) -> Mapping[str, Any]:
+    value = doc.get(name, {})
+    if not isinstance(value, Mapping):
+        raise ConfigError(path, name, f"[{name}] must be a table")
+    return value
+
+
+def _unknown(table: Mapping[str, Any], allowed: set[str], prefix: str, path: str | None) -> None:
+    for k in table:
+        if k not in allowed:
+            raise ConfigError(path, f"{prefix}.{k}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
+
+
+def _str(value: Any, path: str | None, key: str, *, empty: bool = False) -> str:
+    if not isinstance(value, str) or (not empty and not value.strip()):
+        raise ConfigError(path, key, f"expected a {'string' if empty else 'non-empty string'}, got {value!r}")
+    return value
+
+
+def _int(value: Any, path: str | None, key: str, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(path, key, f"expected an integer, got {value!r}")
+    if not lo <= value <= hi:
+        raise ConfigError(path, key, f"must be between {lo} and {hi}, got {value}")
+    return value
+
+
+def _float(value: Any, path: str | None, key: str, lo: float, hi: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(path, key, f"expected a number, got {value!r}")
+    if not lo <= value <= hi:
+        raise ConfigError(path, key, f"must be between {lo:g} and {hi:g}, got {value:g}")
+    return float(value)
+
+
+def _choice(value: Any, path: str | None, key: str, choices: tuple[str, ...]) -> str:
+    if value not in choices:
+        raise ConfigError(path, key, f"must be one of {', '.join(repr(c) for c in choices)}, got {value!r}")
+    return value
+
+
+def _port(table: Any, path: str | None, prefix: str, default_baud: int) -> PortConfig:
+    if not isinstance(table, Mapping):
+        raise ConfigError(path, prefix, "must be a table with a 'port' key")
+    _unknown(table, {"port", "baudrate"}, prefix, path)
+    if "port" not in table:
+        raise ConfigError(path, f"{prefix}.port", "missing serial device path")
+    port = _str(table["port"], path, f"{prefix}.port")
+    baud = _int(table.get("baudrate", default_baud), path, f"{prefix}.baudrate", 1200, 16_000_000)
+    return PortConfig(port, baud)
+
+
+def _mac_option_names() -> set[str] | None:
+    """Fields of the MAC controller's ``MacConfig`` when that module is present, else ``None``."""
+    try:
+        from server.mac import MacConfig
+    except ImportError:
+        return None
+    return {f.name for f in dataclasses.fields(MacConfig)}
+
+
+def config_from_mapping(doc: Mapping[str, Any], path: str | None = None,
+                        env: Mapping[str, str] | None = None) -> DaemonConfig:
+    """Validate a parsed TOML document; ``env`` (default ``os.environ``) supplies overrides."""
+    env = os.environ if env is None else env
+    known = {"array", "room", "noise", "receivers", "gateway", "server", "assembly", "mac", "calibration"}
+    for k in doc:
+        if k not in known:
+            raise ConfigError(path, k, f"unknown table (allowed: {', '.join(sorted(known))})")
+    setup = setup_from_mapping(doc, path)
+
+    recs = doc.get("receivers")
+    if not isinstance(recs, list) or not recs:
+        raise ConfigError(path, "receivers", "missing [[receivers]] entries (one per antenna, in array order)")
+    receivers = tuple(_port(r, path, f"receivers[{i}]", DEFAULT_RECEIVER_BAUD) for i, r in enumerate(recs))
+    if len(receivers) != setup.array.n:
+        raise ConfigError(path, "receivers",
+                          f"{len(receivers)} receivers configured but [array] has {setup.array.n} antennas")
+    seen: dict[str, int] = {}
+    for i, r in enumerate(receivers):
+        if r.port in seen:
+            raise ConfigError(path, f"receivers[{i}].port", f"same device as receivers[{seen[r.port]}]")
+        seen[r.port] = i
+
+    gateway = None
+    if "gateway" in doc:
+        gateway = _port(doc["gateway"], path, "gateway", DEFAULT_GATEWAY_BAUD)
+        if gateway.port in seen:
+            raise ConfigError(path, "gateway.port", f"same device as receivers[{seen[gateway.port]}]")
+
+    srv = _table(doc, "server", path)
+    _unknown(srv, {"host", "port", "state_dir", "api_token", "dispatch", "pool_workers"}, "server", path)
+    d = ServerConfig()
+    token = _str(srv.get("api_token", d.api_token), path, "server.api_token", empty=True)
+    if env.get(TOKEN_ENV):
+        token = env[TOKEN_ENV]
+    server = ServerConfig(
+        host=_str(srv.get("host", d.host), path, "server.host"),
+        port=_int(srv.get("port", d.port), path, "server.port", 0, 65535),
+        state_dir=_str(srv.get("state_dir", d.state_dir), path, "server.state_dir"),
+        api_token=token,
+        dispatch=_choice(srv.get("dispatch", d.dispatch), path, "server.dispatch", ("inline", "pool")),
+        pool_workers=_int(srv.get("pool_workers", d.pool_workers), path, "server.pool_workers", 1,
+                          MAX_POOL_WORKERS),
+    )
+
+    asm = _table(doc, "assembly", path)
+    _unknown(asm, {"timeout_s"}, "assembly", path)
+    timeout = _float(asm.get("timeout_s", DEFAULT_ASSEMBLY_TIMEOUT_S), path, "assembly.timeout_s", 1e-4, 1.0)
+
+    mac_t = _table(doc, "mac", path)
+    join = _choice(mac_t.get("join", "open"), path, "mac.join", ("open", "registered"))
+    options = {k: v for k, v in mac_t.items() if k != "join"}
+    allowed = _mac_option_names()
+    if allowed is not None:
+        _unknown(options, allowed, "mac", path)
+    if "sync_period_s" in options:
+        _float(options["sync_period_s"], path, "mac.sync_period_s", 1.0, 3600.0)
+
+    cal = _table(doc, "calibration", path)
+    _unknown(cal, {"file"}, "calibration", path)
+    cal_file = _str(cal["file"], path, "calibration.file") if "file" in cal else None
+    if cal_file is not None and path is not None and not os.path.isabs(cal_file):
+        cal_file = os.path.join(os.path.dirname(os.path.abspath(path)), cal_file)
+
+    return DaemonConfig(setup, receivers, gateway, server, MacSettings(join, options), timeout, cal_file, path)
+
+
+def load_config(path: str = DEFAULT_CONFIG_PATH, env: Mapping[str, str] | None = None) -> DaemonConfig:
+    """Read and validate the daemon config file; raises :class:`ConfigError`."""
+    return config_from_mapping(load_toml(path), path, env)

@@ -1,0 +1,599 @@
+"""``xrloc serve``: the localization daemon.
+
+Lifecycle (uvicorn's shape): :meth:`Daemon.start` opens the store, restores tags and slots, starts
+the MAC (when a gateway is configured), one supervisor per receiver port, the assembly timer, the
+event-loop lag probe and the web server; the main loop waits for SIGINT/SIGTERM (handled here, not
+by uvicorn); :meth:`Daemon.stop` tears everything down in reverse order.
+
+Tag identity: tags are named by their EUI-64 (16 hex digits) once the MAC has told us who a short
+address is; without a gateway (no MAC), tags blink unscheduled and are named ``addr-<n>`` by the
+one-byte address in the receiver reports.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import math
+import os
+import signal
+import time
+from typing import Any, Callable
+
+from xrloc_core import __version__
+from xrloc_core.errors import XrlocError
+
+from .config import DEFAULT_CONFIG_PATH, DaemonConfig
+from .metrics import LoopLagMonitor, Metrics
+from .stream import StreamHub, plain_message, truth_message
+from .tasks import TaskSet
+
+log = logging.getLogger(__name__)
+
+TRUTH_PERIOD_S = 0.02
+"""Truth is sampled at 50 Hz for the viewer: smoother than the eye needs, cheap beside 1000 fixes/s."""
+STATUS_PERIOD_S = 1.0
+"""Status messages on the stream, for the viewer's panel."""
+STARTUP_TIMEOUT_S = 10.0
+"""The web server binds in milliseconds; a port already in use fails fast rather than hanging."""
+
+
+def unscheduled_name(addr: int) -> str:
+    return f"addr-{addr}"
+
+
+class Daemon:
+    """One running xrloc. ``truth`` (demo mode) returns ``[(tag, (x, y, z)), ...]`` for the stream;
+    ``filter_factory(tag)`` overrides the per-tag filter (tests, benchmarks)."""
+
+    def __init__(self, config: DaemonConfig, *, truth: Callable[[], list[tuple[str, tuple]]] | None = None,
+                 filter_factory: Callable[[str], Any] | None = None, seed: int | None = None) -> None:
+        self.config = config
+        self.truth = truth
+        self._filter_factory = filter_factory
+        self._seed = seed
+        self.metrics = Metrics()
+        self.hub = StreamHub()
+        self.tasks = TaskSet("xrloc")
+        self.lag = LoopLagMonitor(self.metrics)
+        self.store: Any = None
+        self.mac: Any = None
+        self.gateway: Any = None
+        self.pipeline: Any = None
+        self.ports: list[Any] = []
+        self.bias: Any = None
+        self._tags: dict[str, Any] = {}  # eui -> TagRecord, mirror of the store
+        self._assign: dict[str, Any] = {}  # eui -> AssignmentRecord
+        self._web: Any = None
+        self._started_s = 0.0
+        self._client_ids = 0
+        self.url = ""
+
+    def next_client_id(self) -> int:
+        self._client_ids += 1
+        return self._client_ids
+
+    @property
+    def truth_available(self) -> bool:
+        return self.truth is not None
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+
+    async def start(self) -> None:
+        """Bring everything up; raises :class:`XrlocError` (and cleans up) if something cannot start."""
+        self._started_s = time.time()
+        try:
+            await self._start()
+        except BaseException:
+            await self.stop()
+            raise
+
+    async def _start(self) -> None:
+        from .store import Store
+
+        cfg = self.config
+        self.store = await asyncio.to_thread(Store.open, cfg.server.state_dir)
+        self._tags = {t.eui: t for t in await self._db(self.store.tags)}
+        self._assign = {a.eui: a for a in await self._db(self.store.assignments)}
+        self.bias = await self._load_bias()
+        self._build_pipeline()
+        self.tasks.spawn("loop-lag", self.lag.run())
+        if cfg.gateway is not None:
+            await self._start_mac()
+        self._start_receivers()
+        self.tasks.spawn("assembly-timer", self._assembly_timer())
+        self.tasks.spawn("status-stream", self._status_stream())
+        if self.truth is not None:
+            self.tasks.spawn("truth-stream", self._truth_stream())
+        await self._start_web()
+
+    async def stop(self) -> None:
+        """Stop in reverse order; safe to call twice or after a failed start."""
+        if self._web is not None:
+            self._web.should_exit = True
+        await self.tasks.close()
+        self._web = None
+        if self.mac is not None:
+            with contextlib.suppress(Exception):
+                await self.mac.stop()
+        if self.gateway is not None:
+            with contextlib.suppress(Exception):
+                await self.gateway.stop()
+        if self.pipeline is not None:
+            self.pipeline.close()
+        if self.store is not None:
+            await asyncio.to_thread(self.store.close)
+            self.store = None
+
+    async def _db(self, fn: Callable[..., Any], *args: Any, **kw: Any) -> Any:
+        """Run a store call on the store's single writer thread."""
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self.store.executor(), lambda: fn(*args, **kw))
+
+    # -- components --------------------------------------------------------------------------------
+
+    async def _load_bias(self) -> Any:
+        """The hardware bias: from [calibration] file, else from the store's active calibration."""
+        cfg = self.config
+        text = None
+        source = None
+        if cfg.calibration_file is not None:
+            try:
+                with open(cfg.calibration_file, encoding="utf-8") as fh:
+                    text = fh.read()
+            except OSError as exc:
+                from xrloc_core.errors import ConfigError
+
+                raise ConfigError(cfg.path, "calibration.file",
+                                  f"cannot read {cfg.calibration_file}: {exc.strerror}") from None
+            source = cfg.calibration_file
+        else:
+            rec = await self._db(self.store.active_calibration, cfg.setup.array.fingerprint())
+            if rec is not None:
+                text, source = rec.toml, f"stored calibration #{rec.id}"
+        if text is None:
+            return None
+        try:
+            from xrloc_core import calibration
+        except ImportError:
+            log.warning("calibration %s ignored: this build has no calibration support", source)
+            return None
+        bias = calibration.bias_from_toml(text, cfg.setup.array, source=source)
+        log.info("using %s", source)
+        return bias
+
+    def _make_filter(self, tag: str) -> Any:
+        if self._filter_factory is not None:
+            return self._filter_factory(tag)
+        from xrloc_core.filter import TagFilter
+
+        seed = None if self._seed is None else (self._seed * 1_000_003 + hash(tag) % 1_000_003)
+        return TagFilter(self.config.setup, bias=self.bias, seed=seed, tag=tag)
+
+    def _build_pipeline(self) -> None:
+        from xrloc_core.wire import dw1000
+        from xrloc_core.wire.assembler import BlinkAssembler
+
+        from .pipeline import Pipeline
+
+        cfg = self.config
+
+        def decode(frame: Any) -> Any:
+            if frame.app_id != dw1000.REPORT_MIN_ID or frame.is_transport:
+                return None
+            return dw1000.decode_report(frame.payload)
+
+        self.pipeline = Pipeline(
+            cfg.setup,
+            assembler=BlinkAssembler(cfg.setup.array.n, cfg.assembly_timeout_s),
+            decode_report=decode,
+            filter_factory=self._make_filter,
+            hub=self.hub,
+            metrics=self.metrics,
+            dispatch=cfg.server.dispatch,
+            pool_workers=cfg.server.pool_workers,
+            tag_name=self._tag_name,
+            observe=self._observe,
+            blink_key=lambda r: (r.tag, r.seq),
+            measurement_key=_measurement_key,
+        )
+        self.pipeline.start()
+
+    def _tag_name(self, m: Any) -> str | None:
+        addr = _measurement_key(m)[0]
+        if self.mac is None:
+            return unscheduled_name(addr)
+        eui = self.mac.eui_for(addr)
+        if eui is None:
+            return None
+        rec = self._tags.get(eui)
+        if rec is not None and not rec.enabled:
+            return None
+        return eui
+
+    def _observe(self, m: Any) -> None:
+        if self.mac is not None:
+            addr, seq = _measurement_key(m)
+            self.mac.observe_blink(addr, seq, m.t)
+
+    def _start_receivers(self) -> None:
+        from xrloc_core.wire.min import MinDecoder
+
+        from .ports import PortSupervisor
+
+        for i, rc in enumerate(self.config.receivers):
+            sup = PortSupervisor(
+                f"rx{i}", rc.port, rc.baudrate, MinDecoder,
+                lambda frame, read_ns, i=i: self.pipeline.frame_received(i, frame, read_ns),
+                seed=None if self._seed is None else self._seed + i)
+            self.ports.append(sup)
+            self.tasks.spawn(f"port:rx{i}", sup.run())
+
+    async def _start_mac(self) -> None:
+        from .gateway import GatewayClient
+        from .mac import MacConfig, MacController, TagAssignment
+
+        cfg = self.config
+        self.gateway = GatewayClient(cfg.gateway.port, baudrate=cfg.gateway.baudrate)
+        self.mac = MacController(self.gateway, MacConfig(**dict(cfg.mac.options)),
+                                 on_assignment=self._assignment_changed, on_removed=self._tag_removed,
+                                 allow_join=self._allow_join)
+        restore = []
+        for a in self._assign.values():
+            rec = self._tags.get(a.eui)
+            if rec is not None and rec.enabled:
+                restore.append(TagAssignment(a.eui, a.short_id, a.slot, a.period_slots, a.rate_hz, a.epoch))
+        self.mac.restore(restore)
+        await self.gateway.start()
+        await self.mac.start()
+
+    async def _start_web(self) -> None:
+        import uvicorn
+
+        from .api import create_app
+
+        class Server(uvicorn.Server):
+            @contextlib.contextmanager
+            def capture_signals(self):  # the daemon owns SIGINT/SIGTERM
+                yield
+
+        srv = self.config.server
+        ucfg = uvicorn.Config(create_app(self), host=srv.host, port=srv.port, log_level="warning",
+                              lifespan="off", ws="websockets-sansio", access_log=False)
+        self._web = Server(ucfg)
+        task = self.tasks.spawn("web", self._web.serve())
+        t0 = time.monotonic()
+        while not self._web.started:
+            if task.done():
+                exc = task.exception() if not task.cancelled() else None
+                raise XrlocError(f"web server on {srv.host}:{srv.port} did not start"
+                                 f"{': ' + str(exc) if exc else ' (port in use?)'}")
+            if time.monotonic() - t0 > STARTUP_TIMEOUT_S:
+                raise XrlocError(f"web server on {srv.host}:{srv.port} did not start in {STARTUP_TIMEOUT_S:g} s")
+            await asyncio.sleep(0.01)
+        host, port = self._web.servers[0].sockets[0].getsockname()[:2]
+        self.port = port
+        shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+        self.url = f"http://{shown}:{port}/"
+
+    # -- background tasks --------------------------------------------------------------------------
+
+    async def _assembly_timer(self) -> None:
+        timeout = self.config.assembly_timeout_s
+        while True:
+            deadline = self.pipeline.next_deadline_ns()
+            now = time.perf_counter_ns()
+            if deadline is None:
+                await asyncio.sleep(timeout)
+                continue
+            if deadline > now:
+                await asyncio.sleep((deadline - now) * 1e-9)
+            self.pipeline.expire()
+
+    async def _truth_stream(self) -> None:
+        while True:
+            await asyncio.sleep(TRUTH_PERIOD_S)
+            if not self.hub.wants_truth:
+                continue
+            t_us = self.pipeline.server_time_us()
+            for tag, pos in self.truth():
+                self.hub.publish("truth", tag, truth_message(tag, t_us, pos))
+
+    async def _status_stream(self) -> None:
+        while True:
+            await asyncio.sleep(STATUS_PERIOD_S)
+            if len(self.hub):
+                self.hub.publish("status", "", plain_message({"type": "status", **self.brief_status()}))
+
+    # -- MAC callbacks -----------------------------------------------------------------------------
+
+    def _allow_join(self, eui: str) -> bool:
+        rec = self._tags.get(eui)
+        if rec is not None:
+            return rec.enabled
+        return self.config.mac.join == "open"
+
+    def _assignment_changed(self, a: Any) -> None:
+        from .store import AssignmentRecord, TagRecord
+
+        rec = AssignmentRecord(a.eui, a.short_id, a.slot, a.period_slots, a.rate_hz, a.epoch)
+        self._assign[a.eui] = rec
+        if a.eui not in self._tags:
+            now = time.time()
+            self._tags[a.eui] = TagRecord(a.eui, "", a.rate_hz, True, False, now, now)
+        self._persist(self.store.save_assignment, rec)
+
+    def _tag_removed(self, eui: str) -> None:
+        self._assign.pop(eui, None)
+        if self.pipeline is not None:
+            self.pipeline.forget(eui)
+        self._persist(self.store.clear_assignment, eui)
+
+    def _persist(self, fn: Callable[..., Any], *args: Any) -> None:
+        if self.store is None:
+            return
+        fut = self.store.executor().submit(fn, *args)
+        fut.add_done_callback(_log_failure)
+
+    # -- tag operations (REST) ---------------------------------------------------------------------
+
+    def _tag_out(self, eui: str) -> dict[str, Any]:
+        rec = self._tags[eui]
+        a = self._assign.get(eui)
+        live = self.pipeline.tags.get(eui) if self.pipeline is not None else None
+        return {
+            "id": eui, "name": rec.name, "rate_hz": rec.rate_hz, "enabled": rec.enabled,
+            "registered": rec.registered,
+            "slot": None if a is None else {"slot": a.slot, "period_slots": a.period_slots,
+                                             "short_id": a.short_id, "rate_hz": a.rate_hz, "epoch": a.epoch},
+            "live": None if live is None else live.as_dict(),
+        }
+
+    def _unscheduled_out(self) -> list[dict[str, Any]]:
+        out = []
+        for name, live in (self.pipeline.tags.items() if self.pipeline is not None else ()):
+            if name not in self._tags:
+                out.append({"id": name, "name": "", "rate_hz": 0.0, "enabled": True, "registered": False,
+                            "slot": None, "live": live.as_dict()})
+        return out
+
+    async def list_tags(self) -> list[dict[str, Any]]:
+        return [self._tag_out(e) for e in self._tags] + self._unscheduled_out()
+
+    async def get_tag(self, eui: str) -> dict[str, Any]:
+        from .api import ApiError
+
+        if eui not in self._tags:
+            raise ApiError(404, "not_found", f"no tag {eui}; GET /v1/tags lists the known ones")
+        return self._tag_out(eui)
+
+    def _mac_call(self, fn: Callable[..., Any], *args: Any) -> Any:
+        from xrloc_core.schedule import CapacityError, ScheduleError
+
+        from .api import ApiError
+
+        try:
+            return fn(*args)
+        except CapacityError as exc:
+            raise ApiError(409, "capacity", f"no MAC capacity: {exc}") from None
+        except ScheduleError as exc:
+            raise ApiError(422, "invalid_request", str(exc)) from None
+
+    async def create_tag(self, eui: str, *, name: str, rate_hz: float, enabled: bool) -> dict[str, Any]:
+        from .api import ApiError
+        from .store import AssignmentRecord
+
+        if eui in self._tags:
+            raise ApiError(409, "exists", f"tag {eui} exists; PATCH /v1/tags/{eui} changes it")
+        a = None
+        if self.mac is not None and enabled:
+            a = self._mac_call(self.mac.add_tag, eui, rate_hz)
+        try:
+            rec = await self._db(self.store.add_tag, eui, name=name, rate_hz=rate_hz, enabled=enabled,
+                                 registered=True)
+            if a is not None:
+                arec = AssignmentRecord(a.eui, a.short_id, a.slot, a.period_slots, a.rate_hz, a.epoch)
+                await self._db(self.store.save_assignment, arec)
+                self._assign[eui] = arec
+        except BaseException:
+            if a is not None:
+                with contextlib.suppress(Exception):
+                    self.mac.remove_tag(eui)
+            raise
+        self._tags[eui] = rec
+        return self._tag_out(eui)
+
+    async def update_tag(self, eui: str, **changes: Any) -> dict[str, Any]:
+        from .api import ApiError
+
+        rec = self._tags.get(eui)
+        if rec is None:
+            raise ApiError(404, "not_found", f"no tag {eui}; POST /v1/tags registers it")
+        enabled = changes.get("enabled", rec.enabled)
+        rate = changes.get("rate_hz", rec.rate_hz)
+        if self.mac is not None:
+            if rec.enabled and not enabled:
+                self.mac.remove_tag(eui)
+                self._tag_removed(eui)
+            elif enabled and not rec.enabled:
+                self._assignment_changed(self._mac_call(self.mac.add_tag, eui, rate))
+            elif enabled and rate != rec.rate_hz:
+                self._assignment_changed(self._mac_call(self.mac.set_rate, eui, rate))
+        changes.setdefault("registered", True)
+        self._tags[eui] = await self._db(self.store.update_tag, eui, **changes)
+        if not enabled and self.pipeline is not None:
+            self.pipeline.forget(eui)
+        return self._tag_out(eui)
+
+    async def delete_tag(self, eui: str) -> None:
+        from .api import ApiError
+
+        if eui not in self._tags:
+            raise ApiError(404, "not_found", f"no tag {eui}")
+        if self.mac is not None and eui in self._assign:
+            self.mac.remove_tag(eui)
+        await self._db(self.store.delete_tag, eui)
+        self._tags.pop(eui, None)
+        self._assign.pop(eui, None)
+        if self.pipeline is not None:
+            self.pipeline.forget(eui)
+
+    # -- views -------------------------------------------------------------------------------------
+
+    def array_info(self) -> dict[str, Any]:
+        s = self.config.setup
+        return {
+            "antennas": s.array.antennas.tolist(), "frequency_hz": s.array.frequency_hz,
+            "wavelength_m": s.array.wavelength_m, "aperture_m": s.array.aperture_m,
+            "fingerprint": s.array.fingerprint(),
+            "room": {"min": list(s.room.min), "max": list(s.room.max), "tag_z": s.room.tag_z},
+            "calibrated": self.bias is not None,
+        }
+
+    def hello_text(self, *, truth: bool) -> str:
+        doc = {
+            "type": "hello", "protocol": 1, "version": __version__,
+            "server_time_us": self.pipeline.server_time_us(),
+            "array": self.array_info(),
+            "tags": [{"id": t["id"], "name": t["name"], "slot": t["slot"]} for t in
+                     [self._tag_out(e) for e in self._tags] + self._unscheduled_out()],
+            "truth": truth, "features": ["location", "status"] + (["truth"] if truth else []),
+        }
+        return plain_message(doc).render(0)
+
+    def brief_status(self) -> dict[str, Any]:
+        p = self.pipeline.status()
+        return {
+            "fixes_per_s": p["fixes_per_s"], "blinks_per_s": p["blinks_per_s"],
+            "latency_us_p50": p["read_to_publish_us_p50"], "latency_us_p99": p["read_to_publish_us_p99"],
+            "loop_lag_ms_p99": _ms(self.lag.summary.quantile(0.99)),
+            "receivers_open": sum(1 for s in self.ports if s.stats.state == "open"),
+            "receivers": len(self.ports), "tags": len(self.pipeline.tags),
+        }
+
+    def status(self) -> dict[str, Any]:
+        lag = self.lag.summary
+        ports = [s.status() for s in self.ports]
+        return {
+            "version": __version__,
+            "uptime_s": round(time.time() - self._started_s, 3),
+            "receivers": ports,
+            "receivers_open": sum(1 for p in ports if p["state"] == "open"),
+            "crc_errors": sum(p["decoder"].get("crc_errors", 0) for p in ports),
+            "gateway": None if self.gateway is None else _safe(self.gateway.status),
+            "pipeline": self.pipeline.status() if self.pipeline is not None else None,
+            "event_loop_lag_ms": {"last": _ms(self.lag.last_s), "p50": _ms(lag.quantile(0.5)),
+                                  "p99": _ms(lag.quantile(0.99)), "max": _ms(lag.max())},
+            "mac": {"enabled": False} if self.mac is None else {"enabled": True, **_safe(self.mac.status)},
+            "stream": self.hub.status(),
+            "tags": {"known": len(self._tags), "assigned": len(self._assign)},
+            "tasks": self.tasks.names(),
+            "task_crashes": self.tasks.crashes,
+        }
+
+    def metrics_text(self) -> str:
+        extra: list[tuple[str, dict[str, str], float]] = []
+        for s in self.ports:
+            st = s.stats
+            lbl = {"port": st.name}
+            extra.append(("xrloc_port_open", lbl, 1.0 if st.state == "open" else 0.0))
+            extra.append(("xrloc_port_bytes", lbl, st.bytes))
+            extra.append(("xrloc_port_frames", lbl, st.frames))
+            extra.append(("xrloc_port_losses", lbl, st.losses))
+            extra.append(("xrloc_port_handler_errors", lbl, st.handler_errors))
+            for k, v in s.decoder_stats().items():
+                extra.append((f"xrloc_port_min_{k}", lbl, v))
+        extra.append(("xrloc_stream_clients", {}, len(self.hub)))
+        extra.append(("xrloc_tags_known", {}, len(self._tags)))
+        extra.append(("xrloc_tags_assigned", {}, len(self._assign)))
+        if self.pipeline is not None:
+            extra.append(("xrloc_filters", {}, len(self.pipeline.tags)))
+        if self.mac is not None:
+            for k, v in _safe(self.mac.status).items():
+                if isinstance(v, (int, float)) and not isinstance(v, bool):
+                    extra.append((f"xrloc_mac_{k}", {}, v))
+        return self.metrics.render(extra)
+
+
+def _measurement_key(m: Any) -> tuple[int, int]:
+    """(one-byte tag address, sequence mod 256) of an assembled blink."""
+    addr = m.extra.get("addr") if m.extra else None
+    if addr is None:
+        addr = int(str(m.tag).rsplit("-", 1)[-1]) if not isinstance(m.tag, int) else m.tag
+    return int(addr), int(m.seq) & 0xFF
+
+
+def _safe(fn: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+    try:
+        return dict(fn())
+    except Exception as exc:  # a status view must never take /v1/status down
+        return {"error": str(exc)}
+
+
+def _ms(v: float) -> float | None:
+    return None if math.isnan(v) else round(v * 1e3, 3)
+
+
+def _log_failure(fut: Any) -> None:
+    exc = fut.exception()
+    if exc is not None:
+        log.error("state store write failed: %s", exc, exc_info=exc)
+
+
+# -- CLI -------------------------------------------------------------------------------------------
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", default=DEFAULT_CONFIG_PATH, metavar="FILE",
+                        help=f"daemon configuration (default {DEFAULT_CONFIG_PATH})")
+    parser.add_argument("--host", help="override server.host")
+    parser.add_argument("--port", type=int, help="override server.port")
+    parser.add_argument("--state-dir", help="override server.state_dir")
+    parser.add_argument("--dispatch", choices=("inline", "pool"), help="override server.dispatch")
+
+
+async def run_until_signalled(daemon: Daemon, on_ready: Callable[[Daemon], None] | None = None) -> None:
+    """Start ``daemon``, wait for SIGINT/SIGTERM (or a crashed web server), stop it."""
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    try:
+        await daemon.start()
+        if on_ready is not None:
+            on_ready(daemon)
+        while not stop.is_set():
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(stop.wait(), 0.5)
+            if daemon._web is not None and daemon._web.should_exit:
+                break
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+        await daemon.stop()
+
+
+def apply_overrides(config: DaemonConfig, args: argparse.Namespace) -> DaemonConfig:
+    import dataclasses
+
+    srv = config.server
+    changes = {k: v for k, v in (("host", args.host), ("port", args.port), ("state_dir", args.state_dir),
+                                 ("dispatch", args.dispatch)) if v is not None}
+    if not changes:
+        return config
+    return dataclasses.replace(config, server=dataclasses.replace(srv, **changes))
+
+
+def run(args: argparse.Namespace) -> int:
+    from .config import load_config
+
+    config = apply_overrides(load_config(args.config), args)
+    os.makedirs(config.server.state_dir, exist_ok=True)
+
+    def ready(d: Daemon) -> None:
+        log.warning("xrloc %s serving on %s (%d receivers, MAC %s)", __version__, d.url,
+                    len(config.receivers), "on" if config.gateway else "off")
+
+    asyncio.run(run_until_signalled(Daemon(config), ready))
+    return 0

@@ -1,0 +1,296 @@
+"""The ingest pipeline: receiver frames -> reports -> assembled blinks -> per-tag filters -> stream.
+
+Everything here runs on the event loop except the particle-filter updates, which run either
+``inline`` (called from ``data_received``; cheapest hand-off, blocks the loop for one update) or in
+a small ``pool`` of threads (the numba kernels release the GIL, so the loop keeps serving sockets
+while a filter runs). Updates of one tag are strictly sequential in both modes: a tag whose filter
+is still busy queues at most :data:`TAG_QUEUE_MAX` blinks and drops the oldest beyond that.
+
+Timing: ``read_ns`` is ``time.perf_counter_ns()`` when the bytes of a report were read; a blink's
+latency runs from the read of its last report to the WebSocket send. ``t_us`` on the stream is the
+server clock (Unix microseconds) of the blink's first report.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from xrloc_core.geometry import Setup
+from xrloc_core.measurement import Fix, Measurement
+
+from .metrics import Metrics
+from .ports import LogOnce
+from .stream import StreamHub, location_message
+
+log = logging.getLogger(__name__)
+
+TAG_QUEUE_MAX = 8
+"""Blinks one tag may have waiting for its filter; 80 ms at 100 Hz. Beyond that the filter cannot
+keep up and stale blinks are worth less than fresh ones."""
+READ_TRACK_MAX = 4096
+"""Blinks whose report read-times are remembered while they assemble (4 s of 1000 blinks/s)."""
+
+
+@dataclass
+class TagLive:
+    """What the pipeline knows about one tag right now (shown in /v1/tags and /v1/status)."""
+
+    tag: str
+    filter: Any
+    blinks: int = 0
+    fixes: int = 0
+    dropped: int = 0
+    errors: int = 0
+    last_fix: Fix | None = None
+    last_seen_s: float = 0.0
+    busy: bool = False
+    queue: deque = field(default_factory=lambda: deque(maxlen=TAG_QUEUE_MAX))
+
+    def as_dict(self) -> dict[str, Any]:
+        f = self.last_fix
+        return {
+            "blinks": self.blinks, "fixes": self.fixes, "dropped": self.dropped, "errors": self.errors,
+            "last_seen_s": self.last_seen_s,
+            "state": None if f is None else f.state,
+            "pos": None if f is None else [f.x, f.y, f.z],
+            "seq": None if f is None else f.seq,
+        }
+
+
+class Pipeline:
+    """Glue between ports, the blink assembler, the MAC, the filters and the stream hub.
+
+    ``decode_report(frame) -> report | None`` turns a MIN frame into a receiver report;
+    ``assembler`` is a :class:`xrloc_core.wire.assembler.BlinkAssembler`;
+    ``filter_factory(tag) -> filter`` makes a per-tag filter with ``update(m) -> Fix | None``;
+    ``tag_name(m) -> str | None`` maps an assembled blink to the tag id streamed (``None`` drops it);
+    ``observe(m)`` is told of every assembled blink (the MAC's slot check).
+    """
+
+    def __init__(self, setup: Setup, *, assembler: Any, decode_report: Callable[[Any], Any],
+                 filter_factory: Callable[[str], Any], hub: StreamHub, metrics: Metrics,
+                 dispatch: str = "inline", pool_workers: int = 2,
+                 tag_name: Callable[[Measurement], str | None] = lambda m: m.tag,
+                 observe: Callable[[Measurement], None] | None = None,
+                 blink_key: Callable[[Any], Any] = lambda r: (r.tag, r.seq),
+                 measurement_key: Callable[[Measurement], Any] = lambda m: (m.extra.get("addr"), m.seq & 0xFF),
+                 ) -> None:
+        if dispatch not in ("inline", "pool"):
+            raise ValueError(f"dispatch must be 'inline' or 'pool', got {dispatch!r}")
+        self.setup = setup
+        self.assembler = assembler
+        self.decode_report = decode_report
+        self.filter_factory = filter_factory
+        self.hub = hub
+        self.metrics = metrics
+        self.dispatch = dispatch
+        self.tag_name = tag_name
+        self.observe = observe
+        self.blink_key = blink_key
+        self.measurement_key = measurement_key
+        self.tags: dict[str, TagLive] = {}
+        self._pool = ThreadPoolExecutor(pool_workers, thread_name_prefix="xrloc-filter") \
+            if dispatch == "pool" else None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._read_ns: dict[Any, tuple[int, int]] = {}  # blink key -> (first read wall us, last read ns)
+        self._warn = LogOnce(log)
+        # clock: perf_counter_ns for latencies, its offset to the Unix epoch for t_us
+        self._epoch_offset_ns = time.time_ns() - time.perf_counter_ns()
+        m = metrics
+        self.c_reports = [m.counter("xrloc_reports_total", receiver=str(i)) for i in range(setup.array.n)]
+        self.c_bad_reports = m.counter("xrloc_reports_malformed_total")
+        self.c_blinks = m.counter("xrloc_blinks_total")
+        self.c_partial = m.counter("xrloc_blinks_partial_total")
+        self.c_unknown = m.counter("xrloc_blinks_unknown_tag_total")
+        self.c_fixes = m.counter("xrloc_fixes_total")
+        self.c_no_fix = m.counter("xrloc_filter_no_fix_total")
+        self.c_filter_errors = m.counter("xrloc_filter_errors_total")
+        self.c_dropped = m.counter("xrloc_blinks_dropped_busy_total")
+        self.s_filter = m.summary("xrloc_filter_update_seconds")
+        self.s_pipeline = m.summary("xrloc_read_to_publish_seconds")
+        m.describe("xrloc_reports_total", "Receiver reports decoded, per receiver")
+        m.describe("xrloc_blinks_total", "Blinks assembled from receiver reports")
+        m.describe("xrloc_blinks_partial_total", "Blinks assembled with fewer than all receivers")
+        m.describe("xrloc_fixes_total", "Location fixes published")
+        m.describe("xrloc_filter_update_seconds", "Particle filter update time")
+        m.describe("xrloc_read_to_publish_seconds", "From the last report byte read to the fix publish")
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        self._loop = asyncio.get_running_loop()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def server_time_us(self, perf_ns: int | None = None) -> int:
+        return ((time.perf_counter_ns() if perf_ns is None else perf_ns) + self._epoch_offset_ns) // 1000
+
+    # -- ingest ------------------------------------------------------------------------------------
+
+    def frame_received(self, rx: int, frame: Any, read_ns: int) -> None:
+        """A MIN frame from receiver ``rx`` (0-based, array order), read at ``read_ns``."""
+        try:
+            report = self.decode_report(frame)
+        except Exception as exc:
+            self.c_bad_reports.inc()
+            self._warn("report", "receiver %d: malformed report: %s", rx, exc)
+            return
+        if report is None:
+            return
+        self.c_reports[rx].inc()
+        key = self.blink_key(report)
+        prev = self._read_ns.get(key)
+        first_us = prev[0] if prev is not None else self.server_time_us(read_ns)
+        self._read_ns[key] = (first_us, read_ns)
+        if len(self._read_ns) > READ_TRACK_MAX:
+            for k in list(self._read_ns)[: READ_TRACK_MAX // 4]:
+                del self._read_ns[k]
+        for m in self.assembler.add(rx, report, read_ns * 1e-9):
+            self._assembled(m)
+
+    def expire(self, now_ns: int | None = None) -> None:
+        """Flush blinks whose assembly timed out (called by the daemon's timer task)."""
+        now = time.perf_counter_ns() if now_ns is None else now_ns
+        for m in self.assembler.expire(now * 1e-9):
+            self.c_partial.inc()
+            self._assembled(m)
+
+    def next_deadline_ns(self) -> int | None:
+        d = self.assembler.next_deadline()
+        return None if d is None else int(d * 1e9)
+
+    def _assembled(self, m: Measurement) -> None:
+        self.c_blinks.inc()
+        times = self._read_ns.pop(self.measurement_key(m), None)
+        first_us, read_ns = times if times is not None else (self.server_time_us(), time.perf_counter_ns())
+        if self.observe is not None:
+            try:
+                self.observe(m)
+            except Exception as exc:
+                self._warn("observe", "MAC observer failed: %s", exc, exc_info=exc)
+        self.measurement_received(m, read_ns, first_us)
+
+    def measurement_received(self, m: Measurement, read_ns: int, t_us: int | None = None) -> None:
+        """Localize one assembled blink (also the entry point for replayed or simulated blinks)."""
+        tag = self.tag_name(m)
+        if tag is None:
+            self.c_unknown.inc()
+            return
+        live = self.tags.get(tag)
+        if live is None:
+            live = self.tags[tag] = TagLive(tag, self.filter_factory(tag))
+        live.blinks += 1
+        live.last_seen_s = time.time()
+        t_us = self.server_time_us(read_ns) if t_us is None else t_us
+        if self._pool is None:
+            t0 = time.perf_counter_ns()
+            try:
+                fix = live.filter.update(m)
+            except Exception as exc:
+                self._filter_failed(live, exc)
+                return
+            self.s_filter.observe((time.perf_counter_ns() - t0) * 1e-9)
+            self._fixed(live, fix, t_us, read_ns)
+            return
+        if live.busy:
+            if len(live.queue) == live.queue.maxlen:
+                live.dropped += 1
+                self.c_dropped.inc()
+            live.queue.append((m, t_us, read_ns))
+            return
+        self._submit(live, m, t_us, read_ns)
+
+    # -- pool dispatch -----------------------------------------------------------------------------
+
+    def _submit(self, live: TagLive, m: Measurement, t_us: int, read_ns: int) -> None:
+        assert self._pool is not None and self._loop is not None
+        live.busy = True
+        loop = self._loop
+
+        def run() -> tuple[Fix | None, int]:
+            t0 = time.perf_counter_ns()
+            return live.filter.update(m), time.perf_counter_ns() - t0
+
+        fut = self._pool.submit(run)
+        fut.add_done_callback(lambda f: loop.call_soon_threadsafe(self._pool_done, live, f, t_us, read_ns))
+
+    def _pool_done(self, live: TagLive, fut: Future, t_us: int, read_ns: int) -> None:
+        live.busy = False
+        try:
+            fix, dt_ns = fut.result()
+        except Exception as exc:  # includes cancellation at shutdown
+            self._filter_failed(live, exc)
+        else:
+            self.s_filter.observe(dt_ns * 1e-9)
+            self._fixed(live, fix, t_us, read_ns)
+        if live.queue and self._pool is not None and self.tags.get(live.tag) is live:
+            self._submit(live, *live.queue.popleft())
+
+    # -- results -----------------------------------------------------------------------------------
+
+    def _filter_failed(self, live: TagLive, exc: BaseException) -> None:
+        live.errors += 1
+        self.c_filter_errors.inc()
+        self._warn("filter", "tag %s: filter update failed: %s", live.tag, exc, exc_info=exc)
+
+    def _fixed(self, live: TagLive, fix: Fix | None, t_us: int, read_ns: int) -> None:
+        if fix is None or not (math.isfinite(fix.x) and math.isfinite(fix.y)):
+            self.c_no_fix.inc()
+            return
+        live.fixes += 1
+        live.last_fix = fix
+        self.c_fixes.inc()
+        self.hub.publish("location", live.tag, location_message(fix, live.tag, t_us, read_ns))
+        self.s_pipeline.observe((time.perf_counter_ns() - read_ns) * 1e-9)
+
+    # -- management --------------------------------------------------------------------------------
+
+    def forget(self, tag: str) -> None:
+        """Drop a tag's filter (deleted, or left the MAC)."""
+        self.tags.pop(tag, None)
+
+    def set_bias(self, bias: Any) -> None:
+        for live in self.tags.values():
+            if hasattr(live.filter, "set_bias"):
+                live.filter.set_bias(bias)
+
+    def status(self) -> dict[str, Any]:
+        states: dict[str, int] = {}
+        for live in self.tags.values():
+            s = live.last_fix.state if live.last_fix is not None else "converging"
+            states[s] = states.get(s, 0) + 1
+        return {
+            "dispatch": self.dispatch,
+            "filters": len(self.tags),
+            "filter_states": states,
+            "reports_per_s": [round(c.rate(), 1) for c in self.c_reports],
+            "reports_total": [c.value for c in self.c_reports],
+            "malformed_reports": self.c_bad_reports.value,
+            "blinks_per_s": round(self.c_blinks.rate(), 1),
+            "blinks_total": self.c_blinks.value,
+            "assembly_timeouts": self.c_partial.value,
+            "unknown_tag_blinks": self.c_unknown.value,
+            "fixes_per_s": round(self.c_fixes.rate(), 1),
+            "fixes_total": self.c_fixes.value,
+            "no_fix": self.c_no_fix.value,
+            "filter_errors": self.c_filter_errors.value,
+            "dropped_busy": self.c_dropped.value,
+            "filter_update_us_p50": _us(self.s_filter.quantile(0.5)),
+            "filter_update_us_p99": _us(self.s_filter.quantile(0.99)),
+            "read_to_publish_us_p50": _us(self.s_pipeline.quantile(0.5)),
+            "read_to_publish_us_p99": _us(self.s_pipeline.quantile(0.99)),
+        }
+
+
+def _us(v: float) -> float | None:
+    return None if math.isnan(v) else round(v * 1e6, 1)

@@ -1,0 +1,77 @@
+"""Named, referenced asyncio tasks: the only way the daemon starts background work.
+
+``asyncio.create_task`` keeps only a weak reference, so a task nobody holds can vanish mid-flight,
+and an exception in it is reported only when it is garbage-collected. :class:`TaskSet` holds every
+task it starts, names it (visible in ``asyncio.all_tasks()`` and in /v1/status), logs a crash at
+once, and cancels the lot in reverse start order on shutdown.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from typing import Any, Coroutine
+
+log = logging.getLogger(__name__)
+
+CANCEL_TIMEOUT_S = 5.0
+"""How long shutdown waits for cancelled tasks; a task ignoring cancellation longer is a bug, logged."""
+
+
+class TaskSet:
+    """Owner of a group of long-lived tasks (port supervisors, senders, monitors)."""
+
+    def __init__(self, prefix: str = "xrloc") -> None:
+        self._prefix = prefix
+        self._tasks: dict[str, asyncio.Task[Any]] = {}
+        self._order: list[str] = []
+        self.crashes = 0
+
+    def spawn(self, name: str, coro: Coroutine[Any, Any, Any]) -> asyncio.Task[Any]:
+        """Start ``coro`` as the task ``<prefix>:<name>``; names are unique within the set."""
+        full = f"{self._prefix}:{name}"
+        old = self._tasks.get(full)
+        if old is not None and not old.done():
+            coro.close()
+            raise RuntimeError(f"task {full!r} is already running")
+        task = asyncio.get_running_loop().create_task(coro, name=full)
+        self._tasks[full] = task
+        self._order.append(full)
+        task.add_done_callback(self._finished)
+        return task
+
+    def _finished(self, task: asyncio.Task[Any]) -> None:
+        name = task.get_name()
+        if self._tasks.get(name) is task:
+            del self._tasks[name]
+            self._order.remove(name)
+        if task.cancelled():
+            return
+        exc = task.exception()
+        if exc is not None:
+            self.crashes += 1
+            log.error("task %s crashed", name, exc_info=exc)
+
+    def names(self) -> list[str]:
+        return list(self._order)
+
+    def __len__(self) -> int:
+        return len(self._tasks)
+
+    async def cancel(self, name: str) -> None:
+        """Cancel one task by its short name and wait for it."""
+        task = self._tasks.get(f"{self._prefix}:{name}")
+        if task is not None:
+            task.cancel()
+            await asyncio.wait([task], timeout=CANCEL_TIMEOUT_S)
+
+    async def close(self) -> None:
+        """Cancel every task, newest first, and wait for them to finish."""
+        for name in reversed(list(self._order)):
+            task = self._tasks.get(name)
+            if task is None:
+                continue
+            task.cancel()
+            done, pending = await asyncio.wait([task], timeout=CANCEL_TIMEOUT_S)
+            if pending:
+                log.error("task %s ignored cancellation for %.1f s", name, CANCEL_TIMEOUT_S)
