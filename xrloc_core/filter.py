@@ -1,0 +1,321 @@
+"""The per-tag particle filter fusing TDoA and PDoA (design and tunables: docs/filter.md).
+
+One :class:`TagFilter` per tag. ``update(m)`` runs one blink: predict with a constant-velocity
+model whose acceleration noise is a calm / manoeuvre mixture, weight with the robust likelihood
+(tempered while the cloud is too coarse for it), resample systematically when the ESS drops, resize
+the cloud by KLD-sampling, roughen, and watch the fit of the best particle to detect a diverged
+filter and re-seed it. All heavy work runs in numba kernels with ``nogil=True``, so filters of
+different tags can run in a thread pool beside an asyncio loop; a filter itself is not thread-safe
+(one tag, one caller at a time). Every filter has its own ``numpy.random.Generator``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from .geometry import Setup
+from .kernels import pf
+from .likelihood import LikelihoodParams, model_arrays, pack_lp, pack_measurement
+from .measurement import Fix, Measurement
+from .model import HardwareBias
+
+
+@dataclass(frozen=True)
+class FilterParams:
+    """Every tunable of :class:`TagFilter`, SI units."""
+
+    init_density_per_m2: float = 500.0
+    """Paper, section 6: particles per m^2 spread uniformly over the room for the first blink."""
+    init_speed_sigma_m_s: float = 0.5
+    """Spread of the initial velocities: a tag may already be moving at its first blink."""
+    n_min: int = 192
+    """Floor of the adaptive count: enough to represent a range-elongated cloud and its tails."""
+    n_max: int = 0
+    """Ceiling of the adaptive count; 0 = the initial count (density * room area)."""
+    sigma_accel_m_s2: float = 2.0
+    """Calm motion: hand-held and walking objects change speed by ~2 m/s^2 most of the time."""
+    sigma_accel_manoeuvre_m_s2: float = 25.0
+    """Manoeuvre component: an abrupt start or stop (1 m/s within 0.05 s)."""
+    manoeuvre_prob: float = 0.1
+    """Share of particles that follow the manoeuvre model at each step."""
+    v_max_m_s: float = 3.0
+    """Speed cap: 2 m/s peaks plus margin; no hand-held tag moves faster."""
+    room_margin_m: float = 0.05
+    """Particles may sit this far outside the room box (a tag on the wall, survey errors)."""
+    ess_threshold: float = 0.5
+    """Resample when ESS < 0.5 N (the usual rule)."""
+    temper_ess: float = 0.1
+    """Temper the likelihood so that ESS stays >= 0.1 N when the cloud is coarser than it."""
+    temper_beta_min: float = 1e-4
+    """Smallest tempering exponent (the first blink over a 500/m^2 cloud needs ~1e-3)."""
+    kld_bin_m: float = 0.02
+    """KLD-sampling histogram cell: a converged cloud occupies a handful of these."""
+    kld_epsilon: float = 0.05
+    """KLD-sampling bound on the KL error of the sample."""
+    kld_z: float = 2.326
+    """Upper 1 % quantile of the standard normal (KLD-sampling confidence 0.99)."""
+    roughening: float = 0.5
+    """Kernel bandwidth as a share of Silverman's rule h = N**(-1/6) (regularised PF)."""
+    likelihood: LikelihoodParams = field(default_factory=LikelihoodParams)
+    """Noise inflation and outlier caps of the robust likelihood."""
+    min_receivers: int = 3
+    """Fewer receivers with a TOA or phase make the blink a predict-only step."""
+    track_sigma_m: float = 0.05
+    """The filter is 'tracking' once the largest position sigma is below 5 cm."""
+    divergence_cost: float = 4.0
+    """Best particle's -2 log L per degree of freedom above which the blink does not fit (~1 normal)."""
+    divergence_blinks: int = 5
+    """Consecutive misfitting blinks (while tracking) before re-seeding; rides out a NLOS burst."""
+    converge_max_blinks: int = 200
+    """Re-seed a filter that has not converged after this many blinks."""
+    gap_reseed_s: float = 5.0
+    """After this long without a blink the old cloud says nothing: re-seed."""
+    gap_grow_density_per_m2: float = 2000.0
+    """After a gap, grow the cloud to this density over its predicted 3-sigma ellipse."""
+
+    def __post_init__(self) -> None:
+        for name, v in asdict(self).items():
+            if name == "likelihood":
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"FilterParams.{name} must be a finite number, got {v!r}")
+        if self.init_density_per_m2 <= 0 or self.n_min < 16 or self.n_max < 0:
+            raise ValueError("init_density_per_m2 must be > 0, n_min >= 16, n_max >= 0")
+        if not (0 < self.ess_threshold <= 1 and 0 < self.temper_ess < 1 and 0 < self.temper_beta_min < 1):
+            raise ValueError("ess_threshold in (0, 1], temper_ess and temper_beta_min in (0, 1)")
+        if not 0 <= self.manoeuvre_prob <= 1:
+            raise ValueError("manoeuvre_prob must be in [0, 1]")
+        if self.min_receivers < 2:
+            raise ValueError("min_receivers must be at least 2")
+
+
+class TagFilter:
+    """Particle filter of one tag. ``update`` returns a :class:`Fix` or None (predict-only step).
+
+    Attributes: ``state`` ("converging" | "tracking" | "lost"), ``n_particles``.
+    """
+
+    def __init__(self, setup: Setup, bias: HardwareBias | None = None,
+                 params: FilterParams | None = None, seed: int | None = None, tag: str = "") -> None:
+        self.setup = setup
+        self.params = params or FilterParams()
+        self.tag = tag
+        self._seed = seed
+        p = self.params
+        room = setup.room
+        self._n_init = max(int(math.ceil(p.init_density_per_m2 * room.area_m2)), p.n_min)
+        self._n_max = max(p.n_max or self._n_init, self._n_init, p.n_min)
+        nm = self._n_max
+        self._fp = np.zeros(pf.FP_SIZE)
+        fp = self._fp
+        fp[pf.FP_SIGMA_A] = p.sigma_accel_m_s2
+        fp[pf.FP_SIGMA_A_MAN] = p.sigma_accel_manoeuvre_m_s2
+        fp[pf.FP_P_MAN] = p.manoeuvre_prob
+        fp[pf.FP_V_MAX] = p.v_max_m_s
+        fp[pf.FP_XMIN] = room.min[0] - p.room_margin_m
+        fp[pf.FP_XMAX] = room.max[0] + p.room_margin_m
+        fp[pf.FP_YMIN] = room.min[1] - p.room_margin_m
+        fp[pf.FP_YMAX] = room.max[1] + p.room_margin_m
+        fp[pf.FP_ESS_FRAC] = p.ess_threshold
+        fp[pf.FP_TEMPER_FRAC] = p.temper_ess
+        fp[pf.FP_KLD_BIN] = p.kld_bin_m
+        fp[pf.FP_KLD_EPS] = p.kld_epsilon
+        fp[pf.FP_KLD_Z] = p.kld_z
+        fp[pf.FP_N_MIN] = p.n_min
+        fp[pf.FP_N_MAX] = nm
+        fp[pf.FP_ROUGH] = p.roughening
+        fp[pf.FP_BETA_MIN] = p.temper_beta_min
+        self._lp = pack_lp(setup, p.likelihood)
+        self._ma = model_arrays(setup, bias)
+        r = self._ma.n
+        self._px = np.zeros(nm)
+        self._py = np.zeros(nm)
+        self._vx = np.zeros(nm)
+        self._vy = np.zeros(nm)
+        self._logw = np.zeros(nm)
+        self._ll = np.zeros(nm)
+        self._w = np.zeros(nm)
+        self._work = np.zeros((3, r, nm))
+        self._idx = np.zeros(nm, dtype=np.int64)
+        self._tmp = np.zeros((4, nm))
+        self._table = np.zeros(4 * nm, dtype=np.int64)
+        self._za = np.zeros(2 * nm)
+        self._um = np.zeros(nm)
+        self._ur = np.zeros(2)
+        self._zr = np.zeros(4 * nm)
+        self._st = np.zeros(pf.ST_SIZE)
+        self.reset()
+
+    # -- public --------------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Forget the tag: the next blink starts from the uniform cloud; the RNG restarts from the seed."""
+        self._rng = np.random.default_rng(self._seed)
+        self.n_particles = 0
+        self.state = "converging"
+        self._t_last: float | None = None
+        self._bad = 0
+        self._since_seed = 0
+        self._lost = False
+        self.reseeds = 0
+
+    def set_bias(self, bias: HardwareBias) -> None:
+        """Use a new hardware bias from the next blink on (the cloud is kept)."""
+        self._ma = model_arrays(self.setup, bias)
+
+    @property
+    def last_cost(self) -> float:
+        """The last blink's -2 log L of the best particle per degree of freedom."""
+        return self._cost
+
+    def update(self, m: Measurement) -> Fix | None:
+        """Fuse one blink; None when fewer than ``min_receivers`` receivers saw it (predict only).
+
+        Raises ValueError for arrays of the wrong size or infinite values (the filter is untouched).
+        """
+        rho, ph, vt, vp = pack_measurement(m.toa, m.phase, self._ma.n)
+        t = float(m.t)
+        if not math.isfinite(t):
+            raise ValueError(f"measurement time must be finite, got {m.t!r}")
+        p = self.params
+        usable = max(int(vt.sum()), int(vp.sum())) >= p.min_receivers
+        if self.n_particles == 0 or self._t_last is None:
+            if not usable:
+                return None
+            self._seed_cloud()
+            dt = 0.0
+        else:
+            dt = t - self._t_last
+            if dt > p.gap_reseed_s:
+                self._seed_cloud()
+                dt = 0.0
+            elif dt < 0.0:
+                dt = 0.0  # a late blink is fused as if simultaneous; time never runs backwards
+        if dt > 0.0:
+            self._t_last = t
+        elif self._t_last is None:
+            self._t_last = t
+        if not usable:
+            self._predict_only(dt)
+            return None
+        if dt > 0.1:
+            self._grow_for_gap(dt)
+        self._step(dt, rho, ph, vt, vp)
+        self._since_seed += 1
+        dof = max(int(vt.sum()) - 1, 0) + max(int(vp.sum()) - 1, 0)
+        self._cost = -2.0 * self._st[pf.ST_LL_BEST] / max(dof, 1)
+        sig = self._sigma_max()
+        if self.state == "tracking" or (self._lost and sig < p.track_sigma_m):
+            self._bad = self._bad + 1 if self._cost > p.divergence_cost else 0
+        if self._bad >= p.divergence_blinks or self._since_seed > p.converge_max_blinks and \
+                sig >= p.track_sigma_m:
+            self._seed_cloud()
+            self._lost = True
+            self.reseeds += 1
+            self._step(0.0, rho, ph, vt, vp)
+            self._since_seed = 1
+            sig = self._sigma_max()
+        if sig < p.track_sigma_m and not (self._lost and self._since_seed < 3):
+            self.state = "tracking"
+            self._lost = False
+        else:
+            self.state = "lost" if self._lost else "converging"
+        st = self._st
+        return Fix(self.tag or m.tag, m.seq, t, float(st[pf.ST_X]), float(st[pf.ST_Y]),
+                   self.setup.room.tag_z, float(st[pf.ST_VX]), float(st[pf.ST_VY]),
+                   ((float(st[pf.ST_CXX]), float(st[pf.ST_CXY])),
+                    (float(st[pf.ST_CXY]), float(st[pf.ST_CYY]))), self.state)
+
+    def particles(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the cloud: states (n, 4) [x, y, vx, vy] and normalised weights (n,)."""
+        n = self.n_particles
+        s = np.column_stack([self._px[:n], self._py[:n], self._vx[:n], self._vy[:n]])
+        w = np.exp(self._logw[:n] - np.max(self._logw[:n]))
+        return s, w / w.sum()
+
+    def set_particles(self, states: np.ndarray, t: float) -> None:
+        """Replace the cloud (n, 4) with equal weights at time t (tests, hand-over between modules)."""
+        s = np.asarray(states, dtype=np.float64)
+        if s.ndim != 2 or s.shape[1] != 4 or not 1 <= len(s) <= self._n_max or not np.all(np.isfinite(s)):
+            raise ValueError(f"states must be finite with shape (1..{self._n_max}, 4), got {s.shape}")
+        n = len(s)
+        self._px[:n], self._py[:n], self._vx[:n], self._vy[:n] = s.T
+        self._logw[:n] = -math.log(n)
+        self.n_particles = n
+        self._t_last = float(t)
+        self._since_seed = 0
+        self.state = "converging"
+
+    # -- internals -----------------------------------------------------------------------------
+
+    _cost = 0.0
+
+    def _seed_cloud(self) -> None:
+        n = self._n_init
+        room = self.setup.room
+        rng = self._rng
+        self._px[:n] = room.min[0] + rng.random(n) * (room.max[0] - room.min[0])
+        self._py[:n] = room.min[1] + rng.random(n) * (room.max[1] - room.min[1])
+        self._vx[:n] = rng.normal(0.0, self.params.init_speed_sigma_m_s, n)
+        self._vy[:n] = rng.normal(0.0, self.params.init_speed_sigma_m_s, n)
+        self._logw[:n] = -math.log(n)
+        self.n_particles = n
+        self._bad = 0
+        self._since_seed = 0
+        self.state = "converging"
+
+    def _sigma_max(self) -> float:
+        st = self._st
+        a, b, c = st[pf.ST_CXX], st[pf.ST_CXY], st[pf.ST_CYY]
+        lam = 0.5 * (a + c) + math.sqrt(max(0.25 * (a - c) ** 2 + b * b, 0.0))
+        return math.sqrt(max(lam, 0.0))
+
+    def _predict_only(self, dt: float) -> None:
+        if dt <= 0.0:
+            return
+        n = self.n_particles
+        self._rng.standard_normal(out=self._za[:2 * n])
+        self._rng.random(out=self._um[:n])
+        pf._predict(self._px, self._py, self._vx, self._vy, n, dt, self._za, self._um, self._fp)
+
+    def _grow_for_gap(self, dt: float) -> None:
+        """Before a long prediction, duplicate particles so the spread-out cloud stays dense enough."""
+        p = self.params
+        st = self._st
+        sv2 = max(st[pf.ST_CVXX], st[pf.ST_CVYY])
+        spread2 = self._sigma_max() ** 2 + sv2 * dt * dt + (p.sigma_accel_m_s2 * dt * dt / 2) ** 2
+        need = int(p.gap_grow_density_per_m2 * math.pi * 9.0 * spread2)
+        n = self.n_particles
+        need = min(max(need, n), self._n_max)
+        if need <= n:
+            _, w = self.particles()
+            return
+        w = np.exp(self._logw[:n] - np.max(self._logw[:n]))
+        self._w[:n] = w / w.sum()
+        self._ur[:] = self._rng.random(2)
+        pf._systematic(self._w, n, need, self._ur[0], self._idx)
+        idx = self._idx[:need]
+        for arr in (self._px, self._py, self._vx, self._vy):
+            arr[:need] = arr[idx]
+        self._logw[:need] = -math.log(need)
+        self.n_particles = need
+
+    def _step(self, dt: float, rho, ph, vt, vp) -> None:
+        n = self.n_particles
+        rng = self._rng
+        if dt > 0.0:
+            rng.standard_normal(out=self._za[:2 * n])
+            rng.random(out=self._um[:n])
+        rng.random(out=self._ur)
+        ma = self._ma
+        n = pf._pf_step(self._px, self._py, self._vx, self._vy, self._logw, n, dt, self._za, self._um,
+                        self._ur, self._fp, ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta, ma.gamma,
+                        ma.delta_m, rho, ph, vt, vp, self._lp, self._ll, self._w, self._work, self._idx,
+                        self._tmp, self._table, self._st)
+        if self._st[pf.ST_RESAMPLED]:
+            rng.standard_normal(out=self._zr[:4 * n])
+            pf._roughen(self._px, self._py, self._vx, self._vy, n, self._zr, self._st, self._fp)
+        self.n_particles = int(n)

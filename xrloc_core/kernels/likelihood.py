@@ -1,0 +1,172 @@
+"""Numba kernel of the robust TDoA + PDoA log-likelihood (private; see :mod:`xrloc_core.likelihood`).
+
+For receiver i and a particle at p, with d_i = |p - x_i| (metres)::
+
+    rt_i = rho_i - d_i - c delta_i                               TOA residual, metres (rho = c toa)
+    rp_i = phase_i - k d_i - alpha_i - beta_i d_i**gamma_i       phase residual, radians (k = 2 pi / lambda)
+
+The common transmit time and phase cancel in the pair differences. Over the n valid receivers the
+exact Gaussian log-likelihood with the common offset profiled out is
+
+    -sum_i (r_i - mean r)**2 / (2 s**2) = -(1/n) sum_{i<j} (r_i - r_j)**2 / s_pair**2,
+
+so each pair term is ``q_ij = (r_i - r_j)**2 / s_pair**2`` (TOA) or ``2 (1 - cos(rp_i - rp_j)) / s_pair**2``
+(phase, wrapped for free) and the robust version truncates each at ``cap``: max of a Gaussian and an
+outlier floor, so one bad receiver costs at most about ``cap`` however wrong it is.
+
+Layout: loops run over receivers or pairs outside and particles inside, so the inner loops are plain
+streams that LLVM vectorises; ``_sincos`` is a branch-free polynomial for the same reason.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+TWO_PI = 2.0 * math.pi
+INV_TWO_PI = 1.0 / TWO_PI
+
+# Taylor coefficients of sin and cos on [-pi/2, pi/2] (half angles): truncation below 6e-8.
+_S3, _S5, _S7, _S9, _S11 = -1 / 6, 1 / 120, -1 / 5040, 1 / 362880, -1 / 39916800
+_C2, _C4, _C6, _C8, _C10, _C12 = -1 / 2, 1 / 24, -1 / 720, 1 / 40320, -1 / 3628800, 1 / 479001600
+
+BIAS_BAND0_M = 0.05
+"""Centre of the first distance band of the bias series; bands double up to 12.8 m."""
+BIAS_BANDS = 9
+BIAS_TERMS = 17
+"""Binomial-series terms of (1 + u)**gamma for |u| <= 1/3: truncation below 1e-9 relative."""
+BIAS_MIN_DISTANCE_M = BIAS_BAND0_M * 2.0 / 3.0
+"""Below 3.3 cm from an antenna (inside its own near field) the distance bias is held constant."""
+
+LP_SIZE = 4
+"""Packed likelihood tunables: [1/s_tdoa_pair**2 (1/m**2), cap_t, 2/s_pdoa_pair**2 (1/rad**2), cap_p]."""
+
+
+@njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _sincos(x):
+    """(sin x, cos x) of any finite x, absolute error below 2e-7, no branches."""
+    y = x - TWO_PI * np.floor(x * INV_TWO_PI + 0.5)  # y in [-pi, pi]
+    h = 0.5 * y
+    h2 = h * h
+    s = h * (1.0 + h2 * (_S3 + h2 * (_S5 + h2 * (_S7 + h2 * (_S9 + h2 * _S11)))))
+    c = 1.0 + h2 * (_C2 + h2 * (_C4 + h2 * (_C6 + h2 * (_C8 + h2 * (_C10 + h2 * _C12)))))
+    return 2.0 * s * c, c * c - s * s  # double-angle formulas
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _residuals(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, work):
+    """Fill work[0] with TOA residuals (m), work[1], work[2] with cos, sin of phase residuals.
+
+    px, py (>= n,) metres; ants (R, 3); per-receiver arrays (R,); work (3, R, >= n).
+    """
+    nr = ants.shape[0]
+    for i in range(nr):
+        ax = ants[i, 0]
+        ay = ants[i, 1]
+        dz = tag_z - ants[i, 2]
+        dz2 = dz * dz
+        ri = rho[i] - delta_m[i]
+        pi0 = phase[i] - alpha[i]
+        bi = beta[i]
+        gi = gamma[i]
+        rt = work[0, i]
+        cp = work[1, i]
+        sp = work[2, i]
+        if bi == 0.0 or gi == 1.0:
+            kb = kwave + bi  # linear bias folds into the wavenumber
+            for k in range(n):
+                dx = px[k] - ax
+                dy = py[k] - ay
+                d = math.sqrt(dx * dx + dy * dy + dz2)
+                rt[k] = ri - d
+                s, c = _sincos(pi0 - kb * d)
+                cp[k] = c
+                sp[k] = s
+        else:
+            # d**gamma as c_b**gamma * (1 + u)**gamma, u = d / c_b - 1 in [-1/3, 1/3] for the band b
+            # of d (centres c_b doubling): a vectorisable polynomial instead of exp(gamma log d).
+            coef = np.empty(BIAS_TERMS)
+            coef[0] = 1.0
+            for m in range(1, BIAS_TERMS):
+                coef[m] = coef[m - 1] * (gi - (m - 1)) / m
+            inv_c = np.empty(BIAS_BANDS)
+            bcg = np.empty(BIAS_BANDS)
+            dbcg = np.empty(BIAS_BANDS)
+            thr = np.empty(BIAS_BANDS)
+            cb = BIAS_BAND0_M
+            for m in range(BIAS_BANDS):
+                inv_c[m] = 1.0 / cb
+                bcg[m] = bi * math.pow(cb, gi)
+                thr[m] = cb * (4.0 / 3.0)
+                cb *= 2.0
+            for m in range(BIAS_BANDS - 1):
+                dbcg[m] = bcg[m + 1] - bcg[m]
+            for k in range(n):
+                dx = px[k] - ax
+                dy = py[k] - ay
+                d = math.sqrt(dx * dx + dy * dy + dz2)
+                rt[k] = ri - d
+                db = max(d, BIAS_MIN_DISTANCE_M)
+                ic = inv_c[0]
+                g = bcg[0]
+                for m in range(BIAS_BANDS - 1):
+                    # arithmetic selects keep the loop branch-free (vectorised)
+                    sel = 1.0 if db > thr[m] else 0.0
+                    ic *= 1.0 - 0.5 * sel
+                    g += sel * dbcg[m]
+                u = db * ic - 1.0
+                acc = coef[BIAS_TERMS - 1]
+                for m in range(BIAS_TERMS - 2, -1, -1):
+                    acc = acc * u + coef[m]
+                s, c = _sincos(pi0 - kwave * d - g * acc)
+                cp[k] = c
+                sp[k] = s
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _pair_sum(n, vt, vp, lp, work, out):
+    """out[:n] = robust log-likelihood from the residuals in ``work`` (see module docstring)."""
+    nr = vt.shape[0]
+    nt = 0.0
+    npp = 0.0
+    for i in range(nr):
+        nt += vt[i]
+        npp += vp[i]
+    for k in range(n):
+        out[k] = 0.0
+    at = lp[0]
+    ct = lp[1]
+    ap = lp[2]
+    cpp = lp[3]
+    st = 1.0 / nt if nt >= 2.0 else 0.0
+    sp = 1.0 / npp if npp >= 2.0 else 0.0
+    for i in range(nr):
+        for j in range(i + 1, nr):
+            if st > 0.0 and vt[i] > 0.0 and vt[j] > 0.0:
+                ri = work[0, i]
+                rj = work[0, j]
+                for k in range(n):
+                    e = ri[k] - rj[k]
+                    out[k] -= st * min(e * e * at, ct)
+            if sp > 0.0 and vp[i] > 0.0 and vp[j] > 0.0:
+                ci = work[1, i]
+                si = work[2, i]
+                cj = work[1, j]
+                sj = work[2, j]
+                for k in range(n):
+                    q = (1.0 - ci[k] * cj[k] - si[k] * sj[k]) * ap
+                    out[k] -= sp * min(q, cpp)
+
+
+@njit(cache=True, nogil=True)
+def _loglik(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
+            work, out):
+    """Robust log-likelihood out[:n] of n particles (px, py) for one blink.
+
+    rho (R,) metres and phase (R,) radians with any common offset (finite where vt / vp is 1.0);
+    vt, vp (R,) 1.0 for a valid receiver else 0.0; lp (LP_SIZE,); work (3, R, >= n).
+    """
+    _residuals(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, work)
+    _pair_sum(n, vt, vp, lp, work, out)

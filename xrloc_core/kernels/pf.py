@@ -1,0 +1,305 @@
+"""Numba kernels of the per-tag particle filter (private; see :mod:`xrloc_core.filter`).
+
+State per particle: position (px, py) in metres and velocity (vx, vy) in m/s, log-weight logw.
+Random draws come in as arrays from the filter's own ``numpy.random.Generator``, so a kernel is a
+pure function of its inputs (reproducible, and comparable with the numpy reference draw for draw).
+
+Packed tunables ``fp`` (float64, FP_SIZE) and results ``st`` (float64, ST_SIZE) use the index
+constants below.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .likelihood import _loglik
+
+(FP_SIGMA_A, FP_SIGMA_A_MAN, FP_P_MAN, FP_V_MAX, FP_XMIN, FP_XMAX, FP_YMIN, FP_YMAX, FP_ESS_FRAC,
+ FP_TEMPER_FRAC, FP_KLD_BIN, FP_KLD_EPS, FP_KLD_Z, FP_N_MIN, FP_N_MAX, FP_ROUGH, FP_BETA_MIN) = range(17)
+FP_SIZE = 17
+
+(ST_X, ST_Y, ST_VX, ST_VY, ST_CXX, ST_CXY, ST_CYY, ST_CVXX, ST_CVYY, ST_ESS, ST_LL_BEST, ST_BETA,
+ ST_N, ST_RESAMPLED, ST_BINS) = range(15)
+ST_SIZE = 15
+
+TEMPER_STEPS = 10
+"""Bisection steps on log(beta): resolution (1/beta_min)**(2**-10), about 1 % for beta_min = 1e-4."""
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _predict(px, py, vx, vy, n, dt, za, um, fp):
+    """Constant velocity with white acceleration noise, a mixture of a calm and a manoeuvre component.
+
+    za (>= 2n,) standard normals, um (>= n,) uniforms; positions kept inside the room box,
+    speeds capped at v_max.
+    """
+    sa = fp[FP_SIGMA_A]
+    sm = fp[FP_SIGMA_A_MAN]
+    pm = fp[FP_P_MAN]
+    vmax = fp[FP_V_MAX]
+    x0 = fp[FP_XMIN]
+    x1 = fp[FP_XMAX]
+    y0 = fp[FP_YMIN]
+    y1 = fp[FP_YMAX]
+    h = 0.5 * dt * dt
+    for k in range(n):
+        s = sm if um[k] < pm else sa
+        ax = s * za[2 * k]
+        ay = s * za[2 * k + 1]
+        x = px[k] + vx[k] * dt + h * ax          # x' = x + v dt + a dt^2 / 2
+        y = py[k] + vy[k] * dt + h * ay
+        u = vx[k] + ax * dt                      # v' = v + a dt
+        v = vy[k] + ay * dt
+        sp = math.sqrt(u * u + v * v)
+        if sp > vmax:
+            u *= vmax / sp
+            v *= vmax / sp
+        # walls stop the tag: clamp the position and drop the velocity into the wall
+        if x < x0:
+            x = x0
+            u = max(u, 0.0)
+        elif x > x1:
+            x = x1
+            u = min(u, 0.0)
+        if y < y0:
+            y = y0
+            v = max(v, 0.0)
+        elif y > y1:
+            y = y1
+            v = min(v, 0.0)
+        px[k] = x
+        py[k] = y
+        vx[k] = u
+        vy[k] = v
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _ess(logw, ll, n, beta, w):
+    """Effective sample size of weights exp(logw + beta ll) over n particles; w (>= n,) scratch."""
+    m = -np.inf
+    for k in range(n):
+        a = logw[k] + beta * ll[k]
+        w[k] = a
+        m = max(m, a)
+    s = 0.0
+    s2 = 0.0
+    for k in range(n):
+        e = math.exp(w[k] - m)
+        s += e
+        s2 += e * e
+    return s * s / s2
+
+
+@njit(cache=True, nogil=True)
+def _temper(logw, ll, n, fp, w):
+    """Largest beta in [beta_min, 1] whose ESS stays above temper_frac * n (1.0 when beta = 1 does)."""
+    target = fp[FP_TEMPER_FRAC] * n
+    if _ess(logw, ll, n, 1.0, w) >= target:
+        return 1.0
+    lo = math.log(fp[FP_BETA_MIN])
+    hi = 0.0
+    if _ess(logw, ll, n, math.exp(lo), w) < target:
+        return math.exp(lo)
+    for _ in range(TEMPER_STEPS):
+        mid = 0.5 * (lo + hi)
+        if _ess(logw, ll, n, math.exp(mid), w) >= target:
+            lo = mid
+        else:
+            hi = mid
+    return math.exp(lo)
+
+
+@njit(cache=True, nogil=True)
+def _normalise_and_moments(px, py, vx, vy, logw, ll, n, beta, w, st):
+    """logw += beta ll, normalised with log-sum-exp; w = weights; weighted moments into st."""
+    m = -np.inf
+    best = -np.inf
+    for k in range(n):
+        logw[k] += beta * ll[k]
+        m = max(m, logw[k])
+        best = max(best, ll[k])
+    s = 0.0
+    for k in range(n):
+        e = math.exp(logw[k] - m)
+        w[k] = e
+        s += e
+    lse = m + math.log(s)
+    inv = 1.0 / s
+    mx = 0.0
+    my = 0.0
+    mvx = 0.0
+    mvy = 0.0
+    s2 = 0.0
+    for k in range(n):
+        logw[k] -= lse
+        wk = w[k] * inv
+        w[k] = wk
+        s2 += wk * wk
+        mx += wk * px[k]
+        my += wk * py[k]
+        mvx += wk * vx[k]
+        mvy += wk * vy[k]
+    cxx = 0.0
+    cxy = 0.0
+    cyy = 0.0
+    cvx = 0.0
+    cvy = 0.0
+    for k in range(n):
+        wk = w[k]
+        dx = px[k] - mx
+        dy = py[k] - my
+        cxx += wk * dx * dx
+        cxy += wk * dx * dy
+        cyy += wk * dy * dy
+        du = vx[k] - mvx
+        dv = vy[k] - mvy
+        cvx += wk * du * du
+        cvy += wk * dv * dv
+    st[ST_X] = mx
+    st[ST_Y] = my
+    st[ST_VX] = mvx
+    st[ST_VY] = mvy
+    st[ST_CXX] = cxx
+    st[ST_CXY] = cxy
+    st[ST_CYY] = cyy
+    st[ST_CVXX] = cvx
+    st[ST_CVYY] = cvy
+    st[ST_ESS] = 1.0 / s2
+    st[ST_LL_BEST] = best
+    st[ST_BETA] = beta
+
+
+@njit(cache=True, nogil=True)
+def _systematic(w, n, n_out, u, idx):
+    """Systematic resampling: idx[:n_out] from normalised weights w[:n] and one uniform u in [0, 1)."""
+    c = w[0]
+    j = 0
+    step = 1.0 / n_out
+    for i in range(n_out):
+        target = (i + u) * step
+        while c < target and j < n - 1:  # j < n - 1 is the cumsum[-1] = 1.0 clamp against round-off
+            j += 1
+            c += w[j]
+        idx[i] = j
+
+
+@njit(cache=True, nogil=True)
+def _occupied_bins(px, py, n, bin_m, table):
+    """Number of distinct (x, y) cells of side bin_m among n particles (open-addressing hash set).
+
+    table (int64, power-of-two size >= 2n) is scratch.
+    """
+    size = 1
+    while size < 2 * n:
+        size *= 2
+    mask = size - 1
+    empty = np.iinfo(np.int64).min
+    for i in range(size):
+        table[i] = empty
+    inv = 1.0 / bin_m
+    k = 0
+    for i in range(n):
+        ix = np.int64(math.floor(px[i] * inv))
+        iy = np.int64(math.floor(py[i] * inv))
+        key = ix * 1_000_003 + iy
+        h = (key * np.int64(-7046029254386353131)) >> 17  # multiplicative hash (golden ratio)
+        slot = h & mask
+        while table[slot] != empty and table[slot] != key:
+            slot = (slot + 1) & mask
+        if table[slot] == empty:
+            table[slot] = key
+            k += 1
+    return k
+
+
+@njit(cache=True, nogil=True)
+def _kld_count(k, eps, z):
+    """KLD-sampling bound (Fox 2003): particles for KL error eps with quantile z, k occupied bins."""
+    if k < 2:
+        return 1.0
+    a = 2.0 / (9.0 * (k - 1))
+    b = 1.0 - a + math.sqrt(a) * z
+    return (k - 1) / (2.0 * eps) * b * b * b
+
+
+@njit(cache=True, nogil=True)
+def _resample(px, py, vx, vy, logw, n, w, u1, u2, fp, idx, tmp, table, st):
+    """Resample n particles with weights w, then resize to the KLD count; returns the new count.
+
+    tmp (4, >= n_max), idx (int64, >= n_max), table (int64, >= 4 n_max) are scratch.
+    """
+    _systematic(w, n, n, u1, idx)
+    for i in range(n):
+        j = idx[i]
+        tmp[0, i] = px[j]
+        tmp[1, i] = py[j]
+        tmp[2, i] = vx[j]
+        tmp[3, i] = vy[j]
+    k = _occupied_bins(tmp[0], tmp[1], n, fp[FP_KLD_BIN], table)
+    n_new = int(math.ceil(_kld_count(k, fp[FP_KLD_EPS], fp[FP_KLD_Z])))
+    n_new = min(max(n_new, int(fp[FP_N_MIN])), int(fp[FP_N_MAX]))
+    # the resampled set has equal weights and random order, so a regular stride resizes it
+    for i in range(n_new):
+        j = min(int((i + u2) * n / n_new), n - 1)
+        px[i] = tmp[0, j]
+        py[i] = tmp[1, j]
+        vx[i] = tmp[2, j]
+        vy[i] = tmp[3, j]
+        logw[i] = -math.log(n_new)
+    st[ST_N] = n_new
+    st[ST_BINS] = k
+    st[ST_RESAMPLED] = 1.0
+    return n_new
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _roughen(px, py, vx, vy, n, zr, st, fp):
+    """Regularisation after resampling: jitter h L z with L the Cholesky factor of the position
+    covariance in st (and h sigma_v z for velocities), h = rough * n**(-1/6) (Silverman, d = 2).
+
+    zr (>= 4n,) standard normals.
+    """
+    h = fp[FP_ROUGH] * n ** (-1.0 / 6.0)
+    cxx = st[ST_CXX] + 1e-12
+    cxy = st[ST_CXY]
+    cyy = st[ST_CYY] + 1e-12
+    l11 = math.sqrt(cxx)
+    l21 = cxy / l11
+    l22 = math.sqrt(max(cyy - l21 * l21, 1e-12))
+    svx = h * math.sqrt(st[ST_CVXX])
+    svy = h * math.sqrt(st[ST_CVYY])
+    a = h * l11
+    b = h * l21
+    c = h * l22
+    for k in range(n):
+        z1 = zr[4 * k]
+        z2 = zr[4 * k + 1]
+        px[k] += a * z1
+        py[k] += b * z1 + c * z2
+        vx[k] += svx * zr[4 * k + 2]
+        vy[k] += svy * zr[4 * k + 3]
+
+
+@njit(cache=True, nogil=True)
+def _pf_step(px, py, vx, vy, logw, n, dt, za, um, ur, fp,
+             tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
+             ll, w, work, idx, tmp, table, st):
+    """One blink: predict by dt (skipped when dt <= 0), weight with the tempered likelihood,
+    moments, and resampling when the ESS falls below ess_frac * n. Returns the particle count;
+    st[ST_RESAMPLED] tells the caller to roughen. ur (2,) uniforms for the resampler.
+    """
+    st[ST_RESAMPLED] = 0.0
+    st[ST_N] = n
+    st[ST_BINS] = 0.0
+    if dt > 0.0:
+        _predict(px, py, vx, vy, n, dt, za, um, fp)
+    _loglik(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
+            work, ll)
+    b = _temper(logw, ll, n, fp, w)
+    _normalise_and_moments(px, py, vx, vy, logw, ll, n, b, w, st)
+    if st[ST_ESS] < fp[FP_ESS_FRAC] * n:
+        n = _resample(px, py, vx, vy, logw, n, w, ur[0], ur[1], fp, idx, tmp, table, st)
+    return n
