@@ -292,7 +292,7 @@ class BlinkAssembler:
                  "reason": reason}
         if b.full:
             extra.update(_power_extra(b.full, self.n))
-        t = float(np.nanmin(toa))  # at least one receiver reported
+        t = min(v for v in b.toa if v == v)  # NaN != NaN; at least one receiver reported
         out.append(Measurement(name, b.useq, t, toa, np.array(b.phase), extra=extra))
 
 

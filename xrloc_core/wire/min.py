@@ -9,7 +9,7 @@ A frame on the wire (byte offsets before stuffing)::
                          |<----------------- body: stuffed --------------------------->|
 
     ID/ctrl  bit 7 set: transport frame, a sequence byte follows; bits 5..0: application id.
-             0xFF is the transport ACK, 0xFE the transport RESET.
+             0xFF is the transport ACK, 0xFE the transport RESET; 0xAA is never used.
     CRC-32   zlib polynomial (0xEDB88320 reflected), over ID/ctrl, [seq], length and payload,
              sent most significant byte first.
     Stuffing after any two consecutive 0xAA inside the body the sender inserts 0x55, which the
@@ -37,6 +37,11 @@ TRANSPORT_BIT = 0x80
 ID_MASK = 0x3F
 ACK_ID = 0xFF
 RESET_ID = 0xFE
+
+RESERVED_ID = 0xAA
+"""Not sent by xrloc (it would be transport id 0x2A): since no ID/control byte is 0xAA, a run of
+more than three 0xAA is junk followed by a header, and a frame cut off after an 0xAA (a receiver
+reset mid-frame) cannot swallow the header of the next one."""
 
 MAX_PAYLOAD_B = 255
 """The length byte is 8 bits; a smaller limit can be given to the decoder to reject junk early."""
@@ -122,6 +127,8 @@ def encode_frame(min_id: int, payload: bytes = b"", seq: int | None = None) -> b
     """
     if not 0 <= min_id <= 0xFF:
         raise ValueError(f"min_id must be 0..255, got {min_id}")
+    if min_id == RESERVED_ID:
+        raise ValueError("min_id 0xAA is reserved: receivers read 0xAA after a header as junk")
     payload = bytes(payload)
     if len(payload) > MAX_PAYLOAD_B:
         raise ValueError(f"MIN payload is at most {MAX_PAYLOAD_B} bytes, got {len(payload)}")
@@ -187,6 +194,12 @@ class MinDecoder:
                 return out
             st.bytes_skipped += h - pos
             s = h + 3
+            if s < n and buf[s] == HEADER_BYTE:
+                # a run of more than three 0xAA: the last three are the header (see RESERVED_ID)
+                while s < n and buf[s] == HEADER_BYTE:
+                    s += 1
+                st.bytes_skipped += s - 3 - h
+                h = s - 3
             if s + 2 > n:
                 break
             idc = buf[s]
@@ -219,7 +232,14 @@ class MinDecoder:
                 st.bytes_skipped += 3
                 pos = s
                 continue
-            self._deliver(out, idc, buf[s + hl + 1:e - 4], buf[s + 1] if hl == 2 else None)
+            # delivery inlined: this line runs for every report of every receiver
+            st.frames += 1
+            if idc >= RESET_ID:
+                if idc == ACK_ID:
+                    st.acks += 1
+                else:
+                    st.resets += 1
+            out.append(MinFrame(idc, buf[s + hl + 1:e - 4], buf[s + 1] if hl == 2 else None))
             pos = e + 1
         # incomplete frame from h: hold it; its size is bounded by its length byte
         self._buf = buf[h:]
