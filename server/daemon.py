@@ -135,34 +135,22 @@ class Daemon:
     # -- components --------------------------------------------------------------------------------
 
     async def _load_bias(self) -> Any:
-        """The hardware bias: from [calibration] file, else from the store's active calibration."""
-        cfg = self.config
-        text = None
-        source = None
-        if cfg.calibration_file is not None:
-            try:
-                with open(cfg.calibration_file, encoding="utf-8") as fh:
-                    text = fh.read()
-            except OSError as exc:
-                from xrloc_core.errors import ConfigError
+        """The hardware bias: from the [calibration] file, else the store's active calibration."""
+        from xrloc_core import calibration
 
-                raise ConfigError(cfg.path, "calibration.file",
-                                  f"cannot read {cfg.calibration_file}: {exc.strerror}") from None
-            source = cfg.calibration_file
-        else:
-            rec = await self._db(self.store.active_calibration, cfg.setup.array.fingerprint())
-            if rec is not None:
-                text, source = rec.toml, f"stored calibration #{rec.id}"
-        if text is None:
+        cfg = self.config
+        if cfg.calibration_file is not None:
+            bias = await asyncio.to_thread(calibration.load_calibration, cfg.calibration_file, cfg.setup.array)
+            log.info("using calibration %s", cfg.calibration_file)
+            return bias
+        rec = await self._db(self.store.active_calibration, cfg.setup.array.fingerprint())
+        if rec is None:
+            log.warning("no calibration for this array: PDoA carries the raw hardware bias "
+                        "(run xrloc calibrate)")
             return None
-        try:
-            from xrloc_core import calibration
-        except ImportError:
-            log.warning("calibration %s ignored: this build has no calibration support", source)
-            return None
-        bias = calibration.bias_from_toml(text, cfg.setup.array, source=source)
-        log.info("using %s", source)
-        return bias
+        cal = calibration.calibration_from_toml(rec.toml, cfg.setup.array, f"stored calibration #{rec.id}")
+        log.info("using stored calibration #%d", rec.id)
+        return cal.bias
 
     def _make_filter(self, tag: str) -> Any:
         if self._filter_factory is not None:
@@ -196,13 +184,11 @@ class Daemon:
             pool_workers=cfg.server.pool_workers,
             tag_name=self._tag_name,
             observe=self._observe,
-            blink_key=lambda r: (r.tag, r.seq),
-            measurement_key=_measurement_key,
         )
         self.pipeline.start()
 
     def _tag_name(self, m: Any) -> str | None:
-        addr = _measurement_key(m)[0]
+        addr = int(m.tag)
         if self.mac is None:
             return unscheduled_name(addr)
         eui = self.mac.eui_for(addr)
@@ -215,8 +201,7 @@ class Daemon:
 
     def _observe(self, m: Any) -> None:
         if self.mac is not None:
-            addr, seq = _measurement_key(m)
-            self.mac.observe_blink(addr, seq, m.t)
+            self.mac.observe_blink(int(m.tag), m.seq & 0xFF, m.extra["arrival_s"])
 
     def _start_receivers(self) -> None:
         from xrloc_core.wire.min import MinDecoder
@@ -227,9 +212,16 @@ class Daemon:
             sup = PortSupervisor(
                 f"rx{i}", rc.port, rc.baudrate, MinDecoder,
                 lambda frame, read_ns, i=i: self.pipeline.frame_received(i, frame, read_ns),
+                on_state=lambda name, state, i=i: self._port_state(i, state),
                 seed=None if self._seed is None else self._seed + i)
             self.ports.append(sup)
             self.tasks.spawn(f"port:rx{i}", sup.run())
+
+    def _port_state(self, rx: int, state: str) -> None:
+        # only a port that was open and went away is waited for no more; one still opening at
+        # start-up is expected to deliver, and its first report would come too late to revive it
+        if state == "backoff" and self.pipeline is not None:
+            self.pipeline.receiver_lost(rx)
 
     async def _start_mac(self) -> None:
         from .gateway import GatewayClient
@@ -515,14 +507,6 @@ class Daemon:
                 if isinstance(v, (int, float)) and not isinstance(v, bool):
                     extra.append((f"xrloc_mac_{k}", {}, v))
         return self.metrics.render(extra)
-
-
-def _measurement_key(m: Any) -> tuple[int, int]:
-    """(one-byte tag address, sequence mod 256) of an assembled blink."""
-    addr = m.extra.get("addr") if m.extra else None
-    if addr is None:
-        addr = int(str(m.tag).rsplit("-", 1)[-1]) if not isinstance(m.tag, int) else m.tag
-    return int(addr), int(m.seq) & 0xFF
 
 
 def _safe(fn: Callable[[], dict[str, Any]]) -> dict[str, Any]:

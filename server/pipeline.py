@@ -34,8 +34,6 @@ log = logging.getLogger(__name__)
 TAG_QUEUE_MAX = 8
 """Blinks one tag may have waiting for its filter; 80 ms at 100 Hz. Beyond that the filter cannot
 keep up and stale blinks are worth less than fresh ones."""
-READ_TRACK_MAX = 4096
-"""Blinks whose report read-times are remembered while they assemble (4 s of 1000 blinks/s)."""
 
 
 @dataclass
@@ -78,10 +76,7 @@ class Pipeline:
                  filter_factory: Callable[[str], Any], hub: StreamHub, metrics: Metrics,
                  dispatch: str = "inline", pool_workers: int = 2,
                  tag_name: Callable[[Measurement], str | None] = lambda m: m.tag,
-                 observe: Callable[[Measurement], None] | None = None,
-                 blink_key: Callable[[Any], Any] = lambda r: (r.tag, r.seq),
-                 measurement_key: Callable[[Measurement], Any] = lambda m: (m.extra.get("addr"), m.seq & 0xFF),
-                 ) -> None:
+                 observe: Callable[[Measurement], None] | None = None) -> None:
         if dispatch not in ("inline", "pool"):
             raise ValueError(f"dispatch must be 'inline' or 'pool', got {dispatch!r}")
         self.setup = setup
@@ -93,13 +88,10 @@ class Pipeline:
         self.dispatch = dispatch
         self.tag_name = tag_name
         self.observe = observe
-        self.blink_key = blink_key
-        self.measurement_key = measurement_key
         self.tags: dict[str, TagLive] = {}
         self._pool = ThreadPoolExecutor(pool_workers, thread_name_prefix="xrloc-filter") \
             if dispatch == "pool" else None
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._read_ns: dict[Any, tuple[int, int]] = {}  # blink key -> (first read wall us, last read ns)
         self._warn = LogOnce(log)
         # clock: perf_counter_ns for latencies, its offset to the Unix epoch for t_us
         self._epoch_offset_ns = time.time_ns() - time.perf_counter_ns()
@@ -107,7 +99,6 @@ class Pipeline:
         self.c_reports = [m.counter("xrloc_reports_total", receiver=str(i)) for i in range(setup.array.n)]
         self.c_bad_reports = m.counter("xrloc_reports_malformed_total")
         self.c_blinks = m.counter("xrloc_blinks_total")
-        self.c_partial = m.counter("xrloc_blinks_partial_total")
         self.c_unknown = m.counter("xrloc_blinks_unknown_tag_total")
         self.c_fixes = m.counter("xrloc_fixes_total")
         self.c_no_fix = m.counter("xrloc_filter_no_fix_total")
@@ -117,7 +108,6 @@ class Pipeline:
         self.s_pipeline = m.summary("xrloc_read_to_publish_seconds")
         m.describe("xrloc_reports_total", "Receiver reports decoded, per receiver")
         m.describe("xrloc_blinks_total", "Blinks assembled from receiver reports")
-        m.describe("xrloc_blinks_partial_total", "Blinks assembled with fewer than all receivers")
         m.describe("xrloc_fixes_total", "Location fixes published")
         m.describe("xrloc_filter_update_seconds", "Particle filter update time")
         m.describe("xrloc_read_to_publish_seconds", "From the last report byte read to the fix publish")
@@ -148,13 +138,6 @@ class Pipeline:
         if report is None:
             return
         self.c_reports[rx].inc()
-        key = self.blink_key(report)
-        prev = self._read_ns.get(key)
-        first_us = prev[0] if prev is not None else self.server_time_us(read_ns)
-        self._read_ns[key] = (first_us, read_ns)
-        if len(self._read_ns) > READ_TRACK_MAX:
-            for k in list(self._read_ns)[: READ_TRACK_MAX // 4]:
-                del self._read_ns[k]
         for m in self.assembler.add(rx, report, read_ns * 1e-9):
             self._assembled(m)
 
@@ -162,17 +145,21 @@ class Pipeline:
         """Flush blinks whose assembly timed out (called by the daemon's timer task)."""
         now = time.perf_counter_ns() if now_ns is None else now_ns
         for m in self.assembler.expire(now * 1e-9):
-            self.c_partial.inc()
             self._assembled(m)
 
     def next_deadline_ns(self) -> int | None:
         d = self.assembler.next_deadline()
         return None if d is None else int(d * 1e9)
 
+    def receiver_lost(self, rx: int) -> None:
+        """Stop waiting for receiver ``rx`` in assembly (its port closed)."""
+        self.assembler.receiver_lost(rx)
+
     def _assembled(self, m: Measurement) -> None:
+        # the assembler ran on our perf_counter clock: arrival_s is the last report's read time
         self.c_blinks.inc()
-        times = self._read_ns.pop(self.measurement_key(m), None)
-        first_us, read_ns = times if times is not None else (self.server_time_us(), time.perf_counter_ns())
+        read_ns = int(m.extra["arrival_s"] * 1e9)
+        first_us = self.server_time_us(int(m.extra["first_arrival_s"] * 1e9))
         if self.observe is not None:
             try:
                 self.observe(m)
@@ -278,7 +265,8 @@ class Pipeline:
             "malformed_reports": self.c_bad_reports.value,
             "blinks_per_s": round(self.c_blinks.rate(), 1),
             "blinks_total": self.c_blinks.value,
-            "assembly_timeouts": self.c_partial.value,
+            "assembly": self.assembler.stats.as_dict(),
+            "assembly_timeouts": self.assembler.stats.timeouts,
             "unknown_tag_blinks": self.c_unknown.value,
             "fixes_per_s": round(self.c_fixes.rate(), 1),
             "fixes_total": self.c_fixes.value,
