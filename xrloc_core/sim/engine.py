@@ -1,0 +1,431 @@
+"""The room simulation: an event-driven engine stepping in simulated time.
+
+:class:`RoomSimulation` owns the tags, the UWB channel and six receivers on one shared clock, and a
+half-duplex LoRa gateway. Events (blinks, LoRa packets, collision checks) sit in a heap ordered by
+true time; :meth:`RoomSimulation.run_until` processes them up to a given time and returns what the
+hardware would have emitted by then, in time order:
+
+* :class:`ReceiverOutput`: one receiver's raw report of one blink (after its USB latency),
+* :class:`UplinkOutput`: a LoRa packet the gateway received (a join request),
+* :class:`TxDoneOutput`: the gateway finished transmitting a downlink,
+* :class:`BlinkTruth`: the ground truth of every blink, received or not.
+
+The emulator calls ``run_until(loop time)`` in real time; tests call it with minutes at once.
+Whoever controls the gateway calls :meth:`RoomSimulation.gateway_transmit`.
+
+Collisions at the receivers: two blinks collide when their air times overlap. The rule is "both
+lost" unless ``capture_db`` is set, in which case a receiver keeps the blink whose level exceeds every
+other overlapping blink's by at least ``capture_db`` (a DW1000 keeps its preamble lock on a much
+stronger frame). The gateway hears nothing while it transmits; overlapping uplinks are both lost; every
+LoRa packet is also lost with probability ``lora_loss_prob`` on each link.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from ..geometry import Setup
+from ..model import HardwareBias, wrap_pi
+from .channel import RX_LEVEL_1M_DBM, ChannelModel, Observation, observe
+from .clock import TAG_DRIFT_PPM_PER_SQRT_S, TAG_PPM_MAX, Crystal, tag_crystal
+from .messages import JoinRequest, Message, TimeSync, default_size
+from .receiver import RawReport, reports
+from .tag import JOIN_INTERVAL_S, SYNC_TIMEOUT_S, SimTag, TagSpec
+
+BLINK_AIRTIME_S = 170e-6
+"""A 12-byte blink at 6.8 Mb/s, 128-symbol preamble, 64 MHz PRF (FACTS: about 0.17 ms on air)."""
+
+RX_PROCESSING_S = 340e-6
+"""Paper, section 4.1: register read-out after the frame ends, before the report leaves on USB."""
+
+USB_LATENCY_S = (0.1e-3, 0.5e-3)
+"""USB CDC full-speed latency range (1 ms frames, host polling): uniform jitter per report."""
+
+LORA_TURNAROUND_S = 1e-3
+"""SX1272 TX-to-TX gap the gateway firmware leaves between queued downlinks."""
+
+GATEWAY_RSSI_1M_DBM = -25.0
+"""LoRa RSSI at 1 m: 14 dBm transmit power, ~39 dB free-space loss at 868 MHz plus antenna losses."""
+
+LORA_NOISE_FLOOR_DBM = -117.0
+"""-174 dBm/Hz + 10 log10(125 kHz) + 6 dB noise figure."""
+
+SNR_MAX_DB = 10.0
+"""The SX1272's packet SNR estimate saturates around +10 dB for strong signals."""
+
+
+def sx1272_airtime(sf: int = 7, bw_hz: float = 125e3, cr: int = 1, preamble: int = 8,
+                   crc: bool = True, explicit_header: bool = True) -> Callable[[int], float]:
+    """LoRa time on air (s) as a function of payload bytes, Semtech AN1200.13 (FACTS.md)."""
+    tsym = 2.0 ** sf / bw_hz
+    de = 1 if tsym > 16e-3 else 0  # LowDataRateOptimize, mandated above 16 ms symbols
+
+    def airtime(n_bytes: int) -> float:
+        num = 8 * n_bytes - 4 * sf + 28 + 16 * int(crc) - 20 * (0 if explicit_header else 1)
+        symbols = 8 + max(math.ceil(num / (4 * (sf - 2 * de))) * (cr + 4), 0)
+        return (preamble + 4.25) * tsym + symbols * tsym
+
+    return airtime
+
+
+@dataclass(frozen=True)
+class RoomConfig:
+    """Everything that defines a simulated room (times in s, clocks in ppm).
+
+    ``bias`` is the receivers' hardware bias (``None``: ideal); ``mac`` makes tags join and follow slots;
+    ``rx_clock_start_s`` is the receivers' clock reading at true time 0 (start it just before
+    ``DW_STAMP_WRAP_S`` to test the 40-bit wrap) and ``rx_ppm`` their common OCXO error.
+    ``lora_airtime`` maps a payload length (bytes) to LoRa time on air; ``sizer`` gives a message's
+    payload length. ``reports`` off keeps only the ground truth (fast MAC statistics); ``full_reports``
+    adds the CIR excerpt that the full diagnostic report carries.
+    """
+
+    setup: Setup
+    tags: tuple[TagSpec, ...]
+    bias: HardwareBias | None = None
+    channel: ChannelModel = field(default_factory=ChannelModel)
+    mac: bool = False
+    blink_airtime_s: float = BLINK_AIRTIME_S
+    capture_db: float | None = None
+    tag_ppm_max: float = TAG_PPM_MAX
+    tag_drift_ppm_per_sqrt_s: float = TAG_DRIFT_PPM_PER_SQRT_S
+    gateway_ppm_max: float = TAG_PPM_MAX
+    rx_clock_start_s: float = 0.0
+    rx_ppm: float = 0.01
+    lora_airtime: Callable[[int], float] = field(default_factory=sx1272_airtime)
+    lora_loss_prob: float = 0.0
+    sizer: Callable[[Message], int] = default_size
+    sync_timeout_s: float = SYNC_TIMEOUT_S
+    join_interval_s: float = JOIN_INTERVAL_S
+    usb_latency_s: tuple[float, float] = USB_LATENCY_S
+    reports: bool = True
+    full_reports: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.tags:
+            raise ValueError("a room needs at least one tag")
+        if len({t.address for t in self.tags}) != len(self.tags):
+            raise ValueError("tag EUIs must differ in their low byte (the receivers report only that byte)")
+        if self.bias is not None and self.bias.n != self.setup.array.n:
+            raise ValueError(f"bias has {self.bias.n} receivers, the array {self.setup.array.n}")
+        if not 0 < self.blink_airtime_s < 1e-2:
+            raise ValueError("blink_airtime_s must be a positive number of seconds below 10 ms")
+        if not 0 <= self.lora_loss_prob <= 1:
+            raise ValueError("lora_loss_prob must be a probability")
+
+
+@dataclass(frozen=True, eq=False)
+class ReceiverOutput:
+    """Receiver ``report.receiver`` emits ``report`` at true time ``t``."""
+
+    t: float
+    report: RawReport
+
+
+@dataclass(frozen=True)
+class UplinkOutput:
+    """The gateway received ``message`` (``size_bytes`` long) at true time ``t``, its clock reading
+    ``gateway_time_s``, with ``rssi_dbm`` and ``snr_db``."""
+
+    t: float
+    message: Message
+    size_bytes: int
+    rssi_dbm: float
+    snr_db: float
+    gateway_time_s: float
+
+
+@dataclass(frozen=True)
+class TxDoneOutput:
+    """The gateway finished sending ``message`` at true time ``t`` (its clock: ``gateway_time_s``);
+    ``started_gateway_s`` is its clock when the packet went on air."""
+
+    t: float
+    message: Message
+    gateway_time_s: float
+    started_gateway_s: float
+
+
+@dataclass(frozen=True, eq=False)
+class BlinkTruth:
+    """Ground truth of one blink. ``t`` is the true transmit time (s), ``position`` (3,) metres,
+    ``received`` (N,) bool per receiver, ``collided`` whether another blink overlapped it, ``slot`` the
+    MAC slot it was sent in (``None``: unscheduled), ``rx_time_s`` the arrival at receiver 0 on the
+    receivers' clock (s, before the 40-bit wrap)."""
+
+    t: float
+    tag: str
+    eui: int
+    seq: int
+    position: np.ndarray
+    received: np.ndarray
+    collided: bool
+    slot: int | None
+    rx_time_s: float
+
+    def to_json(self) -> dict:
+        return {"t": self.t, "tag": self.tag, "eui": f"{self.eui:016x}", "seq": self.seq,
+                "x": float(self.position[0]), "y": float(self.position[1]), "z": float(self.position[2]),
+                "received": [bool(r) for r in self.received], "collided": self.collided,
+                "slot": self.slot, "rx_time_s": self.rx_time_s}
+
+
+Output = ReceiverOutput | UplinkOutput | TxDoneOutput | BlinkTruth
+
+
+@dataclass(eq=False)
+class _Blink:
+    tag: int
+    seq: int
+    start: float
+    end: float
+    position: np.ndarray
+    obs: Observation | None
+    levels: np.ndarray
+    slot: int | None
+
+
+@dataclass(eq=False)
+class _Uplink:
+    tag: int
+    message: Message
+    size: int
+    start: float
+    end: float
+
+
+# Event kinds; events at equal times run in the order they were scheduled.
+_BLINK, _JOIN, _GW_TX, _DOWNLINK_END, _UPLINK_END, _BLINK_END = range(6)
+
+
+@dataclass
+class Counters:
+    """Totals since the start. Success is per blink: received by at least one receiver."""
+
+    blinks: int = 0
+    collided: int = 0
+    received: int = 0
+    uplinks_sent: int = 0
+    uplinks_received: int = 0
+    downlinks_sent: int = 0
+    downlinks_lost: int = 0
+
+
+class RoomSimulation:
+    """The event engine. ``seed`` makes every run reproducible; times are true seconds from 0."""
+
+    def __init__(self, config: RoomConfig, seed: int | None = None) -> None:
+        self.config = config
+        self.now = 0.0
+        ss = np.random.SeedSequence(seed)
+        r_tags, r_chan, r_rx, r_lora, r_gw = (np.random.default_rng(s) for s in ss.spawn(5))
+        self._rng_chan, self._rng_rx, self._rng_lora = r_chan, r_rx, r_lora
+        self.rx_clock = Crystal(config.rx_ppm, offset_s=config.rx_clock_start_s)
+        self.gateway_clock = tag_crystal(r_gw, ppm_max=config.gateway_ppm_max,
+                                         drift_ppm_per_sqrt_s=config.tag_drift_ppm_per_sqrt_s)
+        self.tags: list[SimTag] = []
+        for spec, s in zip(config.tags, ss.spawn(len(config.tags))):
+            rng = np.random.default_rng(s)
+            clock = tag_crystal(rng, ppm_max=config.tag_ppm_max,
+                                drift_ppm_per_sqrt_s=config.tag_drift_ppm_per_sqrt_s)
+            if spec.ppm is not None:
+                clock = Crystal(spec.ppm, drift_ppm_per_sqrt_s=config.tag_drift_ppm_per_sqrt_s,
+                                offset_s=clock.offset_s, rng=np.random.default_rng(rng.integers(1 << 63)))
+            self.tags.append(SimTag(spec, clock, rng, mac=config.mac, blink_airtime_s=config.blink_airtime_s,
+                                    sync_timeout_s=config.sync_timeout_s, join_interval_s=config.join_interval_s))
+        self.counters = Counters()
+        self._events: list[tuple[float, int, int, object]] = []
+        self._order = itertools.count()
+        self._outputs: list[tuple[float, int, Output]] = []
+        self._recent: list[_Blink] = []
+        self._uplinks: list[_Uplink] = []
+        self._gw_busy_until = -1.0
+        self._gw_tx: list[tuple[float, float]] = []  # (start, end) of recent gateway transmissions
+        self._gw_queue_end = 0.0
+        for i, tag in enumerate(self.tags):
+            t, slot = tag.next_blink(0.0)
+            self._push(t, _BLINK, (i, tag.generation, slot))
+            j = tag.next_join(0.0)
+            if j is not None:
+                self._push(j, _JOIN, i)
+
+    # -- public API -----------------------------------------------------------------------------------
+
+    def run_until(self, t: float) -> list[Output]:
+        """Advance to true time ``t`` (s) and return the outputs due by then, in time order."""
+        while self._events and self._events[0][0] <= t:
+            when, _, kind, arg = heapq.heappop(self._events)
+            self.now = when
+            self._dispatch(kind, arg)
+        self.now = max(self.now, t)
+        out = []
+        while self._outputs and self._outputs[0][0] <= t:
+            out.append(heapq.heappop(self._outputs)[2])
+        return out
+
+    def gateway_transmit(self, message: Message, size_bytes: int | None = None) -> float:
+        """Queue a downlink from the gateway at the current time; returns the true time it goes on air.
+
+        A ``TimeSync`` without a time is stamped with the gateway's clock at that instant.
+        """
+        size = self.config.sizer(message) if size_bytes is None else int(size_bytes)
+        start = max(self.now, self._gw_queue_end + (LORA_TURNAROUND_S if self._gw_queue_end > 0 else 0.0))
+        air = self.config.lora_airtime(size)
+        self._gw_queue_end = start + air
+        self._push(start, _GW_TX, (message, size))
+        return start
+
+    @property
+    def pending_outputs(self) -> int:
+        return len(self._outputs)
+
+    def gateway_time(self, t: float | None = None) -> float:
+        """The gateway's clock (s) at true time ``t`` (default: now)."""
+        return self.gateway_clock.local(self.now if t is None else t)
+
+    # -- internals ------------------------------------------------------------------------------------
+
+    def _push(self, t: float, kind: int, arg: object) -> None:
+        heapq.heappush(self._events, (t, next(self._order), kind, arg))
+
+    def _emit(self, t: float, out: Output) -> None:
+        heapq.heappush(self._outputs, (t, next(self._order), out))
+
+    def _dispatch(self, kind: int, arg) -> None:
+        if kind == _BLINK:
+            self._blink(*arg)
+        elif kind == _BLINK_END:
+            self._blink_end(arg)
+        elif kind == _JOIN:
+            self._join(arg)
+        elif kind == _GW_TX:
+            self._gw_tx_start(*arg)
+        elif kind == _DOWNLINK_END:
+            self._downlink_end(*arg)
+        elif kind == _UPLINK_END:
+            self._uplink_end(arg)
+
+    def _blink(self, i: int, generation: int, slot: int | None) -> None:
+        tag = self.tags[i]
+        if generation != tag.generation:
+            return  # superseded by a new schedule
+        t = self.now
+        pos2 = tag.position(t)
+        pos = np.array([pos2[0], pos2[1], self.config.setup.room.tag_z])
+        if self.config.reports:
+            obs = observe(self.config.setup, pos, self._rng_chan, self.config.channel, self.config.bias)
+            levels = obs.rx_level_dbm
+        else:
+            # Truth only: the collision rule needs nothing but the received levels.
+            obs = None
+            d = np.sqrt(np.sum((self.config.setup.array.antennas - pos) ** 2, axis=1))
+            levels = RX_LEVEL_1M_DBM - 20.0 * np.log10(np.maximum(d, 0.05))
+        b = _Blink(i, tag.blinked(), t, t + self.config.blink_airtime_s, pos, obs, levels, slot)
+        self._recent.append(b)
+        self._push(b.end, _BLINK_END, b)
+        self._schedule_blink(i, t)
+
+    def _schedule_blink(self, i: int, t: float) -> None:
+        tag = self.tags[i]
+        t_next, slot = tag.next_blink(t)
+        self._push(t_next, _BLINK, (i, tag.generation, slot))
+
+    def _blink_end(self, b: _Blink) -> None:
+        cfg = self.config
+        horizon = self.now - 2 * cfg.blink_airtime_s
+        self._recent = [r for r in self._recent if r.end > horizon]
+        others = [r for r in self._recent if r is not b and r.start < b.end and r.end > b.start]
+        n = cfg.setup.array.n
+        received = np.ones(n, dtype=bool) if b.obs is None else ~b.obs.missed
+        if others:
+            if cfg.capture_db is None:
+                received = np.zeros_like(received)
+            else:
+                strongest_other = np.max([r.levels for r in others], axis=0)
+                received = received & (b.levels >= strongest_other + cfg.capture_db)
+        tag = self.tags[b.tag]
+        c = self.counters
+        c.blinks += 1
+        c.collided += bool(others)
+        c.received += bool(np.any(received))
+        if b.obs is None:
+            rx0 = self.rx_clock.local(b.start)
+            self._emit(b.end, BlinkTruth(b.start, tag.spec.name, tag.spec.eui, b.seq, b.position, received,
+                                         bool(others), b.slot, rx0))
+            return
+        rx_true = b.start + b.obs.flight_s
+        # One shared OCXO: its rate is constant over a blink, so one reading serves all six receivers.
+        rx_local = self.rx_clock.local(b.start) + (rx_true - b.start) * (1.0 + cfg.rx_ppm * 1e-6)
+        phase = wrap_pi(b.obs.phase_rad + self._rng_rx.uniform(0.0, 2 * math.pi))  # unknown transmit phase
+        offset_ppm = tag.clock.ppm_at(b.start) - cfg.rx_ppm
+        lo, hi = cfg.usb_latency_s
+        got = np.flatnonzero(received)
+        if cfg.reports and len(got):
+            reps = reports(tag.spec.address, b.seq, rx_local[got], phase[got], b.obs.rx_level_dbm[got],
+                           b.obs.fp_level_dbm[got], offset_ppm, self._rng_rx,
+                           carrier_hz=cfg.setup.array.frequency_hz, cir=cfg.full_reports, receivers=got)
+            t_out = rx_true[got] + RX_PROCESSING_S + self._rng_rx.uniform(lo, hi, len(got))
+            for rep, t in zip(reps, t_out):
+                self._emit(float(t), ReceiverOutput(float(t), rep))
+        truth = BlinkTruth(b.start, tag.spec.name, tag.spec.eui, b.seq, b.position, received, bool(others),
+                           b.slot, float(rx_local[0]))
+        self._emit(b.end, truth)
+
+    def _join(self, i: int) -> None:
+        tag = self.tags[i]
+        nxt = tag.next_join(self.now)
+        if nxt is None:
+            return
+        self._push(nxt, _JOIN, i)
+        msg = JoinRequest(tag.spec.eui, tag.spec.rate_hz)
+        size = self.config.sizer(msg)
+        air = self.config.lora_airtime(size)
+        u = _Uplink(i, msg, size, self.now, self.now + air)
+        tag.lora_busy_until = u.end
+        self._uplinks.append(u)
+        self.counters.uplinks_sent += 1
+        self._push(u.end, _UPLINK_END, u)
+
+    def _uplink_end(self, u: _Uplink) -> None:
+        horizon = self.now - 10.0
+        self._uplinks = [x for x in self._uplinks if x.end > horizon]
+        self._gw_tx = [x for x in self._gw_tx if x[1] > horizon]
+        clash = any(x is not u and x.start < u.end and x.end > u.start for x in self._uplinks)
+        deaf = any(s < u.end and e > u.start for s, e in self._gw_tx)
+        lost = self._rng_lora.random() < self.config.lora_loss_prob
+        if clash or deaf or lost:
+            return
+        tag = self.tags[u.tag]
+        pos = tag.position(self.now)
+        d = float(np.hypot(pos[0] - self.config.setup.array.antennas[:, 0].mean(),
+                           pos[1] - self.config.setup.array.antennas[:, 1].mean()))
+        rssi = GATEWAY_RSSI_1M_DBM - 20 * math.log10(max(d, 0.1)) + float(self._rng_lora.normal(0, 2.0))
+        snr = min(rssi - LORA_NOISE_FLOOR_DBM, SNR_MAX_DB) + float(self._rng_lora.normal(0, 0.5))
+        self.counters.uplinks_received += 1
+        self._emit(self.now, UplinkOutput(self.now, u.message, u.size, round(rssi, 1), round(snr, 2),
+                                          self.gateway_time()))
+
+    def _gw_tx_start(self, message: Message, size: int) -> None:
+        air = self.config.lora_airtime(size)
+        started = self.gateway_time()
+        if isinstance(message, TimeSync) and message.gateway_time_s is None:
+            message = TimeSync(started)
+        self._gw_tx.append((self.now, self.now + air))
+        self.counters.downlinks_sent += 1
+        self._push(self.now + air, _DOWNLINK_END, (message, air, started))
+
+    def _downlink_end(self, message: Message, air: float, started: float) -> None:
+        start = self.now - air
+        for i, tag in enumerate(self.tags):
+            if tag.lora_busy_until > start or self._rng_lora.random() < self.config.lora_loss_prob:
+                self.counters.downlinks_lost += 1
+                continue
+            if tag.message_received(message, self.now, air):
+                self._schedule_blink(i, self.now)
+        self._emit(self.now, TxDoneOutput(self.now, message, self.gateway_time(), started))

@@ -1,0 +1,162 @@
+"""A simulated UWB + LoRa tag: its trajectory, its crystal, its blink schedule and its MAC state.
+
+Without a slot (MAC off, or no controller has answered yet) a tag blinks *unscheduled*: every
+``1 / rate_hz`` of its own drifting clock, which is strictly periodic, not Poisson. Two tags whose
+clocks differ by a few ppm slide past each other slowly and collide in long bursts, which is what
+the paper measured (10 tags at 100 Hz: 76 % mean success, 56-87 % per tag).
+
+With the MAC on, the tag sends join requests over LoRa until it is assigned a slot, then listens for
+time syncs. Each sync gives a pair (own clock L_k, gateway clock G_k); the tag maps its clock to the
+gateway's by ``G = G_k + b (L - L_k)`` with the rate ``b`` estimated from successive syncs, so a tag and
+a gateway that are 20 ppm apart still agree within microseconds after 100 s. Without a sync for
+``sync_timeout_s`` the tag gives up its slot timing and blinks unscheduled again.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .clock import Crystal
+from .messages import SLOT_S, SlotAssign, TimeSync, Release
+from .trajectory import Path
+
+SYNC_TIMEOUT_S = 350.0
+"""Three and a half paper sync periods (100 s): a couple of lost syncs never unslot a tag."""
+
+RATE_BASELINE_MAX_S = 1000.0
+"""Older sync pairs are not used for the rate estimate: crystal wander makes them misleading."""
+
+JOIN_INTERVAL_S = 2.0
+"""Mean gap between join requests; randomised +-50 % so that tags switched on together spread out."""
+
+RATE_BASELINE_MIN_S = 2.0
+"""Shortest sync pair used for a rate estimate: 2 us of jitter over 2 s is a 1.4 ppm error at worst."""
+
+SYNC_RX_JITTER_S = 2e-6
+"""Standard deviation of the tag's time-stamp of a sync: the SX1272 RxDone interrupt latency is fixed to
+within a couple of microseconds (LongShoT reaches microseconds over LoRa)."""
+
+
+@dataclass(frozen=True)
+class TagSpec:
+    """A tag to simulate: ``name``, EUI-64 ``eui`` (its low byte is the address in receiver reports),
+    a trajectory, the blink rate (Hz) and, optionally, a fixed crystal error (ppm, ``None``: random)."""
+
+    name: str
+    eui: int
+    path: Path
+    rate_hz: float = 100.0
+    ppm: float | None = None
+
+    def __post_init__(self) -> None:
+        if not (0 < self.rate_hz <= 1000):
+            raise ValueError(f"tag {self.name}: rate_hz must be in (0, 1000], got {self.rate_hz}")
+        if not 0 <= self.eui < 1 << 64:
+            raise ValueError(f"tag {self.name}: eui must be a 64-bit unsigned integer")
+
+    @property
+    def address(self) -> int:
+        return self.eui & 0xFF
+
+
+class SimTag:
+    """The firmware state of one tag. All times passed in are true (simulation) times in seconds."""
+
+    def __init__(self, spec: TagSpec, clock: Crystal, rng: np.random.Generator, *, mac: bool,
+                 blink_airtime_s: float, sync_timeout_s: float = SYNC_TIMEOUT_S,
+                 join_interval_s: float = JOIN_INTERVAL_S) -> None:
+        self.spec = spec
+        self.clock = clock
+        self.mac = mac
+        self.rng = rng
+        self.blink_airtime_s = blink_airtime_s
+        self.sync_timeout_s = sync_timeout_s
+        self.join_interval_s = join_interval_s
+        self.seq = int(rng.integers(256))
+        self.assignment: SlotAssign | None = None
+        self._syncs: list[tuple[float, float]] = []   # (own clock, gateway clock) at each sync
+        self._rate = 1.0
+        self._next_local = clock.local(0.0) + rng.uniform(0.0, 1.0 / spec.rate_hz)
+        self.lora_busy_until = -1.0
+        self.generation = 0   # bumped when the blink schedule changes: pending blink events go stale
+
+    # -- MAC ------------------------------------------------------------------------------------------
+
+    def slotted(self, t: float) -> bool:
+        """Whether the tag blinks in its slots at true time ``t``."""
+        return (self.mac and self.assignment is not None and bool(self._syncs)
+                and self.clock.local(t) - self._syncs[-1][0] < self.sync_timeout_s)
+
+    def next_join(self, t: float) -> float | None:
+        """True time of the next join request after ``t``, or ``None`` if the tag has a slot."""
+        if not self.mac or self.assignment is not None:
+            return None
+        return t + self.join_interval_s * float(self.rng.uniform(0.5, 1.5))
+
+    def message_received(self, message: object, t: float, airtime_s: float) -> bool:
+        """Handle a downlink that ended at true time ``t``; returns True if the blink schedule changed."""
+        if not self.mac:
+            return False
+        if isinstance(message, SlotAssign) and message.eui == self.spec.eui:
+            self.assignment = message
+            self.generation += 1
+            return True
+        if isinstance(message, Release) and message.eui == self.spec.eui:
+            self.assignment = None
+            self.generation += 1
+            return True
+        if isinstance(message, TimeSync) and message.gateway_time_s is not None:
+            local = self.clock.local(t) + float(self.rng.normal(0.0, SYNC_RX_JITTER_S))
+            gateway = message.gateway_time_s + airtime_s
+            self._syncs = [s for s in self._syncs if local - s[0] < RATE_BASELINE_MAX_S]
+            # The rate comes from the longest baseline available: the sync jitter divided by it is the error.
+            if self._syncs and local - self._syncs[0][0] >= RATE_BASELINE_MIN_S:
+                l0, g0 = self._syncs[0]
+                self._rate = (gateway - g0) / (local - l0)
+            self._syncs = self._syncs[:1] + [(local, gateway)]
+            if self.assignment is not None:
+                self.generation += 1
+                return True
+        return False
+
+    def gateway_time(self, local: float) -> float:
+        """The tag's estimate of the gateway clock (s) when its own clock reads ``local``."""
+        l0, g0 = self._syncs[-1]
+        return g0 + self._rate * (local - l0)
+
+    # -- blinks ---------------------------------------------------------------------------------------
+
+    def next_blink(self, t: float) -> tuple[float, int | None]:
+        """True time of the next blink strictly after ``t`` and its slot number (``None``: unscheduled)."""
+        if self.slotted(t):
+            a = self.assignment
+            g_now = self.gateway_time(self.clock.local(t))
+            centre = (SLOT_S - self.blink_airtime_s) / 2.0
+            # Half a slot of margin: the blink just sent (now, give or take rounding) is never repeated.
+            n = math.floor((g_now / SLOT_S - a.offset_slots - centre / SLOT_S + 0.5) / a.period_slots) + 1
+            slot = a.offset_slots + n * a.period_slots
+            g = slot * SLOT_S + centre
+            l0, g0 = self._syncs[-1]
+            local = l0 + (g - g0) / self._rate
+            t_next = self.clock.true(max(local, self.clock.local(t)))
+            # Keep the unscheduled phase continuous if the tag later loses its slot.
+            self._next_local = self.clock.local(t_next) + 1.0 / self.spec.rate_hz
+            return max(t_next, t + 1e-9), int(slot)
+        while True:
+            t_next = self.clock.true(self._next_local)
+            self._next_local += 1.0 / self.spec.rate_hz
+            if t_next > t:
+                return t_next, None
+
+    def blinked(self) -> int:
+        """Count a transmitted blink; returns its sequence number (mod 256)."""
+        s = self.seq
+        self.seq = (self.seq + 1) & 0xFF
+        return s
+
+    def position(self, t: float) -> np.ndarray:
+        """Position (2,) metres at true time ``t``."""
+        return self.spec.path.position(t)[0]
