@@ -12,13 +12,17 @@ different tags can run in a thread pool beside an asyncio loop; a filter itself 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from .geometry import Setup
 from .kernels import pf
-from .likelihood import LikelihoodParams, model_arrays, pack_lp, pack_measurement
+from .constants import C_M_S
+from .kernels.likelihood import _pack
+from .kernels.rng import _fill_normal, _fill_uniform, seed_state
+from .likelihood import LikelihoodParams, model_arrays, pack_lp
 from .measurement import Fix, Measurement
 from .model import HardwareBias
 
@@ -37,10 +41,11 @@ class FilterParams:
     """Ceiling of the adaptive count; 0 = the initial count (density * room area)."""
     sigma_accel_m_s2: float = 2.0
     """Calm motion: hand-held and walking objects change speed by ~2 m/s^2 most of the time."""
-    sigma_accel_manoeuvre_m_s2: float = 25.0
-    """Manoeuvre component: an abrupt start or stop (1 m/s within 0.05 s)."""
-    manoeuvre_prob: float = 0.1
-    """Share of particles that follow the manoeuvre model at each step."""
+    sigma_accel_manoeuvre_m_s2: float = 60.0
+    """Manoeuvre component: an abrupt start, stop or turn (0.6 m/s per 10 ms step, 1 sigma)."""
+    manoeuvre_prob: float = 0.2
+    """Share of particles that follow the manoeuvre model at each step: range velocity is seen
+    only through the weak range axis, so many candidates must be kept alive after a turn."""
     v_max_m_s: float = 3.0
     """Speed cap: 2 m/s peaks plus margin; no hand-held tag moves faster."""
     room_margin_m: float = 0.05
@@ -65,14 +70,19 @@ class FilterParams:
     """Fewer receivers with a TOA or phase make the blink a predict-only step."""
     track_sigma_m: float = 0.05
     """The filter is 'tracking' once the largest position sigma is below 5 cm."""
-    divergence_cost: float = 4.0
-    """Best particle's -2 log L per degree of freedom above which the blink does not fit (~1 normal)."""
-    divergence_blinks: int = 5
-    """Consecutive misfitting blinks (while tracking) before re-seeding; rides out a NLOS burst."""
+    divergence_cost: float = 2.5
+    """Re-seed when the median over the last blinks of the best particle's -2 log L per degree of
+    freedom exceeds this (about 0.75 when the cloud sits on the truth, 3 and more on a wrong peak)."""
+    divergence_blinks: int = 9
+    """Blinks in that median (while tight): a median rides out NLOS outliers on single blinks."""
+    track_after_blinks: int = 3
+    """Blinks after a (re-)seed before the filter may call itself 'tracking'."""
     converge_max_blinks: int = 200
     """Re-seed a filter that has not converged after this many blinks."""
     gap_reseed_s: float = 5.0
     """After this long without a blink the old cloud says nothing: re-seed."""
+    gap_grow_after_s: float = 0.1
+    """Gaps longer than ten blinks at 100 Hz spread the cloud enough to grow it first."""
     gap_grow_density_per_m2: float = 2000.0
     """After a gap, grow the cloud to this density over its predicted 3-sigma ellipse."""
 
@@ -88,6 +98,8 @@ class FilterParams:
             raise ValueError("ess_threshold in (0, 1], temper_ess and temper_beta_min in (0, 1)")
         if not 0 <= self.manoeuvre_prob <= 1:
             raise ValueError("manoeuvre_prob must be in [0, 1]")
+        if self.divergence_blinks < 1 or self.track_after_blinks < 1:
+            raise ValueError("divergence_blinks and track_after_blinks must be at least 1")
         if self.min_receivers < 2:
             raise ValueError("min_receivers must be at least 2")
 
@@ -142,10 +154,13 @@ class TagFilter:
         self._idx = np.zeros(nm, dtype=np.int64)
         self._tmp = np.zeros((4, nm))
         self._table = np.zeros(4 * nm, dtype=np.int64)
-        self._za = np.zeros(2 * nm)
-        self._um = np.zeros(nm)
-        self._ur = np.zeros(2)
-        self._zr = np.zeros(4 * nm)
+        self._z = np.zeros(4 * nm)
+        self._u = np.zeros(2 * nm + 2)
+        self._rho = np.zeros(r)
+        self._ph = np.zeros(r)
+        self._vt = np.zeros(r)
+        self._vp = np.zeros(r)
+        self._costs: deque[float] = deque(maxlen=self.params.divergence_blinks)
         self._st = np.zeros(pf.ST_SIZE)
         self.reset()
 
@@ -153,13 +168,14 @@ class TagFilter:
 
     def reset(self) -> None:
         """Forget the tag: the next blink starts from the uniform cloud; the RNG restarts from the seed."""
-        self._rng = np.random.default_rng(self._seed)
+        self._rs = seed_state(self._seed)
         self.n_particles = 0
         self.state = "converging"
         self._t_last: float | None = None
-        self._bad = 0
+        self._costs.clear()
         self._since_seed = 0
         self._lost = False
+        self._cost = 0.0
         self.reseeds = 0
 
     def set_bias(self, bias: HardwareBias) -> None:
@@ -176,16 +192,24 @@ class TagFilter:
 
         Raises ValueError for arrays of the wrong size or infinite values (the filter is untouched).
         """
-        rho, ph, vt, vp = pack_measurement(m.toa, m.phase, self._ma.n)
+        r = self._ma.n
+        toa = m.toa if m.toa.dtype == np.float64 else np.asarray(m.toa, dtype=np.float64)
+        phase = m.phase if m.phase.dtype == np.float64 else np.asarray(m.phase, dtype=np.float64)
+        if toa.shape != (r,) or phase.shape != (r,):
+            raise ValueError(f"toa and phase must have shape ({r},), got {toa.shape} and {phase.shape}")
         t = float(m.t)
         if not math.isfinite(t):
             raise ValueError(f"measurement time must be finite, got {m.t!r}")
+        nt, npp = _pack(toa, phase, C_M_S, self._rho, self._ph, self._vt, self._vp)
+        if nt < 0:
+            raise ValueError("toa and phase must be finite or NaN (missed)")
         p = self.params
-        usable = max(int(vt.sum()), int(vp.sum())) >= p.min_receivers
+        usable = max(nt, npp) >= p.min_receivers
         if self.n_particles == 0 or self._t_last is None:
             if not usable:
                 return None
             self._seed_cloud()
+            self._t_last = t
             dt = 0.0
         else:
             dt = t - self._t_last
@@ -194,31 +218,33 @@ class TagFilter:
                 dt = 0.0
             elif dt < 0.0:
                 dt = 0.0  # a late blink is fused as if simultaneous; time never runs backwards
-        if dt > 0.0:
-            self._t_last = t
-        elif self._t_last is None:
-            self._t_last = t
+            if dt > 0.0 or self._t_last < t:
+                self._t_last = t
         if not usable:
             self._predict_only(dt)
             return None
-        if dt > 0.1:
+        if dt > p.gap_grow_after_s:
             self._grow_for_gap(dt)
-        self._step(dt, rho, ph, vt, vp)
+        self._step(dt)
         self._since_seed += 1
-        dof = max(int(vt.sum()) - 1, 0) + max(int(vp.sum()) - 1, 0)
+        dof = max(nt - 1, 0) + max(npp - 1, 0)
         self._cost = -2.0 * self._st[pf.ST_LL_BEST] / max(dof, 1)
         sig = self._sigma_max()
-        if self.state == "tracking" or (self._lost and sig < p.track_sigma_m):
-            self._bad = self._bad + 1 if self._cost > p.divergence_cost else 0
-        if self._bad >= p.divergence_blinks or self._since_seed > p.converge_max_blinks and \
-                sig >= p.track_sigma_m:
+        if sig < p.track_sigma_m:
+            self._costs.append(self._cost)
+        else:
+            self._costs.clear()
+        costs = self._costs
+        diverged = len(costs) == costs.maxlen and sorted(costs)[len(costs) // 2] > p.divergence_cost
+        stuck = self._since_seed > p.converge_max_blinks and sig >= p.track_sigma_m
+        if diverged or stuck:
             self._seed_cloud()
             self._lost = True
             self.reseeds += 1
-            self._step(0.0, rho, ph, vt, vp)
+            self._step(0.0)
             self._since_seed = 1
             sig = self._sigma_max()
-        if sig < p.track_sigma_m and not (self._lost and self._since_seed < 3):
+        if sig < p.track_sigma_m and self._since_seed >= p.track_after_blinks:
             self.state = "tracking"
             self._lost = False
         else:
@@ -251,19 +277,14 @@ class TagFilter:
 
     # -- internals -----------------------------------------------------------------------------
 
-    _cost = 0.0
-
     def _seed_cloud(self) -> None:
         n = self._n_init
         room = self.setup.room
-        rng = self._rng
-        self._px[:n] = room.min[0] + rng.random(n) * (room.max[0] - room.min[0])
-        self._py[:n] = room.min[1] + rng.random(n) * (room.max[1] - room.min[1])
-        self._vx[:n] = rng.normal(0.0, self.params.init_speed_sigma_m_s, n)
-        self._vy[:n] = rng.normal(0.0, self.params.init_speed_sigma_m_s, n)
-        self._logw[:n] = -math.log(n)
+        pf._seed(self._px, self._py, self._vx, self._vy, self._logw, n, self._rs, room.min[0],
+                 room.max[0], room.min[1], room.max[1], self.params.init_speed_sigma_m_s, self._z,
+                 self._u)
         self.n_particles = n
-        self._bad = 0
+        self._costs.clear()
         self._since_seed = 0
         self.state = "converging"
 
@@ -277,9 +298,9 @@ class TagFilter:
         if dt <= 0.0:
             return
         n = self.n_particles
-        self._rng.standard_normal(out=self._za[:2 * n])
-        self._rng.random(out=self._um[:n])
-        pf._predict(self._px, self._py, self._vx, self._vy, n, dt, self._za, self._um, self._fp)
+        _fill_normal(self._rs, self._z, 2 * n)
+        _fill_uniform(self._rs, self._u, n)
+        pf._predict(self._px, self._py, self._vx, self._vy, n, dt, self._z, self._u, self._fp)
 
     def _grow_for_gap(self, dt: float) -> None:
         """Before a long prediction, duplicate particles so the spread-out cloud stays dense enough."""
@@ -291,31 +312,22 @@ class TagFilter:
         n = self.n_particles
         need = min(max(need, n), self._n_max)
         if need <= n:
-            _, w = self.particles()
             return
         w = np.exp(self._logw[:n] - np.max(self._logw[:n]))
         self._w[:n] = w / w.sum()
-        self._ur[:] = self._rng.random(2)
-        pf._systematic(self._w, n, need, self._ur[0], self._idx)
+        _fill_uniform(self._rs, self._u, 1)
+        pf._systematic(self._w, n, need, self._u[0], self._idx)
         idx = self._idx[:need]
         for arr in (self._px, self._py, self._vx, self._vy):
             arr[:need] = arr[idx]
         self._logw[:need] = -math.log(need)
         self.n_particles = need
 
-    def _step(self, dt: float, rho, ph, vt, vp) -> None:
-        n = self.n_particles
-        rng = self._rng
-        if dt > 0.0:
-            rng.standard_normal(out=self._za[:2 * n])
-            rng.random(out=self._um[:n])
-        rng.random(out=self._ur)
+    def _step(self, dt: float) -> None:
         ma = self._ma
-        n = pf._pf_step(self._px, self._py, self._vx, self._vy, self._logw, n, dt, self._za, self._um,
-                        self._ur, self._fp, ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta, ma.gamma,
-                        ma.delta_m, rho, ph, vt, vp, self._lp, self._ll, self._w, self._work, self._idx,
-                        self._tmp, self._table, self._st)
-        if self._st[pf.ST_RESAMPLED]:
-            rng.standard_normal(out=self._zr[:4 * n])
-            pf._roughen(self._px, self._py, self._vx, self._vy, n, self._zr, self._st, self._fp)
+        n = pf._pf_step(self._px, self._py, self._vx, self._vy, self._logw, self.n_particles, dt,
+                        self._rs, self._fp, ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta, ma.gamma,
+                        ma.delta_m, self._rho, self._ph, self._vt, self._vp, self._lp, self._ll,
+                        self._w, self._work, self._idx, self._tmp, self._table, self._z, self._u,
+                        self._st)
         self.n_particles = int(n)

@@ -17,7 +17,7 @@ import numpy as np
 
 from .constants import C_M_S
 from .geometry import Setup
-from .kernels.likelihood import _loglik
+from .kernels.likelihood import _loglik, _pack
 from .model import TWO_PI, HardwareBias
 
 
@@ -29,10 +29,11 @@ class LikelihoodParams:
     """Multiplies the setup's TDoA sigma; 1.0 = the design noise, the filter needs no more."""
     pdoa_inflation: float = 1.0
     """Multiplies the setup's PDoA sigma."""
-    tdoa_cap_sigma: float = 3.0
-    """A pair residual beyond 3 sigma counts as an outlier: its cost stops growing (9 / n)."""
-    pdoa_cap_sigma: float = 3.0
-    """Same for phase; a wrong phase ambiguity or an NLOS phase costs at most this much per pair."""
+    tdoa_cap_sigma: float = 5.0
+    """A pair residual beyond 5 sigma counts as an outlier: its cost stops growing (25 / n). Lower
+    caps flatten the likelihood along the weak range axis and let the filter drift."""
+    pdoa_cap_sigma: float = 5.0
+    """Same for phase: an NLOS phase (uniformly random) or a wrong ambiguity costs at most this."""
 
     def __post_init__(self) -> None:
         for name in ("tdoa_inflation", "pdoa_inflation", "tdoa_cap_sigma", "pdoa_cap_sigma"):
@@ -81,25 +82,25 @@ def pack_lp(setup: Setup, params: LikelihoodParams) -> np.ndarray:
 
 
 def pack_measurement(toa: np.ndarray, phase: np.ndarray, n: int
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(rho m, phase rad, vt, vp) for the kernel from TOA (N,) s and phase (N,) rad, NaN = missed.
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, int]:
+    """(rho m, phase rad, vt, vp, n_toa, n_phase) for the kernel from TOA (N,) s and phase (N,) rad.
 
-    TOA is centred on its valid mean before the conversion to metres (the common offset is
-    irrelevant and the centring keeps the residuals' precision); missing entries become 0.
+    NaN marks a missed receiver. TOA is centred on its valid mean before the conversion to metres
+    (the common offset is irrelevant and centring keeps the residuals' precision); missing entries
+    become 0 with vt / vp = 0.0. Raises ValueError for a wrong shape or an infinite value.
     """
-    toa = np.asarray(toa, dtype=np.float64)
-    phase = np.asarray(phase, dtype=np.float64)
+    toa = np.ascontiguousarray(toa, dtype=np.float64)
+    phase = np.ascontiguousarray(phase, dtype=np.float64)
     if toa.shape != (n,) or phase.shape != (n,):
         raise ValueError(f"toa and phase must have shape ({n},), got {toa.shape} and {phase.shape}")
-    if np.any(np.isinf(toa)) or np.any(np.isinf(phase)):
+    rho = np.empty(n)
+    ph = np.empty(n)
+    vt = np.empty(n)
+    vp = np.empty(n)
+    nt, npp = _pack(toa, phase, C_M_S, rho, ph, vt, vp)
+    if nt < 0:
         raise ValueError("toa and phase must be finite or NaN (missed)")
-    vt = np.isfinite(toa)
-    vp = np.isfinite(phase)
-    rho = np.zeros(n)
-    if vt.any():
-        rho[vt] = (toa[vt] - toa[vt].mean()) * C_M_S
-    ph = np.where(vp, phase, 0.0)
-    return rho, ph, vt.astype(np.float64), vp.astype(np.float64)
+    return rho, ph, vt, vp, int(nt), int(npp)
 
 
 def log_likelihood(setup: Setup, toa: np.ndarray, phase: np.ndarray, positions: np.ndarray,
@@ -112,7 +113,7 @@ def log_likelihood(setup: Setup, toa: np.ndarray, phase: np.ndarray, positions: 
     """
     ma = model_arrays(setup, bias)
     lp = pack_lp(setup, params or LikelihoodParams())
-    rho, ph, vt, vp = pack_measurement(toa, phase, ma.n)
+    rho, ph, vt, vp, _, _ = pack_measurement(toa, phase, ma.n)
     pos = np.asarray(positions, dtype=np.float64)
     if pos.ndim != 2 or pos.shape[1] != 2:
         raise ValueError(f"positions must have shape (M, 2), got {pos.shape}")

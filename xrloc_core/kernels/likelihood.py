@@ -161,6 +161,40 @@ def _pair_sum(n, vt, vp, lp, work, out):
 
 
 @njit(cache=True, nogil=True)
+def _pack(toa, phase, c, rho, ph, vt, vp):
+    """Kernel form of one blink: rho = c (toa - mean valid toa) m, ph = phase, vt/vp 1.0 where valid.
+
+    toa, phase (R,) with NaN = missed. Returns (n_toa, n_phase), or (-1, -1) if a value is infinite.
+    """
+    nr = toa.shape[0]
+    nt = 0
+    npp = 0
+    mean = 0.0
+    for i in range(nr):
+        if np.isinf(toa[i]) or np.isinf(phase[i]):
+            return -1, -1
+        if np.isfinite(toa[i]):
+            nt += 1
+            mean += toa[i]
+    mean = mean / nt if nt > 0 else 0.0
+    for i in range(nr):
+        if np.isfinite(toa[i]):
+            rho[i] = (toa[i] - mean) * c
+            vt[i] = 1.0
+        else:
+            rho[i] = 0.0
+            vt[i] = 0.0
+        if np.isfinite(phase[i]):
+            ph[i] = phase[i]
+            vp[i] = 1.0
+            npp += 1
+        else:
+            ph[i] = 0.0
+            vp[i] = 0.0
+    return nt, npp
+
+
+@njit(cache=True, nogil=True)
 def _loglik(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
             work, out):
     """Robust log-likelihood out[:n] of n particles (px, py) for one blink.

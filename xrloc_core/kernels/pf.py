@@ -16,6 +16,7 @@ import numpy as np
 from numba import njit
 
 from .likelihood import _loglik
+from .rng import _fill_normal, _fill_uniform
 
 (FP_SIGMA_A, FP_SIGMA_A_MAN, FP_P_MAN, FP_V_MAX, FP_XMIN, FP_XMAX, FP_YMIN, FP_YMAX, FP_ESS_FRAC,
  FP_TEMPER_FRAC, FP_KLD_BIN, FP_KLD_EPS, FP_KLD_Z, FP_N_MIN, FP_N_MAX, FP_ROUGH, FP_BETA_MIN) = range(17)
@@ -27,6 +28,22 @@ ST_SIZE = 15
 
 TEMPER_STEPS = 10
 """Bisection steps on log(beta): resolution (1/beta_min)**(2**-10), about 1 % for beta_min = 1e-4."""
+
+
+@njit(cache=True, nogil=True)
+def _seed(px, py, vx, vy, logw, n, rs, x0, x1, y0, y1, sigma_v, z, u):
+    """n particles uniform over the box [x0, x1] x [y0, y1], velocities N(0, sigma_v**2), equal weights.
+
+    Draws 2n uniforms then 2n normals from rs; z, u (>= 2n) scratch.
+    """
+    _fill_uniform(rs, u, 2 * n)
+    _fill_normal(rs, z, 2 * n)
+    for k in range(n):
+        px[k] = x0 + u[2 * k] * (x1 - x0)
+        py[k] = y0 + u[2 * k + 1] * (y1 - y0)
+        vx[k] = sigma_v * z[2 * k]
+        vy[k] = sigma_v * z[2 * k + 1]
+        logw[k] = -math.log(n)
 
 
 @njit(cache=True, nogil=True, fastmath=True)
@@ -284,22 +301,30 @@ def _roughen(px, py, vx, vy, n, zr, st, fp):
 
 
 @njit(cache=True, nogil=True)
-def _pf_step(px, py, vx, vy, logw, n, dt, za, um, ur, fp,
+def _pf_step(px, py, vx, vy, logw, n, dt, rs, fp,
              tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
-             ll, w, work, idx, tmp, table, st):
+             ll, w, work, idx, tmp, table, z, u, st):
     """One blink: predict by dt (skipped when dt <= 0), weight with the tempered likelihood,
-    moments, and resampling when the ESS falls below ess_frac * n. Returns the particle count;
-    st[ST_RESAMPLED] tells the caller to roughen. ur (2,) uniforms for the resampler.
+    moments into st, and when the ESS falls below ess_frac * n: resample, resize (KLD), roughen.
+
+    Returns the new particle count. rs (4,) uint64 generator state; draws, in this order: 2n
+    normals and n uniforms (predict, only when dt > 0), 2 uniforms (resampler) and 4 n_new
+    normals (roughening), only when resampling. z (>= 4 n_max) and u (>= n_max) are scratch.
     """
     st[ST_RESAMPLED] = 0.0
     st[ST_N] = n
     st[ST_BINS] = 0.0
     if dt > 0.0:
-        _predict(px, py, vx, vy, n, dt, za, um, fp)
+        _fill_normal(rs, z, 2 * n)
+        _fill_uniform(rs, u, n)
+        _predict(px, py, vx, vy, n, dt, z, u, fp)
     _loglik(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
             work, ll)
     b = _temper(logw, ll, n, fp, w)
     _normalise_and_moments(px, py, vx, vy, logw, ll, n, b, w, st)
     if st[ST_ESS] < fp[FP_ESS_FRAC] * n:
-        n = _resample(px, py, vx, vy, logw, n, w, ur[0], ur[1], fp, idx, tmp, table, st)
+        _fill_uniform(rs, u, 2)
+        n = _resample(px, py, vx, vy, logw, n, w, u[0], u[1], fp, idx, tmp, table, st)
+        _fill_normal(rs, z, 4 * n)
+        _roughen(px, py, vx, vy, n, z, st, fp)
     return n
