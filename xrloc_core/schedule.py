@@ -71,7 +71,7 @@ class CapacityError(XrlocError):
     """
 
     def __init__(self, requested_rate_hz: float, rate_hz: float, period_slots: int, free_slots: int,
-                 total_slots: int, max_free_rate_hz: float) -> None:
+                 total_slots: int, max_free_rate_hz: float, message: str | None = None) -> None:
         self.requested_rate_hz = requested_rate_hz
         self.rate_hz = rate_hz
         self.period_slots = period_slots
@@ -82,7 +82,7 @@ class CapacityError(XrlocError):
             what = f"the fastest rate still available is {max_free_rate_hz:g} Hz"
         else:
             what = "no rate is available"
-        super().__init__(
+        super().__init__(message or
             f"cannot schedule {requested_rate_hz:g} Hz (granted as {rate_hz:g} Hz, one slot in "
             f"{period_slots}): {free_slots} of {total_slots} slots are free and {what}; "
             f"lower the rate or remove a tag")
@@ -484,3 +484,188 @@ def slot_deviation_s(t_s: float, frame_start_s: float, slot: int, period_slots: 
     centre = slot_s / 2.0 if centre_s is None else centre_s
     x = t_s - frame_start_s - slot * slot_s - centre
     return (x + period_s / 2.0) % period_s - period_s / 2.0
+
+
+# -- watching the blinks -------------------------------------------------------------------------
+
+DRIFT_TOLERANCE_S = 0.25e-3
+"""A blink this far from its slot centre has used 60 % of the 0.415 ms guard: correct it before it
+spills into the neighbour slot (a disciplined tag moves < 0.1 ms between syncs, so this is a fault)."""
+RECENTRE_PERIOD_S = 0.5
+"""How often the common receiver-versus-superframe offset is re-estimated: the receivers' and the
+gateway's crystals differ by up to 10 ppm, 5 us per half second, far below the tolerance."""
+STALE_AFTER_S = 20.0
+"""With no blink for this long the offset may have drifted 200 us (10 ppm): estimate it afresh."""
+
+
+@dataclass(frozen=True)
+class SlotEvent:
+    """What :class:`SlotMonitor` concluded about tag ``key`` from its latest blinks.
+
+    ``kind``: ``"confirmed"`` (heard in its slot after an assignment), ``"drift"`` (repeatedly more
+    than the tolerance off its slot centre; ``wrong_slot`` when more than half a slot, i.e. in
+    another slot), ``"loss"`` (too many missing sequence numbers: collisions or a faded link).
+    ``residual_s`` is the median offset from the slot centre over the blinks that led to it;
+    ``loss_fraction`` the share of blinks missing in the loss window.
+    """
+
+    key: str
+    kind: str
+    residual_s: float = 0.0
+    loss_fraction: float = 0.0
+    wrong_slot: bool = False
+
+
+@dataclass
+class _Watch:
+    slot: int
+    period_slots: int
+    confirmed: bool = False
+    in_slot: int = 0
+    off: list[float] | None = None
+    window: list[float] | None = None
+    last_seq: int | None = None
+    last_t: float | None = None
+    losses: list[tuple[float, int, int]] | None = None  # (t, received, lost)
+    last_residual_s: float = 0.0
+
+
+class SlotMonitor:
+    """Checks that blinks arrive in their assigned slots and that few go missing. Pure.
+
+    Blink times ``t_s`` are on the receivers' time base, which runs on its own crystal: it is not the
+    gateway clock that defines the superframe. The monitor therefore keeps one *common* offset of
+    the superframe on that time base (its first estimate is the per-tag reference of the first blink
+    it sees; afterwards every :data:`RECENTRE_PERIOD_S` it moves by the median over tags of their
+    offsets from their slot centres, which follows the receiver-versus-gateway rate difference and
+    is robust to a minority of misbehaving tags). A tag's residual is its offset from the centre of
+    its own slot under that common offset; with a single tag the residual is zero by construction
+    and only sequence gaps reveal trouble.
+
+    Until that first window has passed (:attr:`settled`) no verdicts are given: the first blink may
+    be a stale one sent before the tag had its slot. Then ``confirm_blinks`` consecutive blinks within
+    ``tolerance_s`` confirm an assignment, and every ``drift_blinks`` consecutive ones outside it raise
+    a ``"drift"`` event;
+    more than ``loss_threshold`` of the blinks missing over ``loss_window_s`` with at least
+    ``loss_min`` missing raise a ``"loss"`` event (then the window starts over).
+    """
+
+    def __init__(self, slot_s: float = SLOT_S, *, tolerance_s: float = DRIFT_TOLERANCE_S,
+                 confirm_blinks: int = 3, drift_blinks: int = 5, loss_window_s: float = 2.0,
+                 loss_threshold: float = 0.2, loss_min: int = 10,
+                 recentre_period_s: float = RECENTRE_PERIOD_S, stale_after_s: float = STALE_AFTER_S) -> None:
+        if not 0 < tolerance_s < slot_s:
+            raise ScheduleError(f"tolerance must be within the slot, got {tolerance_s!r} s")
+        self.slot_s = slot_s
+        self.tolerance_s = tolerance_s
+        self.confirm_blinks = confirm_blinks
+        self.drift_blinks = drift_blinks
+        self.loss_window_s = loss_window_s
+        self.loss_threshold = loss_threshold
+        self.loss_min = loss_min
+        self.recentre_period_s = recentre_period_s
+        self.stale_after_s = stale_after_s
+        self.frame0_s: float | None = None
+        """Receiver time of a superframe start (s), as currently estimated."""
+        self._tags: dict[str, _Watch] = {}
+        self._window_start = 0.0
+        self._last_t = -math.inf
+        self._settled = False
+        self.blinks = 0
+        self.recentres = 0
+
+    @property
+    def settled(self) -> bool:
+        """Whether the common offset has been estimated from a whole window (not from one blink)."""
+        return self._settled
+
+    def expect(self, key: str, slot: int, period_slots: int) -> None:
+        """From now on ``key`` should blink in ``slot`` every ``period_slots`` (a new assignment)."""
+        self._tags[key] = _Watch(int(slot), int(period_slots), off=[], window=[], losses=[])
+
+    def forget(self, key: str) -> None:
+        self._tags.pop(key, None)
+
+    def watching(self, key: str) -> bool:
+        return key in self._tags
+
+    def residual_s(self, key: str) -> float | None:
+        w = self._tags.get(key)
+        return None if w is None else w.last_residual_s
+
+    def observe(self, key: str, seq: int, t_s: float) -> list[SlotEvent]:
+        """One blink of ``key`` (sequence number mod 256) received at ``t_s``; returns new events."""
+        w = self._tags.get(key)
+        if w is None or not math.isfinite(t_s):
+            return []
+        self.blinks += 1
+        if self.frame0_s is None or t_s - self._last_t > self.stale_after_s:
+            # The per-tag reference: this blink is taken to sit at the centre of its slot.
+            self.frame0_s = t_s - (w.slot + 0.5) * self.slot_s
+            self._window_start = t_s
+            self._settled = False
+            for other in self._tags.values():
+                other.window = []
+        self._last_t = max(self._last_t, t_s)
+        r = slot_deviation_s(t_s, self.frame0_s, w.slot, w.period_slots, self.slot_s)
+        w.last_residual_s = r
+        w.window.append(r)
+        events: list[SlotEvent] = []
+        events += self._check_losses(key, w, seq, t_s)
+        if abs(r) <= self.tolerance_s:
+            w.in_slot += 1
+            w.off = []
+            if not w.confirmed and w.in_slot >= self.confirm_blinks and self.settled:
+                w.confirmed = True
+                events.append(SlotEvent(key, "confirmed", r))
+        else:
+            w.in_slot = 0
+            w.off.append(r)
+            if len(w.off) >= self.drift_blinks and self.settled:
+                med = float(np.median(w.off))
+                w.off = []  # one event per run of drift_blinks: the caller rate-limits its answers
+                events.append(SlotEvent(key, "drift", med, wrong_slot=abs(med) > self.slot_s / 2))
+        if t_s - self._window_start >= self.recentre_period_s:
+            self._recentre(t_s)
+        return events
+
+    def _check_losses(self, key: str, w: _Watch, seq: int, t_s: float) -> list[SlotEvent]:
+        seq &= 0xFF
+        if w.last_seq is None or w.last_t is None:
+            w.last_seq, w.last_t = seq, t_s
+            w.losses.append((t_s, 1, 0))
+            return []
+        dt = t_s - w.last_t
+        if dt <= 0:
+            return []  # a duplicate or a reordered blink says nothing about losses
+        period_s = w.period_slots * self.slot_s
+        elapsed = int(round(dt / period_s))
+        if elapsed < 200:
+            lost = (seq - w.last_seq - 1) % 256  # sequence numbers are exact below their wrap
+            if lost > elapsed + 2:
+                lost = max(elapsed - 1, 0)  # the tag restarted its counter: trust the clock
+        else:
+            lost = max(elapsed - 1, 0)
+        w.last_seq, w.last_t = seq, t_s
+        w.losses.append((t_s, 1, lost))
+        horizon = t_s - self.loss_window_s
+        while w.losses and w.losses[0][0] < horizon:
+            w.losses.pop(0)
+        got = sum(e[1] for e in w.losses)
+        missing = sum(e[2] for e in w.losses)
+        frac = missing / (got + missing)
+        if missing >= self.loss_min and frac > self.loss_threshold:
+            w.losses = []
+            return [SlotEvent(key, "loss", w.last_residual_s, loss_fraction=frac)]
+        return []
+
+    def _recentre(self, t_s: float) -> None:
+        meds = [float(np.median(w.window)) for w in self._tags.values() if w.window]
+        if meds and self.frame0_s is not None:
+            shift = float(np.median(meds))
+            self.frame0_s += shift
+            self.recentres += 1
+            self._settled = True
+        for w in self._tags.values():
+            w.window = []
+        self._window_start = t_s

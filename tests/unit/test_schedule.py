@@ -15,6 +15,7 @@ from xrloc_core.schedule import (
     DriftBudget,
     Schedule,
     ScheduleError,
+    SlotMonitor,
     divisors,
     drift_s,
     guard_s,
@@ -320,3 +321,104 @@ def test_slot_deviation_wraps_into_the_period():
         assert slot_deviation_s(centre - 1e-3, frame0, 3, 10, slot_s) == pytest.approx(-1e-3, abs=1e-9)
     dev = slot_deviation_s(np.float64(frame0 + 8.5e-3), frame0, 3, 10, slot_s)
     assert dev == pytest.approx(-5e-3, abs=1e-9) or dev == pytest.approx(5e-3, abs=1e-9)
+
+
+# -- the slot monitor --------------------------------------------------------------------------
+
+def blink_times(slot, period, n, *, t0_gw=0.0, rx_offset=3.21, rx_ppm=0.0, tag_offset_s=0.0, slot_s=1e-3):
+    """Receiver times of ``n`` blinks centred in ``slot`` every ``period`` slots of gateway time,
+    seen on a receiver clock ``rx_offset`` ahead and ``rx_ppm`` fast."""
+    k0 = math.ceil((t0_gw / slot_s - slot - 0.5) / period)
+    gw = (slot + 0.5 + (k0 + np.arange(n)) * period) * slot_s + tag_offset_s
+    return rx_offset + gw * (1 + rx_ppm * 1e-6)
+
+
+def run_tags(mon, tags, duration_s, *, rx_ppm=0.0, drop=lambda key, k: False, shift=lambda key, t: 0.0):
+    """Feed interleaved blinks of ``tags`` {key: (slot, period)}; returns the events."""
+    streams = []
+    for key, (slot, period) in tags.items():
+        n = int(duration_s / (period * 1e-3))
+        for k, t in enumerate(blink_times(slot, period, n, rx_ppm=rx_ppm)):
+            streams.append((t, key, k))
+    streams.sort()
+    events = []
+    for t, key, k in streams:
+        if drop(key, k):
+            continue
+        events += mon.observe(key, k % 256, t + shift(key, t))
+    return events
+
+
+@pytest.mark.parametrize("rx_ppm", [-10.0, 0.0, 7.5])
+def test_monitor_confirms_punctual_tags_and_follows_the_receiver_clock(rx_ppm):
+    mon = SlotMonitor()
+    tags = {f"t{i}": (i, 10) for i in range(6)} | {"slow": (13, 100)}
+    for key, (slot, period) in tags.items():
+        mon.expect(key, slot, period)
+    # 40 s at 10 ppm is 400 us of receiver drift: more than the tolerance if it were not followed.
+    events = run_tags(mon, tags, 40.0, rx_ppm=rx_ppm)
+    assert {e.key for e in events if e.kind == "confirmed"} == set(tags)
+    assert [e for e in events if e.kind != "confirmed"] == []
+    assert mon.settled and all(abs(mon.residual_s(k)) < 20e-6 for k in tags)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_monitor_flags_a_tag_leaving_its_slot(seed):
+    rng = np.random.default_rng(seed)
+    mon = SlotMonitor()
+    tags = {f"t{i}": (int(s), 10) for i, s in enumerate(rng.permutation(10)[:5])}
+    for key, (slot, period) in tags.items():
+        mon.expect(key, slot, period)
+    bad = f"t{int(rng.integers(5))}"
+    jump = float(rng.choice([-1, 1])) * rng.uniform(0.3e-3, 0.45e-3)
+    events = run_tags(mon, tags, 4.0, rx_ppm=rng.uniform(-10, 10),
+                      shift=lambda key, t: jump if key == bad and t > 5.21 else 0.0)
+    drift = [e for e in events if e.kind == "drift"]
+    assert drift and {e.key for e in drift} == {bad}
+    assert all(abs(e.residual_s - jump) < 30e-6 and not e.wrong_slot for e in drift)
+
+
+def test_monitor_says_wrong_slot_for_a_whole_slot_off():
+    mon = SlotMonitor()
+    tags = {"a": (2, 10), "b": (4, 10), "c": (6, 10)}
+    for key, (slot, period) in tags.items():
+        mon.expect(key, slot, period)
+    events = run_tags(mon, tags, 3.0, shift=lambda key, t: 1e-3 if key == "b" and t > 4.5 else 0.0)
+    drift = [e for e in events if e.kind == "drift"]
+    assert drift and all(e.key == "b" and e.wrong_slot and e.residual_s == pytest.approx(1e-3) for e in drift)
+
+
+def test_monitor_gives_no_verdict_before_it_settled():
+    mon = SlotMonitor(recentre_period_s=0.5)
+    mon.expect("a", 3, 10)
+    ts = blink_times(3, 10, 30)  # 0.3 s: less than one window
+    events = []
+    for k, t in enumerate(ts):
+        events += mon.observe("a", k, t + (0.4e-3 if k > 10 else 0.0))
+    assert events == [] and not mon.settled
+
+
+@pytest.mark.parametrize("loss_every", [2, 3, 4])
+def test_monitor_counts_sequence_gaps_across_the_wrap(loss_every):
+    mon = SlotMonitor(loss_window_s=2.0, loss_threshold=0.2, loss_min=10)
+    tags = {"a": (0, 10), "b": (5, 10)}
+    for key, (slot, period) in tags.items():
+        mon.expect(key, slot, period)
+    # a loses every n-th blink from k = 300 on (past the 8-bit sequence wrap); b loses none.
+    events = run_tags(mon, tags, 6.0, drop=lambda key, k: key == "a" and k > 300 and k % loss_every == 0)
+    loss = [e for e in events if e.kind == "loss"]
+    assert loss and {e.key for e in loss} == {"a"}
+    # The first window still holds the clean blinks from before the losses started.
+    assert all(0.2 < e.loss_fraction <= 1 / loss_every + 0.05 for e in loss)
+    assert loss[-1].loss_fraction == pytest.approx(1 / loss_every, abs=0.05)
+    assert len(loss) >= 3
+
+
+def test_monitor_ignores_rare_losses_and_unknown_tags():
+    mon = SlotMonitor()
+    mon.expect("a", 0, 10)
+    events = run_tags(mon, {"a": (0, 10)}, 10.0, drop=lambda key, k: k % 20 == 7)  # 5 %
+    assert [e.kind for e in events] == ["confirmed"]
+    assert mon.observe("stranger", 1, 1.0) == []
+    mon.forget("a")
+    assert not mon.watching("a") and mon.observe("a", 1, 99.0) == []

@@ -1,0 +1,782 @@
+"""The MAC controller: onboarding, slot assignment, time sync and slot policing over LoRa.
+
+The paper's gateway (section 5) does three things, and so does :class:`MacController`:
+
+* **Discovery and onboarding.** A tag announces itself with JOIN_REQUEST (EUI-64, wanted rate). If
+  ``allow_join(eui)`` agrees (or the tag was added through :meth:`MacController.add_tag`), the
+  controller takes an 8-bit short id (the tag address in the UWB compact report) and a
+  collision-free slot class from :class:`xrloc_core.schedule.Schedule`, and sends SLOT_ASSIGNMENT,
+  repeated every ``assign_retry_s`` until the tag is heard blinking in its slot (or
+  ``assign_attempts`` are spent; a later join request starts over).
+* **Global time sync.** A TIME_SYNC broadcast every ``sync_period_s`` (default 100 s) carries the
+  gateway time at which it goes on air (sent with TX_AT, so the stamp is exact) and the superframe
+  number. A tag that just joined gets extra syncs after ``join_sync_delays_s`` so it can discipline
+  its rate before the long period starts (docs/mac.md: 10 ppm undisciplined would leave the guard
+  in 36 s).
+* **Correcting erroneous tags.** Every assembled blink goes through :meth:`observe_blink` into a
+  :class:`xrloc_core.schedule.SlotMonitor`. A tag repeatedly off its slot centre gets a RESLOT to
+  its own slot and an extra sync (its sync failed); a tag losing many blinks is colliding: the tag
+  that is off its slot is corrected, and if none is, the losing tag moves to another free slot.
+
+Tags unheard for ``silence_timeout_s`` time out: their slots and short id are freed and
+``on_removed(eui)`` is called. ``on_assignment(TagAssignment)`` is called for every assignment the
+controller makes on its own (joins, re-slots, tags moved to make room); :meth:`add_tag` and
+:meth:`set_rate` return theirs to the caller. Callbacks that raise are logged and counted.
+
+Rules of the air: every downlink goes through one sender task and the gateway client's air-time
+book, so nothing is sent on top of anything else and the controller never blocks the event loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Protocol
+
+from xrloc_core.errors import ConfigError, FrameError, XrlocError
+from xrloc_core.schedule import (
+    DRIFT_TOLERANCE_S,
+    Allocation,
+    CapacityError,
+    Schedule,
+    ScheduleError,
+    SlotEvent,
+    SlotMonitor,
+)
+from xrloc_core.wire.mac import (
+    SHORT_ID_MAX,
+    SHORT_ID_MIN,
+    JoinRequest,
+    Leave,
+    LeaveReason,
+    Reslot,
+    SlotAssignment,
+    TimeSync,
+    decode_mac,
+)
+
+from .ports import LogOnce
+from .tasks import TaskSet
+
+__all__ = ["CapacityError", "MacConfig", "MacController", "TagAssignment"]
+
+log = logging.getLogger(__name__)
+
+SILENCE_TIMEOUT_S = 60.0
+"""A tag unheard for a minute has left (or its UWB is dead); 6000 missed blinks at 100 Hz, 60 at 1 Hz."""
+ASSIGN_RETRY_S = 1.0
+"""Repeat an unconfirmed assignment this often: a LoRa packet is ~50 ms on air, a tag needs its first
+sync too, and a lost downlink should cost a second, not a join period."""
+ASSIGN_ATTEMPTS = 10
+"""Give up repeating after this many; the tag's next join request starts over."""
+JOIN_SYNC_DELAYS_S = (0.3, 10.0, 40.0)
+"""Extra syncs after a join: one right after the assignment (a tag blinks in its slot only once it has a
+time reference), then two more so it can learn its rate (10 s and 40 s baselines) before the 100 s
+period; an undisciplined 10 ppm tag stays inside the guard for 36 s."""
+MIN_SYNC_GAP_S = 1.0
+"""Extra syncs closer than this to another are merged: one reference serves every tag."""
+RESLOT_HOLDOFF_S = 3.0
+"""Do not correct the same tag again before its last correction could have taken effect."""
+RESLOT_LEAD_SUPERFRAMES = 2
+"""A re-slot takes effect this many superframes ahead: room for the downlink's air time and a retry."""
+SYNC_LEAD_S = 0.15
+"""A timed sync is booked this far ahead of the gateway clock: serial and scheduling latency."""
+SYNC_RETRY_S = 1.0
+"""After a failed sync (gateway busy, late or away) try again this soon."""
+TICK_S = 0.1
+"""Housekeeping period: assignment repeats and silence timeouts need no finer grain."""
+DOWNLINK_ATTEMPTS = 3
+"""A downlink the gateway could not send (busy, not ready, timeout) is tried this often in all."""
+SETTLE_S = 0.05
+"""After the sync that gives a tag its time reference, blinks older than this were unscheduled."""
+
+
+@dataclass(frozen=True)
+class TagAssignment:
+    """A tag's place in the schedule: ``slot`` in [0, period_slots), ``rate_hz`` as granted, ``epoch``
+    the superframe from which it holds."""
+
+    eui: str
+    short_id: int
+    slot: int
+    period_slots: int
+    rate_hz: float
+    epoch: int
+
+
+@dataclass(frozen=True)
+class MacConfig:
+    """MAC settings (the ``[mac]`` table of the daemon's config). Times in seconds."""
+
+    sync_period_s: float = 100.0
+    superframe_slots: int = 1000
+    slot_s: float = 0.001
+    join: str = "open"
+    """``"open"``: any tag ``allow_join`` accepts; ``"registered"``: without an ``allow_join`` only tags
+    added through :meth:`MacController.add_tag` or restored."""
+    silence_timeout_s: float = SILENCE_TIMEOUT_S
+    assign_retry_s: float = ASSIGN_RETRY_S
+    assign_attempts: int = ASSIGN_ATTEMPTS
+    join_sync_delays_s: tuple[float, ...] = JOIN_SYNC_DELAYS_S
+    min_sync_gap_s: float = MIN_SYNC_GAP_S
+    drift_tolerance_s: float = DRIFT_TOLERANCE_S
+    confirm_blinks: int = 3
+    drift_blinks: int = 5
+    loss_window_s: float = 2.0
+    loss_threshold: float = 0.2
+    loss_min: int = 10
+    reslot_holdoff_s: float = RESLOT_HOLDOFF_S
+    reslot_lead_superframes: int = RESLOT_LEAD_SUPERFRAMES
+    sync_lead_s: float = SYNC_LEAD_S
+    tick_s: float = TICK_S
+
+    def __post_init__(self) -> None:
+        def bad(key: str, msg: str) -> ConfigError:
+            return ConfigError(None, f"mac.{key}", msg)
+
+        positive = ("sync_period_s", "slot_s", "silence_timeout_s", "assign_retry_s", "min_sync_gap_s",
+                    "drift_tolerance_s", "loss_window_s", "reslot_holdoff_s", "sync_lead_s", "tick_s")
+        for key in positive:
+            v = getattr(self, key)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not (v > 0 and math.isfinite(v)):
+                raise bad(key, f"must be a positive number of seconds, got {v!r}")
+        for key in ("superframe_slots", "assign_attempts", "confirm_blinks", "drift_blinks", "loss_min",
+                    "reslot_lead_superframes"):
+            v = getattr(self, key)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise bad(key, f"must be a positive integer, got {v!r}")
+        if self.join not in ("open", "registered"):
+            raise bad("join", f'must be "open" or "registered", got {self.join!r}')
+        if self.drift_tolerance_s >= self.slot_s / 2:
+            raise bad("drift_tolerance_s", f"must be below half a slot ({self.slot_s / 2:g} s)")
+        if not 0 < self.loss_threshold < 1:
+            raise bad("loss_threshold", f"must be a fraction between 0 and 1, got {self.loss_threshold!r}")
+        delays = tuple(self.join_sync_delays_s)
+        if any(not isinstance(d, (int, float)) or not (d >= 0 and math.isfinite(d)) for d in delays):
+            raise bad("join_sync_delays_s", f"must be non-negative seconds, got {self.join_sync_delays_s!r}")
+        object.__setattr__(self, "join_sync_delays_s", tuple(float(d) for d in delays))
+
+    @property
+    def superframe_s(self) -> float:
+        return self.superframe_slots * self.slot_s
+
+
+class Gateway(Protocol):
+    """What the controller needs of :class:`server.gateway.GatewayClient` (tests pass a fake)."""
+
+    on_packet: Callable[[Any], None] | None
+
+    @property
+    def ready(self) -> bool: ...
+    async def start(self) -> None: ...
+    async def stop(self) -> None: ...
+    async def transmit(self, packet: bytes, *, at_us: int | None = None) -> Any: ...
+    def gateway_time_us(self, host_s: float | None = None) -> int | None: ...
+    def earliest_start_us(self, at_us: int, n_bytes: int) -> int: ...
+    def status(self) -> dict[str, Any]: ...
+
+
+@dataclass
+class _Tag:
+    """The controller's view of one tag (mutable; never leaves this module)."""
+
+    eui: str
+    short_id: int
+    alloc: Allocation
+    epoch: int
+    state: str = "reserved"
+    """reserved (added, never heard) -> assigning (join seen, assignment out) -> active (heard in slot)."""
+    last_heard: float | None = None
+    assign_attempts: int = 0
+    next_assign: float = 0.0
+    watch_after: float | None = None
+    """Loop time after which its blinks are checked against the slot (its time reference is out)."""
+    waiting_sync: bool = False
+    hold_until: float = -math.inf
+    """Loop time at which a sent re-slot takes effect."""
+    last_correction: float = -math.inf
+    corrections: int = 0
+    blinks: int = 0
+
+    def assignment(self) -> TagAssignment:
+        a = self.alloc
+        return TagAssignment(self.eui, self.short_id, a.slot, a.period_slots, a.rate_hz, self.epoch)
+
+
+@dataclass
+class _Counters:
+    joins: int = 0
+    joins_accepted: int = 0
+    joins_rejected: int = 0
+    """Refused by the join policy (``allow_join``)."""
+    joins_refused: int = 0
+    """Accepted but no capacity (slots or short ids)."""
+    assignments_sent: int = 0
+    syncs_sent: int = 0
+    sync_failures: int = 0
+    reslots: int = 0
+    """RESLOT corrections sent (same slot or a new one)."""
+    moves: int = 0
+    """Tags moved to another slot (collisions, rate changes, repacking)."""
+    drift_events: int = 0
+    loss_events: int = 0
+    timeouts: int = 0
+    leaves_sent: int = 0
+    leaves_received: int = 0
+    uplinks: int = 0
+    uplink_errors: int = 0
+    """Malformed or unexpected LoRa packets, counted and skipped."""
+    downlink_failures: int = 0
+    unknown_blinks: int = 0
+    callback_errors: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+@dataclass
+class _Downlink:
+    kind: str
+    build: Callable[[], bytes | None]
+    """Builds the packet when it is sent (so assignments carry the latest state); ``None`` drops it."""
+    attempts: int = 0
+    eui: str | None = None
+    sent: Callable[[], None] | None = None
+    """Called once the gateway has transmitted it."""
+
+
+def eui_text(eui: int) -> str:
+    """The 16-hex-digit lower-case form of an EUI-64 used throughout the daemon."""
+    return f"{eui:016x}"
+
+
+def eui_int(eui: str) -> int:
+    """Parse an EUI-64 given as 16 hex digits (``:`` and ``-`` separators allowed)."""
+    s = eui.replace(":", "").replace("-", "").strip().lower()
+    if len(s) != 16:
+        raise ValueError(f"an EUI-64 has 16 hex digits, got {eui!r}")
+    return int(s, 16)
+
+
+class MacController:
+    """Runs the MAC over ``gateway``. Synchronous methods are safe to call from the event loop only."""
+
+    def __init__(self, gateway: Gateway, config: MacConfig | None = None, *,
+                 on_assignment: Callable[[TagAssignment], None] | None = None,
+                 on_removed: Callable[[str], None] | None = None,
+                 allow_join: Callable[[str], bool] | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.gateway = gateway
+        self.config = config or MacConfig()
+        cfg = self.config
+        self.on_assignment = on_assignment
+        self.on_removed = on_removed
+        self.allow_join = allow_join
+        self._now = clock
+        self.schedule = Schedule(cfg.superframe_slots, cfg.slot_s)
+        self.monitor = SlotMonitor(cfg.slot_s, tolerance_s=cfg.drift_tolerance_s,
+                                   confirm_blinks=cfg.confirm_blinks, drift_blinks=cfg.drift_blinks,
+                                   loss_window_s=cfg.loss_window_s, loss_threshold=cfg.loss_threshold,
+                                   loss_min=cfg.loss_min)
+        self.counters = _Counters()
+        self._tags: dict[str, _Tag] = {}
+        self._by_short: dict[int, str] = {}
+        self._queue: asyncio.Queue[_Downlink] | None = None
+        self._tasks = TaskSet("mac")
+        self._wake_sync: asyncio.Event | None = None
+        self._extra_syncs: list[float] = []
+        self._next_sync = 0.0
+        self._last_sync: dict[str, Any] | None = None
+        self._warn = LogOnce(log)
+        self._running = False
+        gateway.on_packet = self.packet_received
+
+    # -- lifecycle ------------------------------------------------------------------------------
+
+    async def start(self) -> None:
+        """Start the gateway client and the MAC tasks; the first sync goes out once the gateway is ready."""
+        if self._running:
+            return
+        self._running = True
+        self._queue = asyncio.Queue()
+        self._wake_sync = asyncio.Event()
+        self._next_sync = self._now()
+        await self.gateway.start()
+        self._tasks.spawn("sender", self._sender())
+        self._tasks.spawn("sync", self._sync_loop())
+        self._tasks.spawn("housekeeping", self._housekeeping())
+
+    async def stop(self) -> None:
+        if not self._running:
+            return
+        self._running = False
+        await self._tasks.close()
+        await self.gateway.stop()
+
+    # -- the daemon's API -----------------------------------------------------------------------
+
+    def restore(self, assignments: list[TagAssignment]) -> None:
+        """Reinstate persisted assignments exactly (no new slots, no callbacks). A record that clashes
+        with one already restored (slot or short id) is skipped with a warning and not lost from the
+        store: its tag simply joins afresh."""
+        now = self._now()
+        for a in assignments:
+            try:
+                if a.eui in self._tags:
+                    raise ScheduleError(f"tag {a.eui} restored twice")
+                if a.short_id in self._by_short or not SHORT_ID_MIN <= a.short_id <= SHORT_ID_MAX:
+                    raise ScheduleError(f"short id {a.short_id} is taken or out of range")
+                alloc = self.schedule.place(a.eui, a.slot, a.period_slots)
+            except ScheduleError as exc:
+                log.warning("MAC: not restoring %s: %s", a.eui, exc)
+                continue
+            tag = _Tag(a.eui, a.short_id, alloc, a.epoch, state="active", last_heard=now)
+            # Tags that were running before the restart keep blinking in their slots.
+            tag.watch_after = now
+            self._tags[a.eui] = tag
+            self._by_short[a.short_id] = a.eui
+
+    def add_tag(self, eui: str, rate_hz: float) -> TagAssignment:
+        """Reserve slots and a short id for ``eui`` at ``rate_hz`` (rounded up to a rate that divides
+        the superframe). Already known: same as :meth:`set_rate`. Raises :class:`CapacityError`."""
+        if eui in self._tags:
+            return self.set_rate(eui, rate_hz)
+        tag = self._allocate(eui, rate_hz)
+        return tag.assignment()
+
+    def set_rate(self, eui: str, rate_hz: float) -> TagAssignment:
+        """Change a tag's rate; it is re-slotted over the air if it has joined. Raises
+        :class:`CapacityError` (the old assignment stays) or ``KeyError`` for an unknown tag."""
+        tag = self._tags.get(eui)
+        if tag is None:
+            raise KeyError(eui)
+        old = tag.alloc
+        new = self.schedule.reallocate(eui, rate_hz)
+        if new != old:
+            tag.alloc = new
+            tag.epoch = self._effective_superframe()
+            self.counters.moves += 1
+            if tag.state != "reserved":
+                self._send_reslot(tag)
+        return tag.assignment()
+
+    def remove_tag(self, eui: str) -> None:
+        """Tell the tag to leave (best effort) and free its slots and short id. Unknown: no-op."""
+        tag = self._tags.get(eui)
+        if tag is None:
+            return
+        if tag.state != "reserved":
+            self._send_leave(tag.short_id, LeaveReason.EVICTED)
+        self._drop(tag)
+
+    def observe_blink(self, short_id: int, seq: int, rx_time_s: float) -> None:
+        """Every assembled blink: tag address ``short_id``, sequence number, receiver time (s)."""
+        eui = self._by_short.get(short_id)
+        if eui is None:
+            self.counters.unknown_blinks += 1
+            return
+        tag = self._tags[eui]
+        now = self._now()
+        tag.last_heard = now
+        tag.blinks += 1
+        if tag.watch_after is not None and now >= tag.watch_after:
+            self.monitor.expect(eui, tag.alloc.slot, tag.alloc.period_slots)
+            tag.watch_after = None
+        for ev in self.monitor.observe(eui, seq, rx_time_s):
+            self._event(tag, ev, now)
+
+    def eui_for(self, short_id: int) -> str | None:
+        return self._by_short.get(short_id)
+
+    def assignment(self, eui: str) -> TagAssignment | None:
+        tag = self._tags.get(eui)
+        return None if tag is None else tag.assignment()
+
+    def status(self) -> dict[str, Any]:
+        """Occupancy, counters, last sync, per-tag state and the gateway's own status."""
+        now = self._now()
+        tags = {}
+        for t in self._tags.values():
+            tags[t.eui] = {
+                "short_id": t.short_id, "slot": t.alloc.slot, "period_slots": t.alloc.period_slots,
+                "rate_hz": t.alloc.rate_hz, "epoch": t.epoch, "state": t.state, "blinks": t.blinks,
+                "corrections": t.corrections,
+                "silent_s": None if t.last_heard is None else round(now - t.last_heard, 3),
+                "residual_us": None if self.monitor.residual_s(t.eui) is None
+                else round(self.monitor.residual_s(t.eui) * 1e6, 1),
+            }
+        return {
+            "running": self._running,
+            "join": self.config.join,
+            "sync_period_s": self.config.sync_period_s,
+            "occupancy": self.schedule.occupancy(),
+            "counters": self.counters.as_dict(),
+            "last_sync": self._last_sync,
+            "tags": tags,
+            "gateway": self.gateway.status(),
+        }
+
+    # -- uplinks --------------------------------------------------------------------------------
+
+    def packet_received(self, pkt: Any) -> None:
+        """A LoRa packet from the gateway (``pkt.packet`` bytes); malformed ones are counted."""
+        self.counters.uplinks += 1
+        try:
+            msg = decode_mac(pkt.packet)
+        except FrameError as exc:
+            self.counters.uplink_errors += 1
+            self._warn("uplink", "MAC: dropped a LoRa packet: %s", exc)
+            return
+        if isinstance(msg, JoinRequest):
+            self._join(eui_text(msg.eui), msg.rate_hz)
+        elif isinstance(msg, Leave):
+            eui = self._by_short.get(msg.short_id)
+            self.counters.leaves_received += 1
+            if eui is not None:
+                log.info("MAC: tag %s left", eui)
+                self._drop(self._tags[eui])
+                self._call(self.on_removed, eui)
+        else:
+            self.counters.uplink_errors += 1  # a downlink message heard back: another gateway?
+            self._warn("uplink-type", "MAC: unexpected uplink %s", type(msg).__name__)
+
+    def _join(self, eui: str, rate_hz: float) -> None:
+        self.counters.joins += 1
+        tag = self._tags.get(eui)
+        if tag is None:
+            if not self._may_join(eui):
+                self.counters.joins_rejected += 1
+                self._warn(f"reject:{eui}", "MAC: join of %s refused by the join policy", eui)
+                return
+            try:
+                tag = self._allocate(eui, rate_hz)
+            except (CapacityError, ScheduleError) as exc:
+                self.counters.joins_refused += 1
+                self._warn(f"full:{eui}", "MAC: cannot admit %s: %s", eui, exc)
+                return
+            self._call(self.on_assignment, tag.assignment())
+        self.counters.joins_accepted += 1
+        now = self._now()
+        if tag.state == "assigning" and tag.assign_attempts and now < tag.next_assign:
+            return  # a repeat is already on its way
+        tag.state = "assigning"
+        tag.last_heard = now
+        tag.assign_attempts = 0
+        tag.next_assign = now
+        self.monitor.forget(eui)
+        tag.watch_after = None
+        self._assign(tag, now)
+
+    def _may_join(self, eui: str) -> bool:
+        if self.allow_join is not None:
+            try:
+                return bool(self.allow_join(eui))
+            except Exception as exc:
+                self.counters.callback_errors += 1
+                self._warn("allow_join", "MAC: allow_join(%s) failed: %s", eui, exc, exc_info=exc)
+                return False
+        return self.config.join == "open"
+
+    # -- assignments ----------------------------------------------------------------------------
+
+    def _allocate(self, eui: str, rate_hz: float) -> _Tag:
+        short = self._free_short_id()
+        if short is None:
+            g = self.schedule.grant(rate_hz)
+            raise CapacityError(rate_hz, g.rate_hz, g.period_slots, self.schedule.free_slots,
+                                self.schedule.superframe_slots, self.schedule.max_free_rate_hz(),
+                                message=f"all {SHORT_ID_MAX - SHORT_ID_MIN + 1} short ids are in use "
+                                        f"(the UWB report has an 8-bit tag address); remove a tag first")
+        try:
+            alloc = self.schedule.allocate(eui, rate_hz)
+        except CapacityError:
+            plan = self.schedule.plan_repack([(eui, rate_hz)])
+            if plan is None:
+                raise
+            moved = [a for a in self.schedule.apply(plan) if a.key != eui]
+            alloc = self.schedule.get(eui)
+            for a in moved:
+                self._moved(self._tags[a.key], a)
+        tag = _Tag(eui, short, alloc, self._effective_superframe())
+        self._tags[eui] = tag
+        self._by_short[short] = eui
+        return tag
+
+    def _moved(self, tag: _Tag, alloc: Allocation) -> None:
+        tag.alloc = alloc
+        tag.epoch = self._effective_superframe()
+        self.counters.moves += 1
+        if tag.state != "reserved":
+            self._send_reslot(tag)
+        self._call(self.on_assignment, tag.assignment())
+
+    def _free_short_id(self) -> int | None:
+        for s in range(SHORT_ID_MIN, SHORT_ID_MAX + 1):
+            if s not in self._by_short:
+                return s
+        return None
+
+    def _assign(self, tag: _Tag, now: float) -> None:
+        tag.assign_attempts += 1
+        tag.next_assign = now + self.config.assign_retry_s
+        eui = tag.eui
+
+        def build() -> bytes | None:
+            t = self._tags.get(eui)
+            if t is None or t.state != "assigning":
+                return None
+            a = t.alloc
+            return SlotAssignment(eui_int(eui), t.short_id, a.slot, a.period_slots, t.epoch).encode()
+
+        def sent() -> None:
+            t = self._tags.get(eui)
+            if t is not None:
+                t.waiting_sync = True  # it blinks in its slot once the next sync gives it the time
+            self.counters.assignments_sent += 1
+
+        self._enqueue(_Downlink("assignment", build, eui=eui, sent=sent))
+        self._request_syncs(now, self.config.join_sync_delays_s if tag.assign_attempts == 1
+                            else self.config.join_sync_delays_s[:1])
+
+    def _send_reslot(self, tag: _Tag) -> None:
+        eui = tag.eui
+        self.counters.reslots += 1
+        tag.corrections += 1
+        self.monitor.forget(eui)
+        tag.watch_after = None
+
+        def build() -> bytes | None:
+            t = self._tags.get(eui)
+            if t is None:
+                return None
+            a = t.alloc
+            return Reslot(t.short_id, a.slot, a.period_slots, t.epoch).encode()
+
+        def sent() -> None:
+            t = self._tags.get(eui)
+            if t is not None:
+                # Checked again once the new slot holds and a sync has refreshed the tag's time.
+                t.waiting_sync = True
+                t.hold_until = self._host_time_of_superframe(t.epoch)
+
+        self._enqueue(_Downlink("reslot", build, eui=eui, sent=sent))
+        self._request_syncs(self._now(), self.config.join_sync_delays_s[:1])
+
+    def _send_leave(self, short_id: int, reason: int) -> None:
+        self.counters.leaves_sent += 1
+        self._enqueue(_Downlink("leave", lambda: Leave(short_id, reason).encode()))
+
+    def _drop(self, tag: _Tag) -> None:
+        self._tags.pop(tag.eui, None)
+        if self._by_short.get(tag.short_id) == tag.eui:
+            del self._by_short[tag.short_id]
+        if tag.eui in self.schedule:
+            self.schedule.free(tag.eui)
+        self.monitor.forget(tag.eui)
+
+    # -- slot policing --------------------------------------------------------------------------
+
+    def _event(self, tag: _Tag, ev: SlotEvent, now: float) -> None:
+        if ev.kind == "confirmed":
+            if tag.state != "active":
+                log.info("MAC: tag %s heard in slot %d/%d", tag.eui, tag.alloc.slot, tag.alloc.period_slots)
+            tag.state = "active"
+            return
+        if ev.kind == "drift":
+            self.counters.drift_events += 1
+        else:
+            self.counters.loss_events += 1
+        if now - tag.last_correction < self.config.reslot_holdoff_s:
+            return
+        if ev.kind == "drift":
+            # Off its own slot: the tag's time is wrong. Remind it of its slot and give it a sync.
+            log.info("MAC: tag %s is %.0f us off its slot: correcting", tag.eui, ev.residual_s * 1e6)
+            tag.last_correction = now
+            self._send_reslot(tag)
+            return
+        # Losing blinks: who is off? Correct the offender; if everyone keeps time, move the victim.
+        offenders = [t for t in self._tags.values() if t is not tag
+                     and (r := self.monitor.residual_s(t.eui)) is not None
+                     and abs(r) > self.config.drift_tolerance_s
+                     and now - t.last_correction >= self.config.reslot_holdoff_s]
+        if abs(ev.residual_s) > self.config.drift_tolerance_s:
+            offenders.append(tag)
+        tag.last_correction = now
+        if offenders:
+            for t in offenders:
+                t.last_correction = now
+                self._send_reslot(t)
+            return
+        try:
+            alloc = self.schedule.reallocate(tag.eui, move=True)
+        except CapacityError:
+            self._warn(f"stuck:{tag.eui}", "MAC: tag %s loses %.0f %% of its blinks and no other slot is free",
+                       tag.eui, ev.loss_fraction * 100)
+            return
+        log.info("MAC: tag %s loses %.0f %% of its blinks: moving it to slot %d", tag.eui,
+                 ev.loss_fraction * 100, alloc.slot)
+        self._moved(tag, alloc)
+
+    # -- tasks ----------------------------------------------------------------------------------
+
+    def _enqueue(self, d: _Downlink) -> None:
+        if self._queue is None:
+            return  # not started: the assignment is sent when the tag asks again
+        self._queue.put_nowait(d)
+
+    async def _sender(self) -> None:
+        assert self._queue is not None
+        while True:
+            d = await self._queue.get()
+            packet = d.build()
+            if packet is None:
+                continue
+            ok = await self._transmit(packet, None, d.kind)
+            if ok:
+                if d.sent is not None:
+                    d.sent()
+                continue
+            d.attempts += 1
+            if d.attempts < DOWNLINK_ATTEMPTS:
+                await asyncio.sleep(SYNC_RETRY_S)
+                self._queue.put_nowait(d)
+            else:
+                self.counters.downlink_failures += 1
+
+    async def _transmit(self, packet: bytes, at_us: int | None, kind: str) -> Any:
+        try:
+            res = await self.gateway.transmit(packet, at_us=at_us)
+        except XrlocError as exc:
+            self._warn(f"tx:{type(exc).__name__}", "MAC: %s not sent: %s", kind, exc)
+            return None
+        if getattr(res, "status", 0) != 0:
+            self._warn(f"tx-status:{kind}", "MAC: %s not sent: gateway status %s", kind, res.status)
+            return None
+        return res
+
+    def _request_syncs(self, now: float, delays: tuple[float, ...]) -> None:
+        gap = self.config.min_sync_gap_s
+        for d in delays:
+            t = now + d
+            if any(abs(t - x) < gap for x in self._extra_syncs):
+                continue
+            self._extra_syncs.append(t)
+        self._extra_syncs.sort()
+        if self._wake_sync is not None:
+            self._wake_sync.set()
+
+    async def _sync_loop(self) -> None:
+        assert self._wake_sync is not None
+        while True:
+            due = min([self._next_sync, *self._extra_syncs])
+            wait = due - self._now()
+            if wait > 0:
+                self._wake_sync.clear()
+                try:
+                    await asyncio.wait_for(self._wake_sync.wait(), wait)
+                except asyncio.TimeoutError:
+                    pass
+                continue
+            now = self._now()
+            self._extra_syncs = [t for t in self._extra_syncs if t > now + self.config.min_sync_gap_s]
+            ready = self.gateway.ready
+            if await self._send_sync():
+                self._next_sync = self._now() + self.config.sync_period_s
+                continue
+            if ready:
+                self.counters.sync_failures += 1
+            retry = self._now() + SYNC_RETRY_S
+            # A failed sync is retried soon, whichever (regular or extra) it was.
+            self._next_sync = retry if self._next_sync <= now else min(self._next_sync, retry)
+
+    async def _send_sync(self) -> bool:
+        gw = self.gateway
+        if not gw.ready:
+            return False
+        now_us = gw.gateway_time_us()
+        if now_us is None:
+            return False
+        size = len(TimeSync(0, 0).encode())
+        at_us = gw.earliest_start_us(now_us + int(self.config.sync_lead_s * 1e6), size)
+        superframe_us = self.config.superframe_s * 1e6
+        packet = TimeSync(at_us, int(at_us // superframe_us), int(round(self.config.slot_s * 1e6)),
+                          self.config.superframe_slots).encode()
+        sent_at = self._now()
+        res = await self._transmit(packet, at_us, "sync")
+        if res is None:
+            return False
+        self.counters.syncs_sent += 1
+        self._last_sync = {"gateway_time_us": int(getattr(res, "t_us", at_us) or at_us),
+                           "superframe": int(at_us // superframe_us), "host_time_s": sent_at}
+        # Tags that were waiting for a time reference blink in their slots from now on.
+        settle = self._now() + SETTLE_S
+        for t in self._tags.values():
+            if t.waiting_sync:
+                t.waiting_sync = False
+                t.watch_after = max(settle, t.hold_until)
+        return True
+
+    async def _housekeeping(self) -> None:
+        while True:
+            await asyncio.sleep(self.config.tick_s)
+            try:
+                self._tick(self._now())
+            except Exception as exc:  # one bad tag must not stop the MAC
+                self._warn("tick", "MAC: housekeeping failed: %s", exc, exc_info=exc)
+
+    def _tick(self, now: float) -> None:
+        cfg = self.config
+        for tag in list(self._tags.values()):
+            if tag.last_heard is not None and now - tag.last_heard > cfg.silence_timeout_s:
+                log.info("MAC: tag %s silent for %.0f s: removed", tag.eui, now - tag.last_heard)
+                self.counters.timeouts += 1
+                self._send_leave(tag.short_id, LeaveReason.TIMEOUT)
+                self._drop(tag)
+                self._call(self.on_removed, tag.eui)
+                continue
+            if tag.state == "assigning" and now >= tag.next_assign:
+                if tag.assign_attempts < cfg.assign_attempts:
+                    self._assign(tag, now)
+
+    # -- helpers --------------------------------------------------------------------------------
+
+    def _host_time_of_superframe(self, superframe: int) -> float:
+        """Loop time at which ``superframe`` starts, by the gateway clock (now if unknown)."""
+        now = self._now()
+        us = self.gateway.gateway_time_us()
+        if us is None:
+            return now
+        return now + max(superframe * self.config.superframe_s - us * 1e-6, 0.0)
+
+    def _effective_superframe(self) -> int:
+        """The superframe from which a change made now holds (a few ahead of the gateway clock)."""
+        us = self.gateway.gateway_time_us()
+        if us is None:
+            return 0
+        return int(us // (self.config.superframe_s * 1e6)) + self.config.reslot_lead_superframes
+
+    def _call(self, cb: Callable[[Any], Any] | None, arg: Any) -> None:
+        if cb is None:
+            return
+        try:
+            cb(arg)
+        except Exception as exc:
+            self.counters.callback_errors += 1
+            self._warn("callback", "MAC: callback %s failed: %s", getattr(cb, "__name__", cb), exc,
+                       exc_info=exc)
+
+
+def config_from_options(options: dict[str, Any], join: str = "open") -> MacConfig:
+    """A :class:`MacConfig` from the ``[mac]`` table's keys; unknown keys raise :class:`ConfigError`."""
+    names = {f.name for f in dataclasses.fields(MacConfig)}
+    unknown = sorted(set(options) - names)
+    if unknown:
+        raise ConfigError(None, f"mac.{unknown[0]}", f"unknown key (known: {', '.join(sorted(names))})")
+    opts = dict(options)
+    if "join_sync_delays_s" in opts and isinstance(opts["join_sync_delays_s"], list):
+        opts["join_sync_delays_s"] = tuple(opts["join_sync_delays_s"])
+    return MacConfig(**{"join": join, **opts})
