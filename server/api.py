@@ -20,6 +20,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, field_validator
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from xrloc_core import __version__
 
@@ -37,6 +38,9 @@ MAX_RATE_HZ = 1000.0
 MIN_RATE_HZ = 0.01
 """One blink per 100 s: slower tags would miss every time sync and drift out of their slot."""
 MAX_NAME_LEN = 64
+
+
+TagId = Annotated[str, Path(description="EUI-64 of the tag (16 hex digits)")]
 
 
 def normalise_eui(value: str) -> str:
@@ -141,11 +145,11 @@ def create_app(daemon: "Daemon") -> FastAPI:
     async def _api_error(_: Request, exc: ApiError) -> JSONResponse:
         return _error(exc.status, exc.code, exc.message)
 
-    @app.exception_handler(HTTPException)
-    async def _http_error(_: Request, exc: HTTPException) -> JSONResponse:
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(_: Request, exc: StarletteHTTPException) -> JSONResponse:
         code = {401: "unauthorized", 403: "forbidden", 404: "not_found", 405: "method_not_allowed"}.get(
             exc.status_code, "http_error")
-        return _error(exc.status_code, code, str(exc.detail), )
+        return _error(exc.status_code, code, str(exc.detail))
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
@@ -164,7 +168,6 @@ def create_app(daemon: "Daemon") -> FastAPI:
                                      "(the token is XRLOC_API_TOKEN or server.api_token)")
 
     Auth = Depends(require_token)
-    TagId = Annotated[str, Path(description="EUI-64 of the tag")]
 
     def tag_id(value: str) -> str:
         try:

@@ -36,6 +36,8 @@ TRUTH_PERIOD_S = 0.02
 """Truth is sampled at 50 Hz for the viewer: smoother than the eye needs, cheap beside 1000 fixes/s."""
 STATUS_PERIOD_S = 1.0
 """Status messages on the stream, for the viewer's panel."""
+WEB_STOP_TIMEOUT_S = 3.0
+"""uvicorn closes idle connections at once and tells WebSocket clients to go; this bounds a stuck one."""
 STARTUP_TIMEOUT_S = 10.0
 """The web server binds in milliseconds; a port already in use fails fast rather than hanging."""
 
@@ -67,6 +69,7 @@ class Daemon:
         self._tags: dict[str, Any] = {}  # eui -> TagRecord, mirror of the store
         self._assign: dict[str, Any] = {}  # eui -> AssignmentRecord
         self._web: Any = None
+        self._web_task: asyncio.Task | None = None
         self._started_s = 0.0
         self._client_ids = 0
         self.url = ""
@@ -112,7 +115,10 @@ class Daemon:
     async def stop(self) -> None:
         """Stop in reverse order; safe to call twice or after a failed start."""
         if self._web is not None:
+            # let uvicorn close its sockets and connections itself before anything is cancelled
             self._web.should_exit = True
+            if self._web_task is not None:
+                await asyncio.wait([self._web_task], timeout=WEB_STOP_TIMEOUT_S)
         await self.tasks.close()
         self._web = None
         if self.mac is not None:
@@ -255,7 +261,7 @@ class Daemon:
         ucfg = uvicorn.Config(create_app(self), host=srv.host, port=srv.port, log_level="warning",
                               lifespan="off", ws="websockets-sansio", access_log=False)
         self._web = Server(ucfg)
-        task = self.tasks.spawn("web", self._web.serve())
+        task = self._web_task = self.tasks.spawn("web", self._web.serve())
         t0 = time.monotonic()
         while not self._web.started:
             if task.done():

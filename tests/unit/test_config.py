@@ -118,3 +118,12 @@ def test_mapping_api_without_a_file():
     with pytest.raises(ConfigError) as ei:
         config_from_mapping(doc, None, env={})
     assert ei.value.key == "receivers[1].baudrate"
+
+
+def test_shipped_example_config_is_valid():
+    import os
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    cfg = load_config(os.path.join(here, "..", "..", "deploy", "xrloc.toml"), env={})
+    assert len(cfg.receivers) == 6 and cfg.gateway is not None
+    assert cfg.server.state_dir == "/var/lib/xrloc"
