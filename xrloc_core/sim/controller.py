@@ -52,7 +52,7 @@ class ReferenceController:
                     offset = self._allocate(period)
                     if offset is None:
                         continue  # the superframe is full: the tag keeps blinking unscheduled
-                    self.assigned[eui] = SlotAssign(eui, offset, period)
+                    self.assigned[eui] = SlotAssign(eui, offset, period, short_id=len(self.assigned) + 1)
                 # Re-send on repeated requests: the first assignment may have been lost.
                 self.sim.gateway_transmit(self.assigned[eui])
                 self.sim.gateway_transmit(TimeSync())

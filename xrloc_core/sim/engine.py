@@ -32,14 +32,15 @@ import numpy as np
 
 from ..geometry import Setup
 from ..model import HardwareBias, wrap_pi
+from ..wire.airtime import BLINK_FRAME_B, lora_airtime_s, uwb_frame_s
 from .channel import RX_LEVEL_1M_DBM, ChannelModel, Observation, observe
 from .clock import TAG_DRIFT_PPM_PER_SQRT_S, TAG_PPM_MAX, Crystal, tag_crystal
 from .messages import JoinRequest, Message, TimeSync, default_size
 from .receiver import RawReport, reports
 from .tag import JOIN_INTERVAL_S, SYNC_TIMEOUT_S, SimTag, TagSpec
 
-BLINK_AIRTIME_S = 170e-6
-"""A 12-byte blink at 6.8 Mb/s, 128-symbol preamble, 64 MHz PRF (FACTS: about 0.17 ms on air)."""
+BLINK_AIRTIME_S = uwb_frame_s(BLINK_FRAME_B, data_rate_bps=6_800_000, preamble=128, prf_mhz=64)
+"""The paper's radio settings: a 12-byte blink at 6.8 Mb/s, 128-symbol preamble, 64 MHz PRF (0.17 ms)."""
 
 RX_PROCESSING_S = 340e-6
 """Paper, section 4.1: register read-out after the frame ends, before the report leaves on USB."""
@@ -60,20 +61,6 @@ SNR_MAX_DB = 10.0
 """The SX1272's packet SNR estimate saturates around +10 dB for strong signals."""
 
 
-def sx1272_airtime(sf: int = 7, bw_hz: float = 125e3, cr: int = 1, preamble: int = 8,
-                   crc: bool = True, explicit_header: bool = True) -> Callable[[int], float]:
-    """LoRa time on air (s) as a function of payload bytes, Semtech AN1200.13 (FACTS.md)."""
-    tsym = 2.0 ** sf / bw_hz
-    de = 1 if tsym > 16e-3 else 0  # LowDataRateOptimize, mandated above 16 ms symbols
-
-    def airtime(n_bytes: int) -> float:
-        num = 8 * n_bytes - 4 * sf + 28 + 16 * int(crc) - 20 * (0 if explicit_header else 1)
-        symbols = 8 + max(math.ceil(num / (4 * (sf - 2 * de))) * (cr + 4), 0)
-        return (preamble + 4.25) * tsym + symbols * tsym
-
-    return airtime
-
-
 @dataclass(frozen=True)
 class RoomConfig:
     """Everything that defines a simulated room (times in s, clocks in ppm).
@@ -81,7 +68,7 @@ class RoomConfig:
     ``bias`` is the receivers' hardware bias (``None``: ideal); ``mac`` makes tags join and follow slots;
     ``rx_clock_start_s`` is the receivers' clock reading at true time 0 (start it just before
     ``DW_STAMP_WRAP_S`` to test the 40-bit wrap) and ``rx_ppm`` their common OCXO error.
-    ``lora_airtime`` maps a payload length (bytes) to LoRa time on air; ``sizer`` gives a message's
+    ``lora_airtime`` maps a payload length (bytes) to LoRa time on air (default SF7, 125 kHz, 4/5); ``sizer`` gives a message's
     payload length. ``reports`` off keeps only the ground truth (fast MAC statistics); ``full_reports``
     adds the CIR excerpt that the full diagnostic report carries.
     """
@@ -98,7 +85,7 @@ class RoomConfig:
     gateway_ppm_max: float = TAG_PPM_MAX
     rx_clock_start_s: float = 0.0
     rx_ppm: float = 0.01
-    lora_airtime: Callable[[int], float] = field(default_factory=sx1272_airtime)
+    lora_airtime: Callable[[int], float] = lora_airtime_s
     lora_loss_prob: float = 0.0
     sizer: Callable[[Message], int] = default_size
     sync_timeout_s: float = SYNC_TIMEOUT_S
@@ -239,6 +226,7 @@ class RoomSimulation:
                                 offset_s=clock.offset_s, rng=np.random.default_rng(rng.integers(1 << 63)))
             self.tags.append(SimTag(spec, clock, rng, mac=config.mac, blink_airtime_s=config.blink_airtime_s,
                                     sync_timeout_s=config.sync_timeout_s, join_interval_s=config.join_interval_s))
+        self.lora_airtime = config.lora_airtime   # replaced when the host changes the LoRa settings
         self.counters = Counters()
         self._events: list[tuple[float, int, int, object]] = []
         self._order = itertools.count()
@@ -269,17 +257,29 @@ class RoomSimulation:
             out.append(heapq.heappop(self._outputs)[2])
         return out
 
-    def gateway_transmit(self, message: Message, size_bytes: int | None = None) -> float:
-        """Queue a downlink from the gateway at the current time; returns the true time it goes on air.
+    def gateway_transmit(self, message: Message, size_bytes: int | None = None,
+                         at_gateway_s: float | None = None) -> tuple[str, float]:
+        """Queue a downlink from the gateway: as soon as the radio is free, or when the gateway clock
+        reads ``at_gateway_s``. Returns ``("sent", true start time)``, or ``("too_late", nan)`` for a time
+        already past, or ``("busy", nan)`` if it would overlap a queued transmission.
 
-        A ``TimeSync`` without a time is stamped with the gateway's clock at that instant.
+        A ``TimeSync`` without a time is stamped with the gateway's clock when it goes on air.
         """
         size = self.config.sizer(message) if size_bytes is None else int(size_bytes)
-        start = max(self.now, self._gw_queue_end + (LORA_TURNAROUND_S if self._gw_queue_end > 0 else 0.0))
-        air = self.config.lora_airtime(size)
-        self._gw_queue_end = start + air
+        air = self.lora_airtime(size)
+        gap = LORA_TURNAROUND_S if self._gw_queue_end > 0 else 0.0
+        if at_gateway_s is None:
+            start = max(self.now, self._gw_queue_end + gap)
+        else:
+            start = self.gateway_clock.true(max(at_gateway_s, self.gateway_clock.offset_s))
+            if start < self.now - LORA_TURNAROUND_S:
+                return "too_late", math.nan
+            start = max(start, self.now)
+            if start < self._gw_queue_end + gap:
+                return "busy", math.nan
+        self._gw_queue_end = max(self._gw_queue_end, start + air)
         self._push(start, _GW_TX, (message, size))
-        return start
+        return "sent", start
 
     @property
     def pending_outputs(self) -> int:
@@ -367,7 +367,7 @@ class RoomSimulation:
         lo, hi = cfg.usb_latency_s
         got = np.flatnonzero(received)
         if cfg.reports and len(got):
-            reps = reports(tag.spec.address, b.seq, rx_local[got], phase[got], b.obs.rx_level_dbm[got],
+            reps = reports(tag.address, b.seq, rx_local[got], phase[got], b.obs.rx_level_dbm[got],
                            b.obs.fp_level_dbm[got], offset_ppm, self._rng_rx,
                            carrier_hz=cfg.setup.array.frequency_hz, cir=cfg.full_reports, receivers=got)
             t_out = rx_true[got] + RX_PROCESSING_S + self._rng_rx.uniform(lo, hi, len(got))
@@ -385,7 +385,7 @@ class RoomSimulation:
         self._push(nxt, _JOIN, i)
         msg = JoinRequest(tag.spec.eui, tag.spec.rate_hz)
         size = self.config.sizer(msg)
-        air = self.config.lora_airtime(size)
+        air = self.lora_airtime(size)
         u = _Uplink(i, msg, size, self.now, self.now + air)
         tag.lora_busy_until = u.end
         self._uplinks.append(u)
@@ -412,7 +412,7 @@ class RoomSimulation:
                                           self.gateway_time()))
 
     def _gw_tx_start(self, message: Message, size: int) -> None:
-        air = self.config.lora_airtime(size)
+        air = self.lora_airtime(size)
         started = self.gateway_time()
         if isinstance(message, TimeSync) and message.gateway_time_s is None:
             message = TimeSync(started)

@@ -2,13 +2,16 @@
 
 The byte encoding lives in :mod:`xrloc_core.wire.mac`; the emulator translates between the two. The
 superframe is 1000 slots of 1 ms in the gateway's clock, superframe k starting at gateway time k s.
-A tag assigned ``(offset_slots, period_slots)`` blinks in slots ``offset + n * period`` (n = 0, 1, ...,
-counted from gateway time 0), centred in the slot.
+A tag assigned ``(offset_slots, period_slots, epoch)`` blinks in the absolute slots
+``epoch * 1000 + offset + n * period`` (n = 0, 1, ...; slot s starts at gateway time s ms), centred in
+the slot. Once assigned, a tag's UWB address (the byte in receiver reports) is its ``short_id``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+from ..wire import mac as wire_mac
 
 SLOT_S = 1e-3
 """Slot width (paper, section 5): a 0.17 ms blink plus guard for +-0.4 ms of residual clock error."""
@@ -29,17 +32,24 @@ class JoinRequest:
 
 @dataclass(frozen=True)
 class SlotAssign:
-    """Downlink: the tag ``eui`` blinks in slots ``offset_slots + n * period_slots``. Also used to re-slot."""
+    """Downlink: the tag ``eui`` blinks in slots ``offset_slots + n * period_slots`` from superframe
+    ``epoch`` on, with UWB address ``short_id`` (``None``: keep its own). Also used to re-slot."""
 
     eui: int
     offset_slots: int
     period_slots: int
+    epoch: int = 0
+    short_id: int | None = None
 
     def __post_init__(self) -> None:
         if not 1 <= self.period_slots <= SLOTS_PER_SUPERFRAME:
             raise ValueError(f"period_slots must be in 1..{SLOTS_PER_SUPERFRAME}, got {self.period_slots}")
         if not 0 <= self.offset_slots < self.period_slots:
             raise ValueError(f"offset_slots must be in 0..period_slots-1, got {self.offset_slots}")
+        if self.epoch < 0:
+            raise ValueError(f"epoch must be >= 0, got {self.epoch}")
+        if self.short_id is not None and not 0 <= self.short_id <= 0xFF:
+            raise ValueError(f"short_id must be a byte, got {self.short_id}")
 
 
 @dataclass(frozen=True)
@@ -55,15 +65,20 @@ class TimeSync:
 
 @dataclass(frozen=True)
 class Release:
-    """Downlink: the tag ``eui`` loses its slot and blinks unscheduled until assigned again."""
+    """Downlink: the tag ``eui`` loses its slot and address and blinks unscheduled until assigned again."""
 
     eui: int
 
 
 Message = JoinRequest | SlotAssign | TimeSync | Release
 
-DEFAULT_SIZE_BYTES = {JoinRequest: 12, SlotAssign: 14, TimeSync: 10, Release: 10}
-"""Payload sizes for LoRa air time when no encoder is given: type byte, EUI-64 and fields, CRC-free."""
+DEFAULT_SIZE_BYTES = {
+    JoinRequest: len(wire_mac.JoinRequest(1, 1.0, 0).encode()),
+    SlotAssign: len(wire_mac.SlotAssignment(1, 1, 0, 1, 0).encode()),
+    TimeSync: len(wire_mac.TimeSync(0, 0).encode()),
+    Release: len(wire_mac.Leave(1).encode()),
+}
+"""LoRa payload sizes (bytes) of the air messages, as :mod:`xrloc_core.wire.mac` encodes them."""
 
 
 def default_size(message: Message) -> int:

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .clock import Crystal
-from .messages import SLOT_S, SlotAssign, TimeSync, Release
+from .messages import SLOT_S, SLOTS_PER_SUPERFRAME, Release, SlotAssign, TimeSync
 from .trajectory import Path
 
 SYNC_TIMEOUT_S = 350.0
@@ -59,6 +59,7 @@ class TagSpec:
 
     @property
     def address(self) -> int:
+        """The factory UWB address: the EUI's low byte."""
         return self.eui & 0xFF
 
 
@@ -82,6 +83,12 @@ class SimTag:
         self._next_local = clock.local(0.0) + rng.uniform(0.0, 1.0 / spec.rate_hz)
         self.lora_busy_until = -1.0
         self.generation = 0   # bumped when the blink schedule changes: pending blink events go stale
+
+    @property
+    def address(self) -> int:
+        """The address byte its blinks carry: the assigned short id, else the factory address."""
+        a = self.assignment
+        return a.short_id if a is not None and a.short_id is not None else self.spec.address
 
     # -- MAC ------------------------------------------------------------------------------------------
 
@@ -136,8 +143,9 @@ class SimTag:
             g_now = self.gateway_time(self.clock.local(t))
             centre = (SLOT_S - self.blink_airtime_s) / 2.0
             # Half a slot of margin: the blink just sent (now, give or take rounding) is never repeated.
-            n = math.floor((g_now / SLOT_S - a.offset_slots - centre / SLOT_S + 0.5) / a.period_slots) + 1
-            slot = a.offset_slots + n * a.period_slots
+            base = a.epoch * SLOTS_PER_SUPERFRAME + a.offset_slots
+            n = max(0, math.floor((g_now / SLOT_S - base - centre / SLOT_S + 0.5) / a.period_slots) + 1)
+            slot = base + n * a.period_slots
             g = slot * SLOT_S + centre
             l0, g0 = self._syncs[-1]
             local = l0 + (g - g0) / self._rate
