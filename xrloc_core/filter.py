@@ -46,6 +46,10 @@ class FilterParams:
     manoeuvre_prob: float = 0.2
     """Share of particles that follow the manoeuvre model at each step: range velocity is seen
     only through the weak range axis, so many candidates must be kept alive after a turn."""
+    stop_prob: float = 0.02
+    """Per step, a moving particle stops dead: standing particles average a still tag over seconds."""
+    start_prob: float = 0.02
+    """Per step, a standing particle starts moving with a manoeuvre kick."""
     v_max_m_s: float = 3.0
     """Speed cap: 2 m/s peaks plus margin; no hand-held tag moves faster."""
     room_margin_m: float = 0.05
@@ -96,8 +100,10 @@ class FilterParams:
             raise ValueError("init_density_per_m2 must be > 0, n_min >= 16, n_max >= 0")
         if not (0 < self.ess_threshold <= 1 and 0 < self.temper_ess < 1 and 0 < self.temper_beta_min < 1):
             raise ValueError("ess_threshold in (0, 1], temper_ess and temper_beta_min in (0, 1)")
-        if not 0 <= self.manoeuvre_prob <= 1:
-            raise ValueError("manoeuvre_prob must be in [0, 1]")
+        if not (0 <= self.manoeuvre_prob and 0 <= self.stop_prob and 0 <= self.start_prob <= 1
+                and self.manoeuvre_prob + self.stop_prob <= 1):
+            raise ValueError("manoeuvre_prob, stop_prob, start_prob must be probabilities "
+                             "(manoeuvre_prob + stop_prob <= 1)")
         if self.divergence_blinks < 1 or self.track_after_blinks < 1:
             raise ValueError("divergence_blinks and track_after_blinks must be at least 1")
         if self.min_receivers < 2:
@@ -140,6 +146,8 @@ class TagFilter:
         fp[pf.FP_N_MAX] = nm
         fp[pf.FP_ROUGH] = p.roughening
         fp[pf.FP_BETA_MIN] = p.temper_beta_min
+        fp[pf.FP_P_STOP] = p.stop_prob
+        fp[pf.FP_P_START] = p.start_prob
         self._lp = pack_lp(setup, p.likelihood)
         self._ma = model_arrays(setup, bias)
         r = self._ma.n
@@ -147,12 +155,13 @@ class TagFilter:
         self._py = np.zeros(nm)
         self._vx = np.zeros(nm)
         self._vy = np.zeros(nm)
+        self._mo = np.zeros(nm)
         self._logw = np.zeros(nm)
         self._ll = np.zeros(nm)
         self._w = np.zeros(nm)
         self._work = np.zeros((3, r, nm))
         self._idx = np.zeros(nm, dtype=np.int64)
-        self._tmp = np.zeros((4, nm))
+        self._tmp = np.zeros((5, nm))
         self._table = np.zeros(4 * nm, dtype=np.int64)
         self._z = np.zeros(4 * nm)
         self._u = np.zeros(2 * nm + 2)
@@ -269,6 +278,7 @@ class TagFilter:
             raise ValueError(f"states must be finite with shape (1..{self._n_max}, 4), got {s.shape}")
         n = len(s)
         self._px[:n], self._py[:n], self._vx[:n], self._vy[:n] = s.T
+        self._mo[:n] = (s[:, 2] != 0) | (s[:, 3] != 0)
         self._logw[:n] = -math.log(n)
         self.n_particles = n
         self._t_last = float(t)
@@ -280,7 +290,7 @@ class TagFilter:
     def _seed_cloud(self) -> None:
         n = self._n_init
         room = self.setup.room
-        pf._seed(self._px, self._py, self._vx, self._vy, self._logw, n, self._rs, room.min[0],
+        pf._seed(self._px, self._py, self._vx, self._vy, self._mo, self._logw, n, self._rs, room.min[0],
                  room.max[0], room.min[1], room.max[1], self.params.init_speed_sigma_m_s, self._z,
                  self._u)
         self.n_particles = n
@@ -300,7 +310,7 @@ class TagFilter:
         n = self.n_particles
         _fill_normal(self._rs, self._z, 2 * n)
         _fill_uniform(self._rs, self._u, n)
-        pf._predict(self._px, self._py, self._vx, self._vy, n, dt, self._z, self._u, self._fp)
+        pf._predict(self._px, self._py, self._vx, self._vy, self._mo, n, dt, self._z, self._u, self._fp)
 
     def _grow_for_gap(self, dt: float) -> None:
         """Before a long prediction, duplicate particles so the spread-out cloud stays dense enough."""
@@ -318,14 +328,14 @@ class TagFilter:
         _fill_uniform(self._rs, self._u, 1)
         pf._systematic(self._w, n, need, self._u[0], self._idx)
         idx = self._idx[:need]
-        for arr in (self._px, self._py, self._vx, self._vy):
+        for arr in (self._px, self._py, self._vx, self._vy, self._mo):
             arr[:need] = arr[idx]
         self._logw[:need] = -math.log(need)
         self.n_particles = need
 
     def _step(self, dt: float) -> None:
         ma = self._ma
-        n = pf._pf_step(self._px, self._py, self._vx, self._vy, self._logw, self.n_particles, dt,
+        n = pf._pf_step(self._px, self._py, self._vx, self._vy, self._mo, self._logw, self.n_particles, dt,
                         self._rs, self._fp, ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta, ma.gamma,
                         ma.delta_m, self._rho, self._ph, self._vt, self._vp, self._lp, self._ll,
                         self._w, self._work, self._idx, self._tmp, self._table, self._z, self._u,

@@ -1,6 +1,7 @@
 """Numba kernels of the per-tag particle filter (private; see :mod:`xrloc_core.filter`).
 
-State per particle: position (px, py) in metres and velocity (vx, vy) in m/s, log-weight logw.
+State per particle: position (px, py) in metres, velocity (vx, vy) in m/s, motion regime mo
+(1.0 moving, 0.0 standing still) and log-weight logw.
 Random draws come in as arrays from the filter's own ``numpy.random.Generator``, so a kernel is a
 pure function of its inputs (reproducible, and comparable with the numpy reference draw for draw).
 
@@ -19,8 +20,9 @@ from .likelihood import _loglik
 from .rng import _fill_normal, _fill_uniform
 
 (FP_SIGMA_A, FP_SIGMA_A_MAN, FP_P_MAN, FP_V_MAX, FP_XMIN, FP_XMAX, FP_YMIN, FP_YMAX, FP_ESS_FRAC,
- FP_TEMPER_FRAC, FP_KLD_BIN, FP_KLD_EPS, FP_KLD_Z, FP_N_MIN, FP_N_MAX, FP_ROUGH, FP_BETA_MIN) = range(17)
-FP_SIZE = 17
+ FP_TEMPER_FRAC, FP_KLD_BIN, FP_KLD_EPS, FP_KLD_Z, FP_N_MIN, FP_N_MAX, FP_ROUGH, FP_BETA_MIN,
+ FP_P_STOP, FP_P_START) = range(19)
+FP_SIZE = 19
 
 (ST_X, ST_Y, ST_VX, ST_VY, ST_CXX, ST_CXY, ST_CYY, ST_CVXX, ST_CVYY, ST_ESS, ST_LL_BEST, ST_BETA,
  ST_N, ST_RESAMPLED, ST_BINS) = range(15)
@@ -31,8 +33,9 @@ TEMPER_STEPS = 10
 
 
 @njit(cache=True, nogil=True)
-def _seed(px, py, vx, vy, logw, n, rs, x0, x1, y0, y1, sigma_v, z, u):
-    """n particles uniform over the box [x0, x1] x [y0, y1], velocities N(0, sigma_v**2), equal weights.
+def _seed(px, py, vx, vy, mo, logw, n, rs, x0, x1, y0, y1, sigma_v, z, u):
+    """n particles uniform over the box [x0, x1] x [y0, y1], equal weights; every other particle
+    moving with velocity N(0, sigma_v**2), the rest standing still.
 
     Draws 2n uniforms then 2n normals from rs; z, u (>= 2n) scratch.
     """
@@ -41,14 +44,18 @@ def _seed(px, py, vx, vy, logw, n, rs, x0, x1, y0, y1, sigma_v, z, u):
     for k in range(n):
         px[k] = x0 + u[2 * k] * (x1 - x0)
         py[k] = y0 + u[2 * k + 1] * (y1 - y0)
-        vx[k] = sigma_v * z[2 * k]
-        vy[k] = sigma_v * z[2 * k + 1]
+        m = float(k % 2)
+        mo[k] = m
+        vx[k] = m * sigma_v * z[2 * k]
+        vy[k] = m * sigma_v * z[2 * k + 1]
         logw[k] = -math.log(n)
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def _predict(px, py, vx, vy, n, dt, za, um, fp):
-    """Constant velocity with white acceleration noise, a mixture of a calm and a manoeuvre component.
+def _predict(px, py, vx, vy, mo, n, dt, za, um, fp):
+    """Jump-Markov motion: a moving particle follows constant velocity with white acceleration
+    noise (calm, or manoeuvre with probability p_man) and stops with probability p_stop; a standing
+    particle stays put exactly and starts (with a manoeuvre kick) with probability p_start.
 
     za (>= 2n,) standard normals, um (>= n,) uniforms; positions kept inside the room box,
     speeds capped at v_max.
@@ -56,6 +63,8 @@ def _predict(px, py, vx, vy, n, dt, za, um, fp):
     sa = fp[FP_SIGMA_A]
     sm = fp[FP_SIGMA_A_MAN]
     pm = fp[FP_P_MAN]
+    ps = fp[FP_P_STOP]
+    pg = fp[FP_P_START]
     vmax = fp[FP_V_MAX]
     x0 = fp[FP_XMIN]
     x1 = fp[FP_XMAX]
@@ -63,7 +72,19 @@ def _predict(px, py, vx, vy, n, dt, za, um, fp):
     y1 = fp[FP_YMAX]
     h = 0.5 * dt * dt
     for k in range(n):
-        s = sm if um[k] < pm else sa
+        r = um[k]
+        if mo[k] > 0.0:
+            if r < ps:
+                mo[k] = 0.0
+                vx[k] = 0.0
+                vy[k] = 0.0
+                continue
+            s = sm if r < ps + pm else sa
+        elif r < pg:
+            mo[k] = 1.0
+            s = sm
+        else:
+            continue
         ax = s * za[2 * k]
         ay = s * za[2 * k + 1]
         x = px[k] + vx[k] * dt + h * ax          # x' = x + v dt + a dt^2 / 2
@@ -243,10 +264,10 @@ def _kld_count(k, eps, z):
 
 
 @njit(cache=True, nogil=True)
-def _resample(px, py, vx, vy, logw, n, w, u1, u2, fp, idx, tmp, table, st):
+def _resample(px, py, vx, vy, mo, logw, n, w, u1, u2, fp, idx, tmp, table, st):
     """Resample n particles with weights w, then resize to the KLD count; returns the new count.
 
-    tmp (4, >= n_max), idx (int64, >= n_max), table (int64, >= 4 n_max) are scratch.
+    tmp (5, >= n_max), idx (int64, >= n_max), table (int64, >= 4 n_max) are scratch.
     """
     _systematic(w, n, n, u1, idx)
     for i in range(n):
@@ -255,6 +276,7 @@ def _resample(px, py, vx, vy, logw, n, w, u1, u2, fp, idx, tmp, table, st):
         tmp[1, i] = py[j]
         tmp[2, i] = vx[j]
         tmp[3, i] = vy[j]
+        tmp[4, i] = mo[j]
     k = _occupied_bins(tmp[0], tmp[1], n, fp[FP_KLD_BIN], table)
     n_new = int(math.ceil(_kld_count(k, fp[FP_KLD_EPS], fp[FP_KLD_Z])))
     n_new = min(max(n_new, int(fp[FP_N_MIN])), int(fp[FP_N_MAX]))
@@ -265,6 +287,7 @@ def _resample(px, py, vx, vy, logw, n, w, u1, u2, fp, idx, tmp, table, st):
         py[i] = tmp[1, j]
         vx[i] = tmp[2, j]
         vy[i] = tmp[3, j]
+        mo[i] = tmp[4, j]
         logw[i] = -math.log(n_new)
     st[ST_N] = n_new
     st[ST_BINS] = k
@@ -273,13 +296,21 @@ def _resample(px, py, vx, vy, logw, n, w, u1, u2, fp, idx, tmp, table, st):
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def _roughen(px, py, vx, vy, n, zr, st, fp):
-    """Regularisation after resampling: jitter h L z with L the Cholesky factor of the position
-    covariance in st (and h sigma_v z for velocities), h = rough * n**(-1/6) (Silverman, d = 2).
+def _roughen(px, py, vx, vy, mo, n, zr, st, fp):
+    """Regularisation after resampling with Liu-West shrinkage: x' = a x + (1 - a) mean + h L z,
+    a = sqrt(1 - h**2), L the Cholesky factor of the position covariance in st (sigma_v for the
+    velocities of moving particles), h = rough * n**(-1/6) (Silverman, d = 2). The jitter fights
+    impoverishment and the shrinkage keeps the cloud's mean and covariance, so repeated resampling
+    does not inflate it. Standing particles keep a zero velocity.
 
     zr (>= 4n,) standard normals.
     """
-    h = fp[FP_ROUGH] * n ** (-1.0 / 6.0)
+    h = min(fp[FP_ROUGH] * n ** (-1.0 / 6.0), 0.9)
+    a = math.sqrt(1.0 - h * h)
+    mx = (1.0 - a) * st[ST_X]
+    my = (1.0 - a) * st[ST_Y]
+    mu = (1.0 - a) * st[ST_VX]
+    mv = (1.0 - a) * st[ST_VY]
     cxx = st[ST_CXX] + 1e-12
     cxy = st[ST_CXY]
     cyy = st[ST_CYY] + 1e-12
@@ -288,20 +319,21 @@ def _roughen(px, py, vx, vy, n, zr, st, fp):
     l22 = math.sqrt(max(cyy - l21 * l21, 1e-12))
     svx = h * math.sqrt(st[ST_CVXX])
     svy = h * math.sqrt(st[ST_CVYY])
-    a = h * l11
-    b = h * l21
-    c = h * l22
+    j11 = h * l11
+    j21 = h * l21
+    j22 = h * l22
     for k in range(n):
         z1 = zr[4 * k]
         z2 = zr[4 * k + 1]
-        px[k] += a * z1
-        py[k] += b * z1 + c * z2
-        vx[k] += svx * zr[4 * k + 2]
-        vy[k] += svy * zr[4 * k + 3]
+        px[k] = a * px[k] + mx + j11 * z1
+        py[k] = a * py[k] + my + j21 * z1 + j22 * z2
+        m = mo[k]
+        vx[k] = m * (a * vx[k] + mu + svx * zr[4 * k + 2])
+        vy[k] = m * (a * vy[k] + mv + svy * zr[4 * k + 3])
 
 
 @njit(cache=True, nogil=True)
-def _pf_step(px, py, vx, vy, logw, n, dt, rs, fp,
+def _pf_step(px, py, vx, vy, mo, logw, n, dt, rs, fp,
              tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
              ll, w, work, idx, tmp, table, z, u, st):
     """One blink: predict by dt (skipped when dt <= 0), weight with the tempered likelihood,
@@ -317,14 +349,14 @@ def _pf_step(px, py, vx, vy, logw, n, dt, rs, fp,
     if dt > 0.0:
         _fill_normal(rs, z, 2 * n)
         _fill_uniform(rs, u, n)
-        _predict(px, py, vx, vy, n, dt, z, u, fp)
+        _predict(px, py, vx, vy, mo, n, dt, z, u, fp)
     _loglik(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
             work, ll)
     b = _temper(logw, ll, n, fp, w)
     _normalise_and_moments(px, py, vx, vy, logw, ll, n, b, w, st)
     if st[ST_ESS] < fp[FP_ESS_FRAC] * n:
         _fill_uniform(rs, u, 2)
-        n = _resample(px, py, vx, vy, logw, n, w, u[0], u[1], fp, idx, tmp, table, st)
+        n = _resample(px, py, vx, vy, mo, logw, n, w, u[0], u[1], fp, idx, tmp, table, st)
         _fill_normal(rs, z, 4 * n)
-        _roughen(px, py, vx, vy, n, z, st, fp)
+        _roughen(px, py, vx, vy, mo, n, z, st, fp)
     return n
