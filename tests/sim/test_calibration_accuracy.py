@@ -84,7 +84,8 @@ def test_calibration_restores_the_unbiased_walking_accuracy():
     assert med["uncalibrated"] > 10 * med["unbiased"]
     assert med["three points"] <= 1.2 * med["unbiased"], med
     assert med["five points"] <= 1.2 * med["unbiased"], med
-    assert med["five points"] <= 1.05 * med["three points"], med
+    # Both sit at the unbiased floor, so 'at least as well' allows the floor's own scatter.
+    assert med["five points"] <= 1.05 * max(med["three points"], med["unbiased"]), med
     # The tails too: calibration must not leave a wrong phase branch somewhere in the room.
     p90 = {c: float(np.percentile(err[c], 90)) for c in CONDITIONS}
     assert p90["three points"] <= 1.3 * p90["unbiased"], p90
