@@ -1,0 +1,141 @@
+"""Seeded accuracy evaluation of the filter in simulation (README, ``make demo``, tests, docs).
+
+A scenario is a trajectory family in a room with the paper's module on the wall y = 0: ``walk``
+(random waypoints, 1 m/s typical, 2 m/s peaks, abrupt starts, stops and turns), ``figure_eight``
+(a lemniscate at up to ~1.7 m/s) or ``static`` (a tag standing still at a random place). Every run
+has its own seed for the trajectory, the noise and the filter, so reports are reproducible.
+
+Errors are counted after convergence: from the first blink the filter reports ``tracking``. The
+convergence time of a run is the first blink whose fix is within 5 cm of the truth.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from .filter import FilterParams, TagFilter
+from .geometry import Setup, paper_setup
+from .model import HardwareBias
+from .sim.blinks import Impairments, simulate_track
+from .sim.trajectory import Path, figure_eight, static, walk
+
+SCENARIOS = ("walk", "figure_eight", "static")
+GROSS_ERROR_M = 0.20
+"""An error above 20 cm is a gross error (wrong peak or lost track), counted separately."""
+CONVERGED_M = 0.05
+"""A run has converged at its first fix within 5 cm."""
+
+
+@dataclass(frozen=True)
+class AccuracyReport:
+    """Errors in metres over all runs of one scenario and room; rates are fractions."""
+
+    scenario: str
+    room: tuple[float, float]
+    runs: int
+    updates: int
+    median_m: float
+    p90_m: float
+    max_m: float
+    gross_rate: float
+    converged_by_5: float
+    """Share of runs within 5 cm by their fifth blink."""
+    convergence_blinks_median: float
+    convergence_blinks_max: int
+    reseeds: int
+
+    def summary(self) -> str:
+        return (f"{self.scenario:<12} {self.room[0]:g}x{self.room[1]:g} m  runs {self.runs:>3}  "
+                f"updates {self.updates:>6}  median {self.median_m * 100:5.2f} cm  "
+                f"p90 {self.p90_m * 100:5.2f} cm  max {self.max_m * 100:6.1f} cm  "
+                f">20cm {self.gross_rate * 100:5.2f} %  within 5 cm by blink 5: "
+                f"{self.converged_by_5 * 100:5.1f} %  convergence median {self.convergence_blinks_median:g}"
+                f" max {self.convergence_blinks_max} blinks  reseeds {self.reseeds}")
+
+
+def scenario_path(scenario: str, setup: Setup, rng: np.random.Generator, duration_s: float) -> Path:
+    """A trajectory of ``scenario`` in the setup's room drawn from ``rng``."""
+    room = setup.room
+    w = room.max[0] - room.min[0]
+    d = room.max[1] - room.min[1]
+    if scenario == "walk":
+        return walk(room, rng, duration_s)
+    if scenario == "figure_eight":
+        cx = room.min[0] + w / 2 + rng.uniform(-0.1, 0.1) * w
+        cy = room.min[1] + 0.55 * d + rng.uniform(-0.05, 0.05) * d
+        size = (0.6 * w, 0.4 * d)
+        return figure_eight((cx, cy), size, rng.uniform(4.0, 6.0), duration_s)
+    if scenario == "static":
+        p = (room.min[0] + rng.uniform(0.1, 0.9) * w, room.min[1] + rng.uniform(0.17, 0.9) * d)
+        return static(p, duration_s)
+    raise ValueError(f"unknown scenario {scenario!r} (one of {', '.join(SCENARIOS)})")
+
+
+def run_once(setup: Setup, path: Path, seed: int, *, duration_s: float, rate_hz: float = 100.0,
+             params: FilterParams | None = None, bias: HardwareBias | None = None,
+             impair: Impairments = Impairments(), filter_bias: HardwareBias | None = None
+             ) -> tuple[np.ndarray, np.ndarray, TagFilter]:
+    """Simulate one run and filter it: per-blink errors (M,) m (NaN for predict-only blinks), the
+    per-blink 'tracking' flags (M,) and the filter. ``filter_bias`` defaults to the true ``bias``."""
+    rng = np.random.default_rng(seed)
+    meas, truth = simulate_track(setup, path, rng, rate_hz=rate_hz, duration_s=duration_s,
+                                 bias=bias, impair=impair)
+    f = TagFilter(setup, filter_bias if filter_bias is not None else bias, params, seed=seed)
+    err = np.full(len(meas), np.nan)
+    tracking = np.zeros(len(meas), dtype=bool)
+    for k, (m, tr) in enumerate(zip(meas, truth)):
+        fix = f.update(m)
+        if fix is not None:
+            err[k] = math.hypot(fix.x - tr[0], fix.y - tr[1])
+            tracking[k] = fix.state == "tracking"
+    return err, tracking, f
+
+
+def evaluate(scenario: str, room_size: tuple[float, float] = (3.0, 3.0),
+             seeds: Iterable[int] = range(4), *, duration_s: float = 10.0, rate_hz: float = 100.0,
+             params: FilterParams | None = None, bias: HardwareBias | None = None,
+             impair: Impairments = Impairments()) -> AccuracyReport:
+    """Run ``scenario`` once per seed in the paper's setup for ``room_size`` and pool the errors."""
+    setup = paper_setup(room_size)
+    pooled: list[np.ndarray] = []
+    conv: list[int] = []
+    reseeds = 0
+    seeds = list(seeds)
+    for seed in seeds:
+        rng = np.random.default_rng([seed, SCENARIOS.index(scenario) if scenario in SCENARIOS else 99])
+        path = scenario_path(scenario, setup, rng, duration_s)
+        err, tracking, f = run_once(setup, path, int(rng.integers(2**31)), duration_s=duration_s,
+                                    rate_hz=rate_hz, params=params, bias=bias, impair=impair)
+        first = int(np.argmax(tracking)) if tracking.any() else len(err)
+        pooled.append(err[first:][np.isfinite(err[first:])])
+        ok = np.flatnonzero(err < CONVERGED_M)
+        conv.append(int(ok[0]) + 1 if len(ok) else len(err) + 1)
+        reseeds += f.reseeds
+    e = np.concatenate(pooled) if pooled else np.zeros(0)
+    if len(e) == 0:
+        e = np.array([np.inf])
+    c = np.array(conv)
+    return AccuracyReport(scenario, (float(room_size[0]), float(room_size[1])), len(seeds), len(e),
+                          float(np.median(e)), float(np.percentile(e, 90)), float(np.max(e)),
+                          float(np.mean(e > GROSS_ERROR_M)), float(np.mean(c <= 5)),
+                          float(np.median(c)), int(np.max(c)), reseeds)
+
+
+def evaluate_all(rooms: Sequence[tuple[float, float]] = ((3.0, 3.0), (4.0, 3.0)),
+                 scenarios: Sequence[str] = SCENARIOS, seeds: Iterable[int] = range(4),
+                 **kwargs) -> list[AccuracyReport]:
+    """:func:`evaluate` for every room and scenario (same seeds)."""
+    seeds = list(seeds)
+    return [evaluate(s, r, seeds, **kwargs) for r in rooms for s in scenarios]
+
+
+def pooled(reports: Sequence[AccuracyReport], scenarios: Sequence[str]) -> dict[str, float]:
+    """Update-weighted mean of median, p90 and gross rate over reports of the given scenarios
+    (an approximation of the pooled figures, good enough for a summary line)."""
+    rs = [r for r in reports if r.scenario in scenarios]
+    n = sum(r.updates for r in rs)
+    return {k: sum(getattr(r, k) * r.updates for r in rs) / n for k in ("median_m", "p90_m", "gross_rate")}
