@@ -139,10 +139,11 @@ class MacConfig:
             return ConfigError(None, f"mac.{key}", msg)
 
         positive = ("sync_period_s", "slot_s", "silence_timeout_s", "assign_retry_s", "min_sync_gap_s",
-                    "drift_tolerance_s", "loss_window_s", "reslot_holdoff_s", "sync_lead_s", "tick_s")
-        for key in positive:
+                    "drift_tolerance_s", "loss_window_s", "sync_lead_s", "tick_s")
+        for key in positive + ("reslot_holdoff_s",):
             v = getattr(self, key)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not (v > 0 and math.isfinite(v)):
+            low_ok = v > 0 if key in positive else v >= 0
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not (low_ok and math.isfinite(v)):
                 raise bad(key, f"must be a positive number of seconds, got {v!r}")
         for key in ("superframe_slots", "assign_attempts", "confirm_blinks", "drift_blinks", "loss_min",
                     "reslot_lead_superframes"):
@@ -196,6 +197,8 @@ class _Tag:
     watch_after: float | None = None
     """Loop time after which its blinks are checked against the slot (its time reference is out)."""
     waiting_sync: bool = False
+    correcting: bool = False
+    """A re-slot is on its way and the tag is not watched again yet."""
     hold_until: float = -math.inf
     """Loop time at which a sent re-slot takes effect."""
     last_correction: float = -math.inf
@@ -247,6 +250,8 @@ class _Downlink:
     eui: str | None = None
     sent: Callable[[], None] | None = None
     """Called once the gateway has transmitted it."""
+    failed: Callable[[], None] | None = None
+    """Called when every attempt failed."""
 
 
 def eui_text(eui: int) -> str:
@@ -384,8 +389,10 @@ class MacController:
         tag.last_heard = now
         tag.blinks += 1
         if tag.watch_after is not None and now >= tag.watch_after:
-            self.monitor.expect(eui, tag.alloc.slot, tag.alloc.period_slots)
+            if not self.monitor.watching(eui):
+                self.monitor.expect(eui, tag.alloc.slot, tag.alloc.period_slots)
             tag.watch_after = None
+            tag.correcting = False
         for ev in self.monitor.observe(eui, seq, rx_time_s):
             self._event(tag, ev, now)
 
@@ -534,7 +541,7 @@ class MacController:
 
         def sent() -> None:
             t = self._tags.get(eui)
-            if t is not None:
+            if t is not None and t.watch_after is None and not self.monitor.watching(eui):
                 t.waiting_sync = True  # it blinks in its slot once the next sync gives it the time
             self.counters.assignments_sent += 1
 
@@ -546,6 +553,7 @@ class MacController:
         eui = tag.eui
         self.counters.reslots += 1
         tag.corrections += 1
+        tag.correcting = True
         self.monitor.forget(eui)
         tag.watch_after = None
 
@@ -563,7 +571,8 @@ class MacController:
                 t.waiting_sync = True
                 t.hold_until = self._host_time_of_superframe(t.epoch)
 
-        self._enqueue(_Downlink("reslot", build, eui=eui, sent=sent))
+        # Sent or not, watch it again after the next sync: still off means another correction.
+        self._enqueue(_Downlink("reslot", build, eui=eui, sent=sent, failed=sent))
         self._request_syncs(self._now(), self.config.join_sync_delays_s[:1])
 
     def _send_leave(self, short_id: int, reason: int) -> None:
@@ -599,14 +608,17 @@ class MacController:
             self._send_reslot(tag)
             return
         # Losing blinks: who is off? Correct the offender; if everyone keeps time, move the victim.
+        # A tag whose correction is still on its way (sent, not yet watched again) is the likely
+        # offender too: give that correction time before moving anyone.
+        tol = self.config.drift_tolerance_s
+        pending = any(t is not tag and t.correcting for t in self._tags.values())
         offenders = [t for t in self._tags.values() if t is not tag
-                     and (r := self.monitor.residual_s(t.eui)) is not None
-                     and abs(r) > self.config.drift_tolerance_s
+                     and (r := self.monitor.residual_s(t.eui)) is not None and abs(r) > tol
                      and now - t.last_correction >= self.config.reslot_holdoff_s]
-        if abs(ev.residual_s) > self.config.drift_tolerance_s:
+        if abs(ev.residual_s) > tol:
             offenders.append(tag)
         tag.last_correction = now
-        if offenders:
+        if offenders or pending:
             for t in offenders:
                 t.last_correction = now
                 self._send_reslot(t)
@@ -646,6 +658,8 @@ class MacController:
                 self._queue.put_nowait(d)
             else:
                 self.counters.downlink_failures += 1
+                if d.failed is not None:
+                    d.failed()
 
     async def _transmit(self, packet: bytes, at_us: int | None, kind: str) -> Any:
         try:

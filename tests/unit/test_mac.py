@@ -1,0 +1,389 @@
+"""The MAC controller against an in-memory gateway: joins, syncs, corrections, timeouts, the API."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from dataclasses import dataclass
+
+import pytest
+
+from xrloc_core.errors import ConfigError
+from xrloc_core.wire.gateway import TxStatus
+from xrloc_core.wire.mac import JoinRequest, Leave, LeaveReason, Reslot, SlotAssignment, TimeSync, decode_mac
+
+from server.mac import CapacityError, MacConfig, MacController, TagAssignment, config_from_options
+
+EUI0 = 0x70B3D5499A1C0000
+SLOT_S = 1e-3
+
+
+@dataclass
+class Tx:
+    msg: object
+    at_us: int | None
+
+
+@dataclass
+class Rx:
+    packet: bytes
+    gateway_time_us: int = 0
+    rssi_dbm: float = -60.0
+    snr_db: float = 9.0
+    host_time_s: float = 0.0
+
+
+class FakeGateway:
+    """The GatewayClient surface the controller uses; records what it is asked to send."""
+
+    def __init__(self, *, offset_us: int = 5_000_000_000) -> None:
+        self.on_packet = None
+        self.sent: list[Tx] = []
+        self.offset_us = offset_us
+        self.ready = True
+        self.fail_next = 0
+        self.started = False
+
+    async def start(self) -> None:
+        self.started = True
+
+    async def stop(self) -> None:
+        self.started = False
+
+    def gateway_time_us(self, host_s=None):
+        return self.offset_us + int(time.monotonic() * 1e6)
+
+    def earliest_start_us(self, at_us, n_bytes):
+        return at_us
+
+    async def transmit(self, packet, *, at_us=None):
+        await asyncio.sleep(0)
+        if self.fail_next and at_us is not None:  # fail timed transmissions (syncs) only
+            self.fail_next -= 1
+
+            @dataclass
+            class R:
+                status: TxStatus = TxStatus.BUSY
+                t_us: int = 0
+            return R()
+        self.sent.append(Tx(decode_mac(packet), at_us))
+
+        @dataclass
+        class Ok:
+            status: TxStatus = TxStatus.SENT
+            t_us: int = at_us or self.gateway_time_us()
+        return Ok()
+
+    def status(self):
+        return {"fake": True}
+
+    # helpers for the tests
+    def of(self, kind):
+        return [t.msg for t in self.sent if isinstance(t.msg, kind)]
+
+    def join(self, eui: int, rate_hz: float = 100.0) -> None:
+        self.on_packet(Rx(JoinRequest(eui, rate_hz, 3000).encode()))
+
+
+FAST = dict(sync_period_s=0.5, silence_timeout_s=0.3, assign_retry_s=0.05, assign_attempts=5,
+            join_sync_delays_s=(0.02, 0.2), min_sync_gap_s=0.01, reslot_holdoff_s=0.0, tick_s=0.01,
+            sync_lead_s=0.01)
+
+
+async def until(cond, timeout_s: float = 3.0) -> None:
+    """Wait (polling) until ``cond()`` holds; fails the test after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError("condition not reached")
+        await asyncio.sleep(0.005)
+
+
+class Blinks:
+    """Receiver-time blinks of scheduled tags: slot centres on a receiver clock with an offset."""
+
+    def __init__(self, mac: MacController, rx_offset_s: float = 7.77) -> None:
+        self.mac = mac
+        self.k: dict[int, int] = {}
+        self.rx_offset_s = rx_offset_s
+        self.frame = 0
+
+    def superframe(self, *, shift_s: dict[int, float] | None = None, skip=lambda sid, k: False) -> None:
+        """One superframe (1 s of receiver time) of blinks of every assigned tag, time-ordered."""
+        out = []
+        for a in self.assignments():
+            for n in range(a.slot, 1000, a.period_slots):
+                t = self.rx_offset_s + self.frame + (n + 0.5) * SLOT_S + (shift_s or {}).get(a.short_id, 0.0)
+                out.append((t, a.short_id))
+        for t, sid in sorted(out):
+            k = self.k.get(sid, 0)
+            self.k[sid] = k + 1
+            if not skip(sid, k):
+                self.mac.observe_blink(sid, k % 256, t)
+        self.frame += 1
+
+    def assignments(self) -> list[TagAssignment]:
+        return [a for e in list(self.mac.status()["tags"]) if (a := self.mac.assignment(e)) is not None]
+
+
+@pytest.fixture
+async def mac():
+    gw = FakeGateway()
+    events = {"assigned": [], "removed": []}
+    allowed = {"deny": set()}
+    m = MacController(gw, MacConfig(**FAST), on_assignment=events["assigned"].append,
+                      on_removed=events["removed"].append, allow_join=lambda e: e not in allowed["deny"])
+    m.events = events
+    m.deny = allowed["deny"]
+    await m.start()
+    yield m
+    await m.stop()
+
+
+def eui(i: int) -> str:
+    return f"{EUI0 + i:016x}"
+
+
+async def test_join_assigns_a_slot_and_repeats_until_heard(mac):
+    gw = mac.gateway
+    gw.join(EUI0 + 1, 100.0)
+    await until(lambda: len(gw.of(SlotAssignment)) >= 3)  # repeated: the tag has not blinked yet
+    a = gw.of(SlotAssignment)[0]
+    assert a.eui == EUI0 + 1 and a.period_slots == 10 and 1 <= a.short_id <= 254
+    assert mac.eui_for(a.short_id) == eui(1)
+    assert mac.events["assigned"] == [TagAssignment(eui(1), a.short_id, a.slot_offset, 10, 100.0, a.epoch)]
+    await until(lambda: gw.of(TimeSync))  # the tag needs a time reference to use its slot
+    b = Blinks(mac)
+    for _ in range(100):
+        b.superframe()
+        if mac.status()["tags"][eui(1)]["state"] == "active":
+            break
+        await asyncio.sleep(0.02)
+    assert mac.status()["tags"][eui(1)]["state"] == "active"
+    n = len(gw.of(SlotAssignment))
+    await asyncio.sleep(0.2)
+    assert len(gw.of(SlotAssignment)) == n  # heard in its slot: no more repeats
+
+
+async def test_repeats_stop_after_the_attempts(mac):
+    gw = mac.gateway
+    gw.join(EUI0 + 2)
+    await until(lambda: len(gw.of(SlotAssignment)) == 5)
+    await asyncio.sleep(0.3)
+    assert len(gw.of(SlotAssignment)) == 5
+    gw.join(EUI0 + 2)  # asks again: starts over with the same slot
+    await until(lambda: len(gw.of(SlotAssignment)) >= 6)
+    assert len({(m.short_id, m.slot_offset) for m in gw.of(SlotAssignment)}) == 1
+
+
+async def test_ten_tags_at_100_hz_get_distinct_slots_and_the_eleventh_is_refused(mac):
+    gw = mac.gateway
+    for i in range(11):
+        gw.join(EUI0 + i, 100.0)
+    await until(lambda: len({m.eui for m in gw.of(SlotAssignment)}) == 10)
+    await asyncio.sleep(0.05)
+    msgs = {m.eui: m for m in gw.of(SlotAssignment)}
+    assert EUI0 + 10 not in msgs
+    assert sorted(m.slot_offset for m in msgs.values()) == list(range(10))
+    assert len({m.short_id for m in msgs.values()}) == 10
+    st = mac.status()
+    assert st["counters"]["joins_refused"] >= 1 and st["occupancy"]["free_slots"] == 0
+    with pytest.raises(CapacityError) as err:
+        mac.add_tag(eui(20), 1.0)
+    assert err.value.free_slots == 0 and "0 of 1000 slots are free" in str(err.value)
+
+
+async def test_join_policy_and_malformed_uplinks(mac):
+    gw = mac.gateway
+    mac.deny.add(eui(3))
+    gw.join(EUI0 + 3)
+    gw.on_packet(Rx(b"\x01\x02garbage"))
+    packet = JoinRequest(EUI0 + 4, 10.0, 3000).encode()
+    gw.on_packet(Rx(packet[:-1] + bytes([packet[-1] ^ 1])))  # CRC broken
+    gw.on_packet(Rx(TimeSync(1, 1).encode()))  # a downlink type heard as an uplink
+    await asyncio.sleep(0.05)
+    c = mac.status()["counters"]
+    assert c["joins_rejected"] == 1 and c["uplink_errors"] == 3 and c["uplinks"] == 4
+    assert gw.of(SlotAssignment) == [] and mac.status()["tags"] == {}
+
+
+async def test_syncs_carry_their_own_air_time_and_superframe(mac):
+    gw = mac.gateway
+    await until(lambda: len(gw.of(TimeSync)) >= 2, timeout_s=2.0)  # start-up sync + one period
+    for tx in (t for t in gw.sent if isinstance(t.msg, TimeSync)):
+        assert tx.msg.gateway_time_us == tx.at_us
+        assert tx.msg.superframe == tx.at_us // 1_000_000
+        assert tx.msg.slot_us == 1000 and tx.msg.slots_per_superframe == 1000
+    assert mac.status()["last_sync"]["superframe"] == gw.of(TimeSync)[-1].superframe
+
+
+async def test_a_failed_sync_is_retried_and_counted(mac):
+    gw = mac.gateway
+    await until(lambda: gw.of(TimeSync))
+    gw.fail_next = 1
+    n = len(gw.of(TimeSync))
+    gw.join(EUI0 + 5)  # asks for extra syncs; the first attempt fails
+    await until(lambda: len(gw.of(TimeSync)) > n)
+    assert mac.gateway.fail_next == 0 and mac.status()["counters"]["sync_failures"] == 1
+
+
+async def joined(mac, n, rate=100.0):
+    gw = mac.gateway
+    for i in range(n):
+        gw.join(EUI0 + 100 + i, rate)
+    await until(lambda: len({m.eui for m in gw.of(SlotAssignment)}) == n)
+    b = Blinks(mac)
+    # The tags blink in their slots once the controller has sent them a sync after their assignment.
+    for _ in range(100):
+        b.superframe()
+        if all(t["state"] == "active" for t in mac.status()["tags"].values()):
+            break
+        await asyncio.sleep(0.02)
+    assert all(t["state"] == "active" for t in mac.status()["tags"].values())
+    assert mac.status()["counters"]["reslots"] == 0
+    return b
+
+
+async def test_a_tag_drifting_out_of_its_slot_is_corrected(mac):
+    b = await joined(mac, 4)
+    victim = b.assignments()[2]
+    before = len(mac.gateway.of(Reslot))
+    b.superframe(shift_s={victim.short_id: 0.35e-3})
+    fixes = mac.gateway.of(Reslot)[before:]
+    await until(lambda: len(mac.gateway.of(Reslot)) > before)
+    fixes = mac.gateway.of(Reslot)[before:]
+    assert {f.short_id for f in fixes} == {victim.short_id}
+    assert (fixes[0].slot_offset, fixes[0].period_slots) == (victim.slot, victim.period_slots)  # same slot
+    assert mac.status()["counters"]["drift_events"] >= 1
+    assert mac.status()["tags"][victim.eui]["corrections"] >= 1
+
+
+async def test_a_tag_losing_blinks_while_all_keep_time_is_moved(mac):
+    b = await joined(mac, 3)
+    victim = b.assignments()[0]
+    n_assigned = len(mac.events["assigned"])
+    for _ in range(3):
+        b.superframe(skip=lambda sid, k: sid == victim.short_id and k % 2 == 0)
+    await until(lambda: mac.gateway.of(Reslot))
+    r = mac.gateway.of(Reslot)[-1]
+    assert r.short_id == victim.short_id and r.slot_offset != victim.slot
+    new = mac.assignment(victim.eui)
+    assert new.slot == r.slot_offset and new.epoch == r.effective
+    assert mac.events["assigned"][n_assigned:] == [new]
+    slots = [a.slot for a in b.assignments()]
+    assert len(set(slots)) == len(slots)
+
+
+async def test_the_drifting_tag_not_its_victim_is_corrected_on_collisions(mac):
+    b = await joined(mac, 4)
+    tags = sorted(b.assignments(), key=lambda a: a.slot)
+    offender, victim = tags[1], tags[0]
+    # The offender keeps slipping; the victim loses blinks to it.
+    b.superframe(shift_s={offender.short_id: 0.3e-3}, skip=lambda sid, k: sid == victim.short_id and k % 2 == 0)
+    await until(lambda: mac.gateway.of(Reslot))
+    assert offender.short_id in {r.short_id for r in mac.gateway.of(Reslot)}
+    assert mac.assignment(victim.eui).slot == victim.slot  # the victim keeps its slot
+
+
+async def test_a_silent_tag_times_out(mac):
+    b = await joined(mac, 2)
+    quiet, loud = b.assignments()
+    deadline = time.monotonic() + 0.6
+    while time.monotonic() < deadline:
+        mac.observe_blink(loud.short_id, 0, 1e6 + time.monotonic())
+        await asyncio.sleep(0.02)
+    assert mac.events["removed"] == [quiet.eui]
+    assert mac.eui_for(quiet.short_id) is None and mac.assignment(loud.eui) is not None
+    leave = mac.gateway.of(Leave)
+    assert leave and leave[-1].short_id == quiet.short_id and leave[-1].reason == LeaveReason.TIMEOUT
+    assert mac.status()["occupancy"]["used_slots"] == 100
+
+
+async def test_remove_tag_sends_leave_and_frees_slots(mac):
+    b = await joined(mac, 2)
+    gone = b.assignments()[0]
+    mac.remove_tag(gone.eui)
+    await until(lambda: mac.gateway.of(Leave))
+    assert mac.gateway.of(Leave)[-1] == Leave(gone.short_id, LeaveReason.EVICTED)
+    assert mac.eui_for(gone.short_id) is None and mac.status()["occupancy"]["used_slots"] == 100
+    assert mac.events["removed"] == []  # the caller asked for it
+    mac.remove_tag(gone.eui)  # unknown now: nothing happens
+
+
+async def test_a_tag_asking_to_leave_is_removed(mac):
+    b = await joined(mac, 1)
+    a = b.assignments()[0]
+    mac.gateway.on_packet(Rx(Leave(a.short_id, LeaveReason.TAG_REQUEST).encode()))
+    assert mac.events["removed"] == [a.eui] and mac.eui_for(a.short_id) is None
+
+
+async def test_set_rate_reslots_and_keeps_the_old_slot_when_full(mac):
+    b = await joined(mac, 2, rate=10.0)
+    a = b.assignments()[0]
+    new = mac.set_rate(a.eui, 100.0)
+    assert new.period_slots == 10 and new.rate_hz == 100.0
+    await until(lambda: mac.gateway.of(Reslot))
+    assert mac.gateway.of(Reslot)[-1].period_slots == 10
+    for i in range(8):
+        mac.add_tag(eui(50 + i), 100.0)
+    with pytest.raises(CapacityError):
+        mac.set_rate(a.eui, 500.0)
+    assert mac.assignment(a.eui) == new
+    with pytest.raises(KeyError):
+        mac.set_rate(eui(999), 1.0)
+
+
+async def test_registered_tag_gets_its_reserved_slot_on_join(mac):
+    reserved = mac.add_tag(eui(7), 50.0)
+    assert reserved.rate_hz == 50.0 and reserved.period_slots == 20
+    assert mac.add_tag(eui(7), 50.0) == reserved  # idempotent
+    assert mac.gateway.of(SlotAssignment) == []  # nobody to tell yet
+    mac.gateway.join(EUI0 + 7, 100.0)
+    await until(lambda: mac.gateway.of(SlotAssignment))
+    m = mac.gateway.of(SlotAssignment)[0]
+    assert (m.short_id, m.slot_offset, m.period_slots) == (reserved.short_id, reserved.slot, 20)
+    assert mac.events["assigned"] == []  # the daemon already has it from add_tag
+
+
+async def test_restore_keeps_assignments_and_skips_clashes():
+    gw = FakeGateway()
+    assigned = []
+    m = MacController(gw, MacConfig(**FAST), on_assignment=assigned.append, on_removed=None, allow_join=None)
+    saved = [TagAssignment(eui(1), 5, 3, 10, 100.0, 42), TagAssignment(eui(2), 6, 15, 20, 50.0, 42),
+             TagAssignment(eui(3), 5, 4, 10, 100.0, 42)]  # short id 5 twice: skipped
+    m.restore(saved)
+    assert m.assignment(eui(1)) == saved[0] and m.eui_for(6) == eui(2) and m.assignment(eui(3)) is None
+    assert assigned == []
+    assert m.add_tag(eui(4), 100.0).slot not in (3, 5)
+
+
+@pytest.mark.parametrize("key, value", [("sync_period_s", 0), ("sync_period_s", -1.0), ("join", "closed"),
+                                        ("drift_tolerance_s", 0.6e-3), ("superframe_slots", 0),
+                                        ("loss_threshold", 1.5), ("join_sync_delays_s", (-1.0,))])
+def test_bad_config_names_the_key(key, value):
+    with pytest.raises(ConfigError) as err:
+        MacConfig(**{key: value})
+    assert err.value.key == f"mac.{key}"
+
+
+def test_config_from_the_mac_table():
+    cfg = config_from_options({"sync_period_s": 30.0, "join_sync_delays_s": [0.5, 5.0]}, join="registered")
+    assert cfg.sync_period_s == 30.0 and cfg.join_sync_delays_s == (0.5, 5.0) and cfg.join == "registered"
+    with pytest.raises(ConfigError):
+        config_from_options({"sync_period": 30.0})
+
+
+async def test_registered_join_policy_without_callback():
+    gw = FakeGateway()
+    m = MacController(gw, MacConfig(**{**FAST, "join": "registered"}), on_assignment=None, on_removed=None,
+                      allow_join=None)
+    await m.start()
+    try:
+        gw.join(EUI0 + 1)
+        m.add_tag(eui(2), 10.0)
+        gw.join(EUI0 + 2)
+        await until(lambda: gw.of(SlotAssignment))
+        assert {x.eui for x in gw.of(SlotAssignment)} == {EUI0 + 2}
+        assert m.status()["counters"]["joins_rejected"] == 1
+    finally:
+        await m.stop()
