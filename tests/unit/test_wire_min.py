@@ -138,6 +138,10 @@ def test_pending_buffer_is_bounded():
 
 # ---- property tests -------------------------------------------------------------------------
 
+# bytes that matter to the framing, so that random data hits stuffing and header edge cases
+tricky = st.lists(st.sampled_from([0xAA, 0xAA, 0x55, 0x00, 0x80, 0x81, 0xFE, 0xFF, 0x03]),
+                  max_size=40).map(bytes)
+
 ids = st.integers(0, 0xFF).filter(lambda i: i != 0xAA)
 
 
@@ -152,9 +156,11 @@ def frames(draw):
 
 @st.composite
 def junk(draw, valid):
-    kind = draw(st.sampled_from(["random", "aa", "truncated", "flipped"]))
+    kind = draw(st.sampled_from(["random", "tricky", "aa", "truncated", "flipped"]))
     if kind == "random":
         return draw(st.binary(min_size=1, max_size=30))
+    if kind == "tricky":
+        return draw(tricky) + b"\x00"
     if kind == "aa":
         return b"\xaa" * draw(st.integers(1, 6)) + draw(st.binary(max_size=3))
     wire = encode_frame(valid.min_id, valid.payload, valid.seq)
@@ -213,3 +219,16 @@ def test_decoder_never_raises_on_random_bytes(data, cuts):
     after = encode_frame(1, b"tail")
     # whatever came before, a frame after a non-0xAA byte is decoded
     assert MinFrame(1, b"tail") in d.feed(b"\x00" + after)
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(streams(), tricky | st.binary(max_size=40), st.lists(st.integers(0, 10_000), max_size=8),
+       st.sampled_from([255, 5]))
+def test_fast_decoder_agrees_with_the_per_byte_reference(items, tail, cuts, max_payload):
+    from xrloc_core.wire.min import ReferenceMinDecoder
+    data = b"".join(b for _, b in items) + tail
+    fast, ref = MinDecoder(max_payload), ReferenceMinDecoder(max_payload)
+    got = [f for c in _chunked(data, cuts) for f in fast.feed(c)]
+    assert got == ref.feed(data)
+    assert fast.stats.frames == ref.stats.frames
+    assert fast.stats.acks == ref.stats.acks and fast.stats.resets == ref.stats.resets

@@ -217,8 +217,8 @@ class MinDecoder:
                 continue
             if ln > max_len:
                 st.bad_length += 1
-                st.bytes_skipped += 3 + hl + 1
-                pos = s + hl + 1
+                pos = _before_aa_run(buf, s, s + hl + 1)  # a 0xAA length byte may open a header
+                st.bytes_skipped += pos - h
                 continue
             if e >= n:
                 break
@@ -289,8 +289,9 @@ class MinDecoder:
                     ln = body[hl]
                     if ln > self.max_payload:
                         st.bad_length += 1
-                        st.bytes_skipped += 3 + (i - s)
-                        return i
+                        j = _before_aa_run(buf, s, i)
+                        st.bytes_skipped += 3 + (j - s)
+                        return j
                     need = hl + 1 + ln + 4
             elif len(body) == need:
                 break
@@ -312,8 +313,9 @@ class MinDecoder:
             return -1
         if buf[i] != EOF_BYTE:
             st.bad_eof += 1
-            st.bytes_skipped += 3 + (i - s)
-            return i
+            j = _before_aa_run(buf, s, i)  # a cut-off frame's last 0xAA may open the next header
+            st.bytes_skipped += 3 + (j - s)
+            return j
         raw = bytes(body)
         if zlib.crc32(raw[:-4]) != int.from_bytes(raw[-4:], "big"):
             st.crc_errors += 1
@@ -322,3 +324,103 @@ class MinDecoder:
         hl = 2 if raw[0] & 0x80 else 1
         self._deliver(out, raw[0], raw[hl + 1:-4], raw[1] if hl == 2 else None)
         return i + 1
+
+
+def _before_aa_run(buf: bytes, s: int, i: int) -> int:
+    """Start of the run of 0xAA ending just before ``i`` (not before ``s``)."""
+    while i > s and buf[i - 1] == HEADER_BYTE:
+        i -= 1
+    return i
+
+
+_SEARCH, _ID, _SEQ, _LEN, _PAYLOAD, _CRC, _EOF = range(7)
+
+
+class ReferenceMinDecoder:
+    """The obvious per-byte state machine for the same framing rules as :class:`MinDecoder`.
+
+    Slow (a Python branch per byte); it is the reference the fast decoder is tested against and the
+    baseline of ``xrloc bench wire``. Counts ``frames``, ``crc_errors``, ``bad_length``, ``bad_eof``,
+    ``bad_stuffing`` and ``aborted`` in :attr:`stats` like the fast decoder.
+    """
+
+    def __init__(self, max_payload: int = MAX_PAYLOAD_B) -> None:
+        self.max_payload = max_payload
+        self.stats = MinStats()
+        self._state = _SEARCH
+        self._run = 0
+        self._id = 0
+        self._seq: int | None = None
+        self._len = 0
+        self._body = bytearray()
+        self._crc = bytearray()
+
+    def feed(self, data: bytes) -> list[MinFrame]:
+        out: list[MinFrame] = []
+        self.stats.bytes_in += len(data)
+        for b in bytes(data):
+            self._byte(b, out)
+        return out
+
+    def _byte(self, b: int, out: list[MinFrame]) -> None:
+        st = self.stats
+        state = self._state
+        if self._run == 2:
+            self._run = 0
+            if b == HEADER_BYTE:
+                if state not in (_SEARCH, _ID):
+                    st.aborted += 1
+                self._state = _ID
+                return
+            if b == STUFF_BYTE:
+                return
+            if state not in (_SEARCH, _ID):
+                st.bad_stuffing += 1
+            self._state = _SEARCH
+            return
+        self._run = self._run + 1 if b == HEADER_BYTE else 0
+        if state == _SEARCH:
+            return
+        if state == _ID:
+            if b == HEADER_BYTE:  # a longer 0xAA run: still the header
+                self._run = 0
+                return
+            self._id = b
+            self._seq = None
+            self._body = bytearray((b,))
+            self._crc = bytearray()
+            self._state = _SEQ if b & TRANSPORT_BIT else _LEN
+        elif state == _SEQ:
+            self._seq = b
+            self._body.append(b)
+            self._state = _LEN
+        elif state == _LEN:
+            self._len = b
+            self._body.append(b)
+            if b > self.max_payload:
+                st.bad_length += 1
+                self._state = _SEARCH
+            else:
+                self._state = _PAYLOAD if b else _CRC
+        elif state == _PAYLOAD:
+            self._body.append(b)
+            if len(self._body) == self._len + (3 if self._seq is not None else 2):
+                self._state = _CRC
+        elif state == _CRC:
+            self._crc.append(b)
+            if len(self._crc) == 4:
+                self._state = _EOF
+        else:  # _EOF
+            self._state = _SEARCH
+            if b != EOF_BYTE:
+                st.bad_eof += 1
+            elif zlib.crc32(self._body) != int.from_bytes(self._crc, "big"):
+                st.crc_errors += 1
+            else:
+                st.frames += 1
+                if self._id == ACK_ID:
+                    st.acks += 1
+                elif self._id == RESET_ID:
+                    st.resets += 1
+                hl = 2 if self._seq is not None else 1
+                out.append(MinFrame(self._id, bytes(self._body[hl + 1:]), self._seq))
