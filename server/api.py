@@ -230,7 +230,7 @@ def create_app(daemon: "Daemon") -> FastAPI:
         await ws.send_text(daemon.hello_text(truth=want_truth))
         daemon.hub.add(client)
         cid = daemon.next_client_id()
-        sender = daemon.tasks.spawn(f"ws{cid}:send", client.run())
+        sender = daemon.tasks.spawn(f"ws{cid}:send", _send(client))
         receiver = daemon.tasks.spawn(f"ws{cid}:recv", _drain(ws))
         try:
             await asyncio.wait({sender, receiver}, return_when=asyncio.FIRST_COMPLETED)
@@ -252,6 +252,14 @@ def create_app(daemon: "Daemon") -> FastAPI:
             return RedirectResponse("/docs")
 
     return app
+
+
+async def _send(client: Client) -> None:
+    """Run a client's sender until its connection goes away (a normal end, not an error)."""
+    try:
+        await client.run()
+    except (WebSocketDisconnect, RuntimeError, OSError) as exc:
+        log.debug("stream client %s gone: %r", client.peer, exc)
 
 
 async def _drain(ws: WebSocket) -> None:

@@ -176,13 +176,16 @@ def _port(table: Any, path: str | None, prefix: str, default_baud: int) -> PortC
     return PortConfig(port, baud)
 
 
-def _mac_option_names() -> set[str] | None:
-    """Fields of the MAC controller's ``MacConfig`` when that module is present, else ``None``."""
+def _check_mac(options: Mapping[str, Any], join: str, path: str | None) -> None:
+    """Let the MAC controller validate its own keys; its errors get this file's path."""
+    from server.mac import config_from_options
+
     try:
-        from server.mac import MacConfig
-    except ImportError:
-        return None
-    return {f.name for f in dataclasses.fields(MacConfig)}
+        config_from_options(dict(options), join)
+    except ConfigError as exc:
+        raise ConfigError(path, exc.key, exc.reason) from None
+    except TypeError as exc:
+        raise ConfigError(path, "mac", f"invalid value: {exc}") from None
 
 
 def config_from_mapping(doc: Mapping[str, Any], path: str | None = None,
@@ -237,11 +240,9 @@ def config_from_mapping(doc: Mapping[str, Any], path: str | None = None,
     mac_t = _table(doc, "mac", path)
     join = _choice(mac_t.get("join", "open"), path, "mac.join", ("open", "registered"))
     options = {k: v for k, v in mac_t.items() if k != "join"}
-    allowed = _mac_option_names()
-    if allowed is not None:
-        _unknown(options, allowed, "mac", path)
     if "sync_period_s" in options:
         _float(options["sync_period_s"], path, "mac.sync_period_s", 1.0, 3600.0)
+    _check_mac(options, join, path)
 
     cal = _table(doc, "calibration", path)
     _unknown(cal, {"file"}, "calibration", path)

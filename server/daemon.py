@@ -102,6 +102,7 @@ class Daemon:
         self._assign = {a.eui: a for a in await self._db(self.store.assignments)}
         self.bias = await self._load_bias()
         self._build_pipeline()
+        await asyncio.to_thread(self._warm_up)
         self.tasks.spawn("loop-lag", self.lag.run())
         if cfg.gateway is not None:
             await self._start_mac()
@@ -122,11 +123,10 @@ class Daemon:
         await self.tasks.close()
         self._web = None
         if self.mac is not None:
-            with contextlib.suppress(Exception):
-                await self.mac.stop()
-        if self.gateway is not None:
-            with contextlib.suppress(Exception):
-                await self.gateway.stop()
+            try:
+                await self.mac.stop()  # stops the gateway client too
+            except Exception as exc:
+                log.error("MAC did not stop cleanly: %s", exc, exc_info=exc)
         if self.pipeline is not None:
             self.pipeline.close()
         if self.store is not None:
@@ -165,6 +165,24 @@ class Daemon:
 
         seed = None if self._seed is None else (self._seed * 1_000_003 + hash(tag) % 1_000_003)
         return TagFilter(self.config.setup, bias=self.bias, seed=seed, tag=tag)
+
+    def _warm_up(self) -> None:
+        """Compile (or load from the numba cache) the filter kernels before the first real blink,
+        so that the first fix does not stall the event loop for seconds."""
+        import numpy as np
+
+        from xrloc_core.measurement import Measurement
+        from xrloc_core.model import expected_phase, expected_toa
+
+        s = self.config.setup
+        p = np.array([[(s.room.min[0] + s.room.max[0]) / 2, (s.room.min[1] + s.room.max[1]) / 2, s.room.tag_z]])
+        toa = expected_toa(p, s.array.antennas, self.bias)[0]
+        ph = expected_phase(p, s.array.antennas, s.array.wavelength_m, self.bias)[0]
+        t0 = time.perf_counter()
+        f = self._make_filter("warm-up")
+        for k in range(3):
+            f.update(Measurement("warm-up", k, 0.01 * k, toa + 0.01 * k, ph))
+        log.info("filter kernels ready in %.2f s", time.perf_counter() - t0)
 
     def _build_pipeline(self) -> None:
         from xrloc_core.wire import dw1000
@@ -207,7 +225,8 @@ class Daemon:
 
     def _observe(self, m: Any) -> None:
         if self.mac is not None:
-            self.mac.observe_blink(int(m.tag), m.seq & 0xFF, m.extra["arrival_s"])
+            # the slot monitor works on the receivers' time base (m.t), not the host clock
+            self.mac.observe_blink(int(m.tag), m.seq, m.t)
 
     def _start_receivers(self) -> None:
         from xrloc_core.wire.min import MinDecoder
@@ -231,11 +250,11 @@ class Daemon:
 
     async def _start_mac(self) -> None:
         from .gateway import GatewayClient
-        from .mac import MacConfig, MacController, TagAssignment
+        from .mac import MacController, TagAssignment, config_from_options
 
         cfg = self.config
         self.gateway = GatewayClient(cfg.gateway.port, baudrate=cfg.gateway.baudrate)
-        self.mac = MacController(self.gateway, MacConfig(**dict(cfg.mac.options)),
+        self.mac = MacController(self.gateway, config_from_options(dict(cfg.mac.options), cfg.mac.join),
                                  on_assignment=self._assignment_changed, on_removed=self._tag_removed,
                                  allow_join=self._allow_join)
         restore = []
@@ -244,8 +263,7 @@ class Daemon:
             if rec is not None and rec.enabled:
                 restore.append(TagAssignment(a.eui, a.short_id, a.slot, a.period_slots, a.rate_hz, a.epoch))
         self.mac.restore(restore)
-        await self.gateway.start()
-        await self.mac.start()
+        await self.mac.start()  # starts the gateway client too
 
     async def _start_web(self) -> None:
         import uvicorn

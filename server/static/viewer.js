@@ -21,16 +21,17 @@ const $ = (id) => document.getElementById(id);
 const canvas = $("room");
 const ctx = canvas.getContext("2d");
 
-function colorFor(id) {
-  let h = 0;
-  for (const ch of id) h = (h * 31 + ch.charCodeAt(0)) >>> 0;
-  return `hsl(${h % 360}, 75%, 60%)`;
+let colorsUsed = 0;
+function nextColor() {
+  // golden-angle hue steps keep any number of tags apart on the colour wheel
+  const hue = (colorsUsed++ * 137.508 + 200) % 360;
+  return `hsl(${hue.toFixed(0)}, 75%, 60%)`;
 }
 
 function tagEntry(id) {
   let t = state.tags.get(id);
   if (!t) {
-    t = { fix: null, trail: [], truth: null, color: colorFor(id), lastSeen: 0, err: null };
+    t = { fix: null, trail: [], truth: null, color: nextColor(), lastSeen: 0, err: null };
     state.tags.set(id, t);
   }
   return t;

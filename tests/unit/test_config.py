@@ -46,6 +46,8 @@ def test_config_is_frozen(tmp_path):
     ("[server]\nbogus = 1\n", "server.bogus"),
     ('[mac]\njoin = "closed"\n', "mac.join"),
     ("[mac]\nsync_period_s = -1.0\n", "mac.sync_period_s"),
+    ("[mac]\nbogus_s = 1.0\n", "mac.bogus_s"),
+    ("[mac]\nconfirm_blinks = 0\n", "mac.confirm_blinks"),
     ("[assembly]\ntimeout_s = 0\n", "assembly.timeout_s"),
     ("[gateway]\nbaudrate = 9600\n", "gateway.port"),
     ('[gateway]\nport = "/dev/ttyRX2"\n', "gateway.port"),

@@ -1,0 +1,116 @@
+"""The viewer in a real headless Chromium: it loads from the daemon, connects to the stream and
+draws the tags. The page exposes its counters in the side panel; we read them over the DevTools
+protocol instead of sleeping and hoping."""
+
+import asyncio
+import json
+import os
+import shutil
+import subprocess
+
+import httpx
+import pytest
+import websockets
+
+from server.daemon import Daemon
+from tests.conftest import daemon_config
+from tests.integration.test_daemon_api import Feeder
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+
+
+class Browser:
+    """Headless Chromium driven over its DevTools WebSocket (Runtime.evaluate only)."""
+
+    def __init__(self, profile: str) -> None:
+        self.profile = profile
+        self.proc: subprocess.Popen | None = None
+        self.ws = None
+        self._id = 0
+
+    async def open(self, url: str) -> None:
+        self.proc = subprocess.Popen(
+            [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+             "--no-first-run", f"--user-data-dir={self.profile}", "--remote-debugging-port=0",
+             "--window-size=1200,800", url],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        port_file = os.path.join(self.profile, "DevToolsActivePort")
+        text = ""
+        for _ in range(300):
+            if os.path.exists(port_file):
+                with open(port_file, encoding="utf-8") as fh:
+                    text = fh.read()
+                if text.count("\n") >= 1:
+                    break
+            await asyncio.sleep(0.05)
+        port = int(text.split()[0])
+        async with httpx.AsyncClient() as c:
+            for _ in range(100):
+                pages = [t for t in (await c.get(f"http://127.0.0.1:{port}/json/list")).json()
+                         if t["type"] == "page"]
+                if pages:
+                    break
+                await asyncio.sleep(0.05)
+        self.ws = await websockets.connect(pages[0]["webSocketDebuggerUrl"], max_size=None)
+
+    async def evaluate(self, expression: str):
+        self._id += 1
+        await self.ws.send(json.dumps({"id": self._id, "method": "Runtime.evaluate",
+                                       "params": {"expression": expression, "returnByValue": True}}))
+        while True:
+            msg = json.loads(await self.ws.recv())
+            if msg.get("id") == self._id:
+                return msg["result"]["result"].get("value")
+
+    async def wait_for(self, expression: str, timeout_s: float = 20.0):
+        for _ in range(int(timeout_s / 0.1)):
+            value = await self.evaluate(expression)
+            if value:
+                return value
+            await asyncio.sleep(0.1)
+        raise AssertionError(f"page never satisfied {expression!r}")
+
+    async def close(self) -> None:
+        if self.ws is not None:
+            await self.ws.close()
+        if self.proc is not None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+@pytest.fixture
+async def browser(tmp_path):
+    if CHROMIUM is None:
+        pytest.fail("headless Chromium is needed (make test installs Debian's chromium)")
+    b = Browser(str(tmp_path / "chromium-profile"))
+    yield b
+    await b.close()
+
+
+def counter(name: str) -> str:
+    return f"Number(document.getElementById('{name}').textContent)"
+
+
+async def test_viewer_draws_live_tags(pty_receivers, tmp_path, browser):
+    d = Daemon(daemon_config(pty_receivers.paths, tmp_path / "state"), seed=3)
+    await d.start()
+    feeder = d.tasks.spawn("test-feeder", Feeder(pty_receivers, {4: (1.0, 2.0), 6: (2.2, 1.1)}).run())
+    try:
+        await browser.open(d.url)
+        assert await browser.wait_for("document.body.dataset.ws === 'open'")
+        await browser.wait_for(f"{counter('stat-fixes')} > 100")
+        await browser.wait_for(f"{counter('stat-drawn')} === 2")
+        assert await browser.evaluate(f"{counter('stat-frames')} > 1")
+        rows = await browser.evaluate("[...document.querySelectorAll('#tags tbody tr')].map(r => r.dataset.tag)")
+        assert sorted(rows) == ["addr-4", "addr-6"]
+        # the server's status messages reach the panel
+        await browser.wait_for("document.getElementById('srv-rx').textContent === '6 / 6'", timeout_s=5)
+    finally:
+        feeder.cancel()
+        await d.stop()
