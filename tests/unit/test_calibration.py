@@ -308,3 +308,32 @@ def test_random_bias_has_the_hardware_magnitudes_and_is_seeded():
     assert 0.5e-9 < np.std(delta) < 2e-9
     with pytest.raises(ValueError):
         random_bias(0, np.random.default_rng(0))
+
+
+def main(seeds: int = 20) -> None:
+    """Solver figures for docs/calibration.md: ``python -m tests.unit.test_calibration [SEEDS]``."""
+    import sys
+    import time
+
+    seeds = int(sys.argv[1]) if len(sys.argv) > 1 else seeds
+    print(f"{seeds} random biases per layout, 300 blinks per point, field error = RMS over the room")
+    for name, pts in (("three", THREE), ("three-wide", THREE_WIDE), ("five", FIVE)):
+        act, pred, pos, unc, dts = [], [], [], [], []
+        for seed in range(seeds):
+            rng = np.random.default_rng(5000 + seed)
+            bias = random_bias(SETUP.array.n, rng)
+            smp = simulate_points(bias, pts, rng, blinks=300)
+            t = time.perf_counter()
+            cal = solve_calibration(SETUP, smp)
+            dts.append(time.perf_counter() - t)
+            act.append(field_error_deg(bias, cal.bias, cal.reference))
+            pred.append(math.degrees(cal.predicted_phase_error_rad))
+            pos.append(cal.predicted_position_error_m * 100)
+            unc.append(field_error_deg(bias, HardwareBias.identity(SETUP.array.n), cal.reference))
+        print(f"{name:<10} uncalibrated {np.median(unc):5.1f} deg | actual median {np.median(act):.2f} "
+              f"max {np.max(act):.2f} deg | predicted {np.median(pred):.2f} deg, {np.median(pos):.2f} cm | "
+              f"solve {np.median(dts) * 1e3:.0f} ms")
+
+
+if __name__ == "__main__":
+    main()
