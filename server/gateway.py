@@ -225,8 +225,7 @@ class GatewayClient:
         self.air = AirTimeline()
         self._open_connection = open_connection
         self._supervisor = PortSupervisor("gateway", port, baudrate, self._new_decoder, self._frame_received,
-                                          decoder_errors=lambda d: d.stats.dropped, on_state=self._state_changed,
-                                          seed=seed, open_connection=self._open)
+                                          on_state=self._state_changed, seed=seed, open_connection=self._open)
         self._tasks = TaskSet("gateway")
         self._transport: asyncio.BaseTransport | None = None
         self._pending: dict[int, asyncio.Future[Any]] = {}
@@ -359,7 +358,7 @@ class GatewayClient:
     def status(self) -> dict[str, Any]:
         """Port state, counters, clock model and air use, for /v1/status."""
         return {
-            "port": self._supervisor.stats.as_dict(),
+            "port": self._supervisor.status(),
             "ready": self.ready,
             "counters": self.counters.as_dict(),
             "clock": {"known": self.clock.offset_s is not None, "samples": self.clock.samples,
