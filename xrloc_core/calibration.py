@@ -79,6 +79,10 @@ SURVEY_SIGMA_M = 1.0e-3
 """Uncertainty of a surveyed position: 1 mm moves a phase difference by up to about 2 deg."""
 BIAS_D0_M = 2.0
 """Distance at which B = f(D0) is parametrised: mid-room, so B and gamma are nearly uncorrelated."""
+PHASE_SE_FLOOR_RAD = 1e-9
+"""Keeps the weights of noise-free (simulated, exactly surveyed) data finite."""
+TOA_SE_FLOOR_S = 1e-18
+"""Same for TOA: far below the 15.65 ps stamp resolution."""
 
 _GRID_GAMMA = 24
 _GRID_B = 256
@@ -185,6 +189,7 @@ class Calibration:
     toa_rms_s: np.ndarray
     alpha_std_rad: np.ndarray
     beta_std: np.ndarray
+    """Standard deviation of ``bias.beta``, SI (rad / m**gamma)."""
     gamma_std: np.ndarray
     delta_std_s: np.ndarray
     predicted_phase_error_rad: float
@@ -228,8 +233,10 @@ def points_from_mapping(doc: Mapping[str, Any], tag_z: float, path: str | None =
 
 
 def samples_from_measurements(measurements: Iterable[Measurement], points: Mapping[str, Sequence[float]],
-                              n_receivers: int | None = None) -> list[PointSamples]:
+                              n_receivers: int | None = None, tag_z: float | None = None) -> list[PointSamples]:
     """Group measurements by their ``point`` label into :class:`PointSamples`, in ``points`` order.
+
+    ``points`` maps names to [x, y, z] metres, or to [x, y] when ``tag_z`` gives the height.
 
     Measurements without a label are ignored; a label missing from ``points`` is an error (a typo
     would otherwise silently drop that point's blinks). Points without blinks get an empty sample,
@@ -252,7 +259,9 @@ def samples_from_measurements(measurements: Iterable[Measurement], points: Mappi
     out = []
     for name, pos in points.items():
         ms = groups[name]
-        p = np.asarray(pos, dtype=np.float64)
+        p = np.asarray(pos, dtype=np.float64).reshape(-1)
+        if p.shape == (2,) and tag_z is not None:
+            p = np.append(p, tag_z)
         toa = np.array([m.toa for m in ms]).reshape(len(ms), n)
         phase = np.array([m.phase for m in ms]).reshape(len(ms), n)
         out.append(PointSamples(name, p, toa, phase))
@@ -298,16 +307,16 @@ def _point_stats(setup: Setup, s: PointSamples, ref: int, survey_sigma_m: float)
         r_len = min(abs(zm), 1.0 - 1e-15)
         phase[i] = math.atan2(zm.imag, zm.real)
         spread[i] = math.sqrt(-2.0 * math.log(r_len))
-        se[i] = math.hypot(spread[i] / math.sqrt(ok.sum()), TWO_PI * lever[i] / lam)
+        se[i] = max(math.hypot(spread[i] / math.sqrt(ok.sum()), TWO_PI * lever[i] / lam), PHASE_SE_FLOOR_RAD)
         dt = s.toa[ok_t, i] - s.toa[ok_t, ref]
         tdoa[i] = dt.mean()
         sd = dt.std(ddof=1) if ok_t.sum() > 1 else 0.0
-        tdoa_se[i] = math.hypot(sd / math.sqrt(ok_t.sum()), lever[i] / C_M_S)
+        tdoa_se[i] = max(math.hypot(sd / math.sqrt(ok_t.sum()), lever[i] / C_M_S), TOA_SE_FLOOR_S)
         valid[i] = True
     return _PointStats(s.name, s.position, s.n_blinks, rng_m, phase, spread, se, tdoa, tdoa_se, valid)
 
 
-def _check(setup: Setup, samples: Sequence[PointSamples], ref: int) -> list[str]:
+def _check(setup: Setup, samples: Sequence[PointSamples]) -> list[str]:
     """Refuse inputs the fit cannot use; return warnings for the doubtful ones."""
     warnings: list[str] = []
     if len(samples) < MIN_POINTS:
@@ -579,7 +588,7 @@ def solve_calibration(setup: Setup, samples: Sequence[PointSamples], *, referenc
     if not survey_sigma_m >= 0:
         raise CalibrationError(f"survey uncertainty must be >= 0 m, got {survey_sigma_m}")
     samples = list(samples)
-    warnings = _check(setup, samples, ref)
+    warnings = _check(setup, samples)
     stats = [_point_stats(setup, s, ref, survey_sigma_m) for s in samples]
     warnings += _check_receivers(stats, ref, n)
 
@@ -723,7 +732,7 @@ def _get(doc: Mapping[str, Any], key: str, kind: type | tuple[type, ...], where:
     if key not in doc:
         raise CalibrationError(f"{where}: missing {key!r}; regenerate the file with xrloc calibrate")
     v = doc[key]
-    if isinstance(v, bool) and kind is not bool or not isinstance(v, kind):
+    if (isinstance(v, bool) and kind is not bool) or not isinstance(v, kind):
         raise CalibrationError(f"{where}: {key!r} has the wrong type ({type(v).__name__})")
     return v
 

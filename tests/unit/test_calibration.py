@@ -66,6 +66,19 @@ def test_recovers_the_bias_the_filter_needs(points, limit_deg):
         assert cal.bias.alpha[ref] == 0.0 and cal.bias.delta[ref] == 0.0
 
 
+def test_noise_free_five_points_recover_the_bias_exactly():
+    rng = np.random.default_rng(17)
+    bias = random_bias(SETUP.array.n, rng)
+    cal = solve_calibration(SETUP, simulate_points(bias, FIVE, rng, blinks=MIN_BLINKS, noise_scale=0.0),
+                            survey_sigma_m=0.0)
+    assert field_error_deg(bias, cal.bias, cal.reference) < 1e-6
+    ref = cal.reference
+    np.testing.assert_allclose(cal.bias.gamma, bias.gamma, atol=1e-6)
+    np.testing.assert_allclose(cal.bias.beta, bias.beta, rtol=1e-6)
+    np.testing.assert_allclose(wrap_pi(cal.bias.alpha - (bias.alpha - bias.alpha[ref])), 0.0, atol=1e-6)
+    np.testing.assert_allclose(cal.bias.delta, bias.delta - bias.delta[ref], atol=1e-15)
+
+
 def test_five_points_do_at_least_as_well_as_three_over_seeds():
     err3, err5 = [], []
     for seed in range(4):
@@ -236,6 +249,8 @@ def test_samples_from_measurements_groups_by_point_in_points_order():
     np.testing.assert_array_equal(out[0].phase, ph[[1, 4]])
     np.testing.assert_array_equal(out[1].toa, toa[[0, 3, 5]])
     np.testing.assert_array_equal(out[2].position, [0.5, 2.0, 0.0])
+    flat = samples_from_measurements(ms, {"a": (1.0, 1.0), "b": (2.0, 2.0)}, tag_z=0.25)
+    np.testing.assert_array_equal(flat[1].position, [2.0, 2.0, 0.25])
     with pytest.raises(CalibrationError, match="not among the surveyed points"):
         samples_from_measurements(ms, {"a": (1.0, 1.0, 0.0)})
 
