@@ -12,6 +12,7 @@ different tags can run in a thread pool beside an asyncio loop; a filter itself 
 from __future__ import annotations
 
 import math
+import threading
 from collections import deque
 from dataclasses import asdict, dataclass, field
 
@@ -126,7 +127,6 @@ class TagFilter:
         room = setup.room
         self._n_init = max(int(math.ceil(p.init_density_per_m2 * room.area_m2)), p.n_min)
         self._n_max = max(p.n_max or self._n_init, self._n_init, p.n_min)
-        nm = self._n_max
         self._fp = np.zeros(pf.FP_SIZE)
         fp = self._fp
         fp[pf.FP_SIGMA_A] = p.sigma_accel_m_s2
@@ -143,7 +143,6 @@ class TagFilter:
         fp[pf.FP_KLD_EPS] = p.kld_epsilon
         fp[pf.FP_KLD_Z] = p.kld_z
         fp[pf.FP_N_MIN] = p.n_min
-        fp[pf.FP_N_MAX] = nm
         fp[pf.FP_ROUGH] = p.roughening
         fp[pf.FP_BETA_MIN] = p.temper_beta_min
         fp[pf.FP_P_STOP] = p.stop_prob
@@ -151,20 +150,8 @@ class TagFilter:
         self._lp = pack_lp(setup, p.likelihood)
         self._ma = model_arrays(setup, bias)
         r = self._ma.n
-        self._px = np.zeros(nm)
-        self._py = np.zeros(nm)
-        self._vx = np.zeros(nm)
-        self._vy = np.zeros(nm)
-        self._mo = np.zeros(nm)
-        self._logw = np.zeros(nm)
-        self._ll = np.zeros(nm)
-        self._w = np.zeros(nm)
-        self._work = np.zeros((3, r, nm))
-        self._idx = np.zeros(nm, dtype=np.int64)
-        self._tmp = np.zeros((5, nm))
-        self._table = np.zeros(4 * nm, dtype=np.int64)
-        self._z = np.zeros(4 * nm)
-        self._u = np.zeros(2 * nm + 2)
+        self._cap = 0
+        self._reserve(max(4 * p.n_min, 64))
         self._rho = np.zeros(r)
         self._ph = np.zeros(r)
         self._vt = np.zeros(r)
@@ -277,6 +264,7 @@ class TagFilter:
         if s.ndim != 2 or s.shape[1] != 4 or not 1 <= len(s) <= self._n_max or not np.all(np.isfinite(s)):
             raise ValueError(f"states must be finite with shape (1..{self._n_max}, 4), got {s.shape}")
         n = len(s)
+        self._reserve(4 * max(n, self.params.n_min))
         self._px[:n], self._py[:n], self._vx[:n], self._vy[:n] = s.T
         self._mo[:n] = (s[:, 2] != 0) | (s[:, 3] != 0)
         self._logw[:n] = -math.log(n)
@@ -287,12 +275,35 @@ class TagFilter:
 
     # -- internals -----------------------------------------------------------------------------
 
+    def _reserve(self, cap: int) -> None:
+        """Resize the state arrays to capacity ``cap`` (>= n_particles), keeping the particles.
+
+        A converged filter keeps a few hundred particles, so its memory shrinks with it; the cloud
+        may grow to the capacity within one blink (KLD), and the capacity follows at the next.
+        """
+        cap = int(min(max(cap, self.n_particles if self._cap else 0), self._n_max))
+        if cap == self._cap:
+            return
+        state = np.zeros((6, cap))
+        if self._cap:
+            state[:, :self.n_particles] = self._state[:, :self.n_particles]
+        self._state = state
+        self._px, self._py, self._vx, self._vy, self._mo, self._logw = state
+        self._cap = cap
+        self._fp[pf.FP_N_MAX] = cap
+
+    def _fit_capacity(self) -> None:
+        n = max(self.n_particles, self.params.n_min)
+        if self._cap < min(2 * n, self._n_max) or self._cap > 8 * n:
+            self._reserve(4 * n)
+
     def _seed_cloud(self) -> None:
         n = self._n_init
+        self._reserve(n)
+        sc = _scratch(self._ma.n, self._cap)
         room = self.setup.room
         pf._seed(self._px, self._py, self._vx, self._vy, self._mo, self._logw, n, self._rs, room.min[0],
-                 room.max[0], room.min[1], room.max[1], self.params.init_speed_sigma_m_s, self._z,
-                 self._u)
+                 room.max[0], room.min[1], room.max[1], self.params.init_speed_sigma_m_s, sc.z, sc.u)
         self.n_particles = n
         self._costs.clear()
         self._since_seed = 0
@@ -308,9 +319,10 @@ class TagFilter:
         if dt <= 0.0:
             return
         n = self.n_particles
-        _fill_normal(self._rs, self._z, 2 * n)
-        _fill_uniform(self._rs, self._u, n)
-        pf._predict(self._px, self._py, self._vx, self._vy, self._mo, n, dt, self._z, self._u, self._fp)
+        sc = _scratch(self._ma.n, self._cap)
+        _fill_normal(self._rs, sc.z, 2 * n)
+        _fill_uniform(self._rs, sc.u, n)
+        pf._predict(self._px, self._py, self._vx, self._vy, self._mo, n, dt, sc.z, sc.u, self._fp)
 
     def _grow_for_gap(self, dt: float) -> None:
         """Before a long prediction, duplicate particles so the spread-out cloud stays dense enough."""
@@ -323,21 +335,56 @@ class TagFilter:
         need = min(max(need, n), self._n_max)
         if need <= n:
             return
+        self._reserve(need)
+        sc = _scratch(self._ma.n, self._cap)
         w = np.exp(self._logw[:n] - np.max(self._logw[:n]))
-        self._w[:n] = w / w.sum()
-        _fill_uniform(self._rs, self._u, 1)
-        pf._systematic(self._w, n, need, self._u[0], self._idx)
-        idx = self._idx[:need]
+        sc.w[:n] = w / w.sum()
+        _fill_uniform(self._rs, sc.u, 1)
+        pf._systematic(sc.w, n, need, sc.u[0], sc.idx)
+        idx = sc.idx[:need].copy()
         for arr in (self._px, self._py, self._vx, self._vy, self._mo):
             arr[:need] = arr[idx]
         self._logw[:need] = -math.log(need)
         self.n_particles = need
 
     def _step(self, dt: float) -> None:
+        self._fit_capacity()
         ma = self._ma
-        n = pf._pf_step(self._px, self._py, self._vx, self._vy, self._mo, self._logw, self.n_particles, dt,
-                        self._rs, self._fp, ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta, ma.gamma,
-                        ma.delta_m, self._rho, self._ph, self._vt, self._vp, self._lp, self._ll,
-                        self._w, self._work, self._idx, self._tmp, self._table, self._z, self._u,
-                        self._st)
+        sc = _scratch(ma.n, self._cap)
+        n = pf._pf_step(self._px, self._py, self._vx, self._vy, self._mo, self._logw, self.n_particles,
+                        dt, self._rs, self._fp, ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta,
+                        ma.gamma, ma.delta_m, self._rho, self._ph, self._vt, self._vp, self._lp, sc.ll,
+                        sc.w, sc.work, sc.idx, sc.tmp, sc.table, sc.z, sc.u, self._st)
         self.n_particles = int(n)
+
+
+class _Scratch:
+    """Work arrays of the kernels for ``cap`` particles and ``nr`` receivers."""
+
+    def __init__(self, nr: int, cap: int) -> None:
+        self.nr = nr
+        self.cap = cap
+        self.ll = np.zeros(cap)
+        self.w = np.zeros(cap)
+        self.work = np.zeros((3, nr, cap))
+        self.idx = np.zeros(cap, dtype=np.int64)
+        self.tmp = np.zeros((5, cap))
+        self.table = np.zeros(4 * cap, dtype=np.int64)
+        self.z = np.zeros(4 * cap)
+        self.u = np.zeros(2 * cap + 2)
+
+
+_local = threading.local()
+
+
+def _scratch(nr: int, cap: int) -> _Scratch:
+    """This thread's scratch arrays, grown to at least ``cap`` particles.
+
+    Scratch holds nothing between calls, so one set per thread serves all its filters: a
+    converged filter then owns only its particles (a few kB), not buffers for the initial cloud.
+    """
+    sc = getattr(_local, "scratch", None)
+    if sc is None or sc.nr != nr or sc.cap < cap:
+        sc = _Scratch(nr, max(cap, sc.cap if sc is not None and sc.nr == nr else 0))
+        _local.scratch = sc
+    return sc
