@@ -144,7 +144,7 @@ class BlinkTruth:
     """Ground truth of one blink. ``t`` is the true transmit time (s), ``position`` (3,) metres,
     ``received`` (N,) bool per receiver, ``collided`` whether another blink overlapped it, ``slot`` the
     MAC slot it was sent in (``None``: unscheduled), ``rx_time_s`` the arrival at receiver 0 on the
-    receivers' clock (s, before the 40-bit wrap)."""
+    receivers' clock (s, before the 40-bit wrap), ``address`` the address byte the blink carried."""
 
     t: float
     tag: str
@@ -155,9 +155,10 @@ class BlinkTruth:
     collided: bool
     slot: int | None
     rx_time_s: float
+    address: int = 0
 
     def to_json(self) -> dict:
-        return {"t": self.t, "tag": self.tag, "eui": f"{self.eui:016x}", "seq": self.seq,
+        return {"t": self.t, "tag": self.tag, "eui": f"{self.eui:016x}", "address": self.address, "seq": self.seq,
                 "x": float(self.position[0]), "y": float(self.position[1]), "z": float(self.position[2]),
                 "received": [bool(r) for r in self.received], "collided": self.collided,
                 "slot": self.slot, "rx_time_s": self.rx_time_s}
@@ -263,7 +264,9 @@ class RoomSimulation:
         reads ``at_gateway_s``. Returns ``("sent", true start time)``, or ``("too_late", nan)`` for a time
         already past, or ``("busy", nan)`` if it would overlap a queued transmission.
 
-        A ``TimeSync`` without a time is stamped with the gateway's clock when it goes on air.
+        A ``TimeSync`` without a time is stamped with the gateway's clock when it goes on air. A tuple of
+        messages is one packet that means several things (a broadcast); anything else (raw bytes) takes
+        air time and is ignored by the tags.
         """
         size = self.config.sizer(message) if size_bytes is None else int(size_bytes)
         air = self.lora_airtime(size)
@@ -357,7 +360,7 @@ class RoomSimulation:
         if b.obs is None:
             rx0 = self.rx_clock.local(b.start)
             self._emit(b.end, BlinkTruth(b.start, tag.spec.name, tag.spec.eui, b.seq, b.position, received,
-                                         bool(others), b.slot, rx0))
+                                         bool(others), b.slot, rx0, tag.address))
             return
         rx_true = b.start + b.obs.flight_s
         # One shared OCXO: its rate is constant over a blink, so one reading serves all six receivers.
@@ -374,7 +377,7 @@ class RoomSimulation:
             for rep, t in zip(reps, t_out):
                 self._emit(float(t), ReceiverOutput(float(t), rep))
         truth = BlinkTruth(b.start, tag.spec.name, tag.spec.eui, b.seq, b.position, received, bool(others),
-                           b.slot, float(rx_local[0]))
+                           b.slot, float(rx_local[0]), tag.address)
         self._emit(b.end, truth)
 
     def _join(self, i: int) -> None:
@@ -422,10 +425,12 @@ class RoomSimulation:
 
     def _downlink_end(self, message: Message, air: float, started: float) -> None:
         start = self.now - air
+        parts = message if isinstance(message, tuple) else (message,)
         for i, tag in enumerate(self.tags):
             if tag.lora_busy_until > start or self._rng_lora.random() < self.config.lora_loss_prob:
                 self.counters.downlinks_lost += 1
                 continue
-            if tag.message_received(message, self.now, air):
+            changed = [tag.message_received(m, self.now, air) for m in parts]
+            if any(changed):
                 self._schedule_blink(i, self.now)
         self._emit(self.now, TxDoneOutput(self.now, message, self.gateway_time(), started))

@@ -1,0 +1,160 @@
+"""Ready-made rooms: N tags on a chosen kind of trajectory, for the emulator, the demo and tests.
+
+Trajectory kinds: ``static`` (tags spread over the room), ``walk`` (random waypoints,
+:func:`~xrloc_core.sim.trajectory.walk`), ``figure8`` (lemniscates of different sizes and periods) and
+``script`` (waypoints from a file). A script file is JSON Lines or CSV, one waypoint per line::
+
+    {"tag": "t1", "t": 0.0, "x": 1.0, "y": 1.5}          # JSON Lines; "tag" optional
+    t1,0.0,1.0,1.5                                       # CSV: tag,t,x,y (or t,x,y)
+
+Waypoints of one tag must be at strictly increasing times; every tag in the file becomes one tag.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..geometry import Setup, paper_setup
+from ..model import HardwareBias
+from . import trajectory as tr
+from .bias import random_bias
+from .blinks import Impairments
+from .channel import ChannelModel
+from .engine import RoomConfig
+from .tag import TagSpec
+
+TRAJECTORIES = ("static", "walk", "figure8", "script")
+
+EUI_BASE = 0x70B3D5_9000_000000
+"""Tag EUI-64s: a fixed OUI-36 block, the tag number in the low bytes (the factory UWB address)."""
+
+WALL_CLEARANCE_M = 0.4
+"""Static and figure-eight tags stay this far from the walls and from the array."""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Options of a simulated room (the ``xrloc emulate`` flags). Times in s, rates in Hz."""
+
+    n_tags: int = 1
+    rate_hz: float = 100.0
+    trajectory: str = "walk"
+    script_path: str | None = None
+    duration_s: float = 3600.0
+    bias: bool = False
+    noise_scale: float = 1.0
+    nlos_prob: float = 0.0
+    miss_prob: float = 0.0
+    multipath_plane_m: float | None = None
+    mac: bool = True
+    capture_db: float | None = None
+    lora_loss_prob: float = 0.0
+    full_reports: bool = False
+    rx_clock_start_s: float = 0.0
+    tag_ppm_max: float = 10.0
+    seed: int | None = 0
+    setup: Setup = field(default_factory=paper_setup)
+
+    def __post_init__(self) -> None:
+        if self.trajectory not in TRAJECTORIES:
+            raise ValueError(f"trajectory must be one of {', '.join(TRAJECTORIES)}, got {self.trajectory!r}")
+        if self.trajectory == "script" and not self.script_path:
+            raise ValueError("a scripted trajectory needs a script file")
+        if self.trajectory != "script" and not 1 <= self.n_tags <= 254:
+            raise ValueError(f"n_tags must be 1..254, got {self.n_tags}")
+
+
+def _spread(setup: Setup, n: int) -> np.ndarray:
+    """n points (n, 2) on a grid over the room, away from the walls and the array."""
+    lo = np.array(setup.room.min) + WALL_CLEARANCE_M
+    hi = np.array(setup.room.max) - WALL_CLEARANCE_M
+    cols = math.ceil(math.sqrt(n))
+    rows = math.ceil(n / cols)
+    xs = np.linspace(lo[0], hi[0], cols + 2)[1:-1]
+    ys = np.linspace(lo[1] + 0.2, hi[1], rows + 2)[1:-1]
+    return np.array([(xs[k % cols], ys[k // cols]) for k in range(n)])
+
+
+def load_script(path: str) -> dict[str, tr.Path]:
+    """Read a waypoint file (see the module docstring); raises :class:`ConfigError` naming the line."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            text = fh.read()
+    except OSError as exc:
+        raise ConfigError(path, None, f"cannot read the trajectory script: {exc.strerror}") from None
+    points: dict[str, list[tuple[float, float, float]]] = {}
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        try:
+            if line.startswith("{"):
+                doc = json.loads(line)
+                tag, t, x, y = str(doc.get("tag", "t1")), doc["t"], doc["x"], doc["y"]
+            else:
+                row = next(csv.reader(io.StringIO(line)))
+                if len(row) == 3:
+                    row = ["t1", *row]
+                if len(row) != 4:
+                    raise ValueError("expected tag,t,x,y or t,x,y")
+                tag, t, x, y = row[0].strip(), *row[1:]
+            t, x, y = float(t), float(x), float(y)
+            if not all(map(math.isfinite, (t, x, y))):
+                raise ValueError("t, x and y must be finite")
+        except (ValueError, KeyError, TypeError) as exc:
+            raise ConfigError(path, f"line {lineno}", f"bad waypoint: {exc}") from None
+        points.setdefault(tag, []).append((t, x, y))
+    if not points:
+        raise ConfigError(path, None, "no waypoints in the trajectory script")
+    paths = {}
+    for tag, pts in points.items():
+        arr = np.array(pts)
+        try:
+            paths[tag] = tr.scripted(arr[:, 0] - arr[0, 0], arr[:, 1:])
+        except ValueError as exc:
+            raise ConfigError(path, f"tag {tag}", str(exc)) from None
+    return paths
+
+
+def tag_specs(sc: Scenario, rng: np.random.Generator) -> tuple[TagSpec, ...]:
+    """The scenario's tags, named t1..tN (or as in the script), EUIs from :data:`EUI_BASE`."""
+    setup = sc.setup
+    if sc.trajectory == "script":
+        named = list(load_script(sc.script_path).items())
+    else:
+        spots = _spread(setup, sc.n_tags)
+        named = []
+        for k in range(sc.n_tags):
+            if sc.trajectory == "static":
+                path = tr.static(tuple(spots[k]), sc.duration_s)
+            elif sc.trajectory == "walk":
+                path = tr.walk(setup.room, rng, sc.duration_s)
+            else:
+                room_w = setup.room.max[0] - setup.room.min[0]
+                centre = ((setup.room.min[0] + setup.room.max[0]) / 2, float(spots[k][1]))
+                size = (max(0.4, room_w - 2 * WALL_CLEARANCE_M) * (0.5 + 0.5 * rng.random()), 0.6)
+                path = tr.figure_eight(centre, size, float(rng.uniform(6.0, 12.0)), sc.duration_s)
+            named.append((f"t{k + 1}", path))
+    if len(named) > 254:
+        raise ValueError("at most 254 tags (8-bit UWB addresses)")
+    return tuple(TagSpec(name, EUI_BASE + k + 1, path, sc.rate_hz) for k, (name, path) in enumerate(named))
+
+
+def room_config(sc: Scenario, **overrides) -> RoomConfig:
+    """A :class:`RoomConfig` for the scenario; ``overrides`` replace any RoomConfig field."""
+    rng = np.random.default_rng(np.random.SeedSequence(sc.seed).spawn(2)[1])
+    bias: HardwareBias | None = random_bias(sc.setup.array.n, rng) if sc.bias else None
+    channel = ChannelModel(noise_scale=sc.noise_scale,
+                           impair=Impairments(miss_prob=sc.miss_prob, nlos_prob=sc.nlos_prob),
+                           multipath_plane_m=sc.multipath_plane_m)
+    cfg = RoomConfig(sc.setup, tag_specs(sc, rng), bias=bias, channel=channel, mac=sc.mac,
+                     capture_db=sc.capture_db, tag_ppm_max=sc.tag_ppm_max, rx_clock_start_s=sc.rx_clock_start_s,
+                     lora_loss_prob=sc.lora_loss_prob, full_reports=sc.full_reports)
+    return replace(cfg, **overrides) if overrides else cfg
