@@ -14,7 +14,8 @@ different distances.
 
 Per point and receiver the blinks are reduced with circular statistics: the circular mean of
 ``phase_i - phase_r`` (immune to wrapping), its circular spread and the standard error of the mean;
-the surveyed position's uncertainty is added to that error. The fit is a maximum a posteriori
+the surveyed position's uncertainty is added to that error; TOA differences use the median (an NLOS
+blink only adds delay). The fit is a maximum a posteriori
 estimate under a von Mises likelihood (``sum w (1 - cos residual)``, so wrapping needs no unwrapping)
 and a prior from the hardware ranges, in two stages:
 
@@ -308,10 +309,11 @@ def _point_stats(setup: Setup, s: PointSamples, ref: int, survey_sigma_m: float)
         phase[i] = math.atan2(zm.imag, zm.real)
         spread[i] = math.sqrt(-2.0 * math.log(r_len))
         se[i] = max(math.hypot(spread[i] / math.sqrt(ok.sum()), TWO_PI * lever[i] / lam), PHASE_SE_FLOOR_RAD)
+        # Median and MAD: an NLOS blink only ever adds delay, and would drag a mean along.
         dt = s.toa[ok_t, i] - s.toa[ok_t, ref]
-        tdoa[i] = dt.mean()
-        sd = dt.std(ddof=1) if ok_t.sum() > 1 else 0.0
-        tdoa_se[i] = max(math.hypot(sd / math.sqrt(ok_t.sum()), lever[i] / C_M_S), TOA_SE_FLOOR_S)
+        tdoa[i] = float(np.median(dt))
+        sd = 1.4826 * float(np.median(np.abs(dt - tdoa[i])))
+        tdoa_se[i] = max(math.hypot(1.2533 * sd / math.sqrt(ok_t.sum()), lever[i] / C_M_S), TOA_SE_FLOOR_S)
         valid[i] = True
     return _PointStats(s.name, s.position, s.n_blinks, rng_m, phase, spread, se, tdoa, tdoa_se, valid)
 

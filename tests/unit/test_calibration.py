@@ -154,6 +154,23 @@ def test_three_points_warn_that_residuals_cannot_check_them():
     assert any("exactly" in w for w in cal.warnings)
 
 
+def test_occasional_nlos_blinks_at_the_points_do_not_spoil_the_fit():
+    rng = np.random.default_rng(13)
+    bias = random_bias(SETUP.array.n, rng)
+    samples = simulate_points(bias, FIVE, rng, impair=Impairments(nlos_prob=0.05, miss_prob=0.02))
+    # Receiver 1 is partly obstructed: a tenth of its blinks arrive 0.3 m late with a random phase.
+    for k, s in enumerate(samples):
+        late = rng.random(s.n_blinks) < 0.1
+        toa, phase = s.toa.copy(), s.phase.copy()
+        toa[late, 1] += 0.3 / 299_792_458.0
+        phase[late, 1] = rng.uniform(-math.pi, math.pi, late.sum())
+        samples[k] = PointSamples(s.name, s.position, toa, phase)
+    cal = solve_calibration(SETUP, samples)
+    ref = cal.reference
+    assert field_error_deg(bias, cal.bias, ref) < 1.5
+    assert np.max(np.abs(cal.bias.delta - (bias.delta - bias.delta[ref]))) < 30e-12
+
+
 def test_a_receiver_missing_at_one_point_is_tolerated():
     rng = np.random.default_rng(9)
     bias = random_bias(SETUP.array.n, rng)
