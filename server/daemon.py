@@ -151,8 +151,9 @@ class Daemon:
             return bias
         rec = await self._db(self.store.active_calibration, cfg.setup.array.fingerprint())
         if rec is None:
-            log.warning("no calibration for this array: PDoA carries the raw hardware bias "
-                        "(run xrloc calibrate)")
+            # the emulator's receivers are unbiased unless asked; real ones never are
+            log.log(logging.INFO if self.truth is not None else logging.WARNING,
+                    "no calibration for this array: PDoA carries the raw hardware bias (run xrloc calibrate)")
             return None
         cal = calibration.calibration_from_toml(rec.toml, cfg.setup.array, f"stored calibration #{rec.id}")
         log.info("using stored calibration #%d", rec.id)

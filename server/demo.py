@@ -1,0 +1,109 @@
+"""``xrloc demo``: the whole system on the hardware emulator, in one process, with the web viewer.
+
+The emulator creates the six receivers and the gateway on pseudo-terminals and writes a daemon config
+for them; the daemon runs on that config exactly as ``xrloc serve`` would (MAC, ports, filters, REST,
+stream), plus the emulator's ground truth on the stream (``?truth=1``, the viewer asks for it).
+State goes to a temporary directory unless ``--state-dir`` is given. Ctrl-C stops both cleanly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import logging
+import os
+import shutil
+import sys
+import tempfile
+
+log = logging.getLogger(__name__)
+
+DEFAULT_TAGS = 4
+DEFAULT_RATE_HZ = 50.0
+DEFAULT_PORT = 8000
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--tags", type=int, default=DEFAULT_TAGS, help=f"emulated tags (default {DEFAULT_TAGS})")
+    parser.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ,
+                        help=f"blink rate per tag, Hz (default {DEFAULT_RATE_HZ:g})")
+    parser.add_argument("--host", default="127.0.0.1", help="listen address (default 127.0.0.1)")
+    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"HTTP port (default {DEFAULT_PORT})")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the emulated room (default 0)")
+    parser.add_argument("--trajectory", default="walk", choices=("walk", "figure8", "static"),
+                        help="how the emulated tags move (default walk)")
+    parser.add_argument("--state-dir", help="keep the daemon's database here (default: a temporary folder)")
+    parser.add_argument("--dispatch", choices=("inline", "pool"), help="where filter updates run")
+
+
+def _check(args: argparse.Namespace) -> None:
+    from xrloc_core.errors import XrlocError
+
+    if not 1 <= args.tags <= 254:
+        raise XrlocError(f"--tags must be 1..254 (one-byte tag addresses), got {args.tags}")
+    if not 0 < args.rate <= 1000 or args.tags * args.rate > 1000:
+        raise XrlocError(f"--tags x --rate must fit the MAC's 1000 blinks/s (got {args.tags} x {args.rate:g} Hz)")
+    if not 0 <= args.port <= 65535:
+        raise XrlocError(f"--port must be 0..65535, got {args.port}")
+
+
+class TruthCache:
+    """Latest true position per tag (EUI-64 text), fed by the emulator's truth hub."""
+
+    def __init__(self) -> None:
+        self.latest: dict[str, tuple[float, float, float]] = {}
+
+    def record(self, truth) -> None:
+        p = truth.position
+        self.latest[f"{truth.eui:016x}"] = (float(p[0]), float(p[1]), float(p[2]))
+
+    def __call__(self) -> list[tuple[str, tuple[float, float, float]]]:
+        return list(self.latest.items())
+
+
+async def demo(args: argparse.Namespace, on_ready=None) -> None:
+    from xrloc_core.sim.scenario import Scenario
+
+    from .config import TOKEN_ENV, load_config
+    from .daemon import Daemon, run_until_signalled
+    from .emulator import Emulator, EmulatorOptions
+
+    run_dir = tempfile.mkdtemp(prefix="xrloc-demo-")
+    state_dir = args.state_dir or os.path.join(run_dir, "state")
+    scenario = Scenario(n_tags=args.tags, rate_hz=args.rate, trajectory=args.trajectory, seed=args.seed)
+    emu = Emulator(EmulatorOptions(scenario=scenario, run_dir=run_dir, truth_port=None,
+                                   server_host=args.host, server_port=args.port, state_dir=state_dir))
+    truth = TruthCache()
+    emu.truth.add_callback(truth.record)
+    await emu.start()
+    try:
+        config = load_config(emu.config_path)  # XRLOC_API_TOKEN applies here as in serve
+        if args.dispatch:
+            config = dataclasses.replace(config, server=dataclasses.replace(config.server, dispatch=args.dispatch))
+        daemon = Daemon(config, truth=truth, seed=args.seed)
+
+        def ready(d: Daemon) -> None:
+            token = " (writes need the XRLOC_API_TOKEN bearer token)" if os.environ.get(TOKEN_ENV) else ""
+            print(f"xrloc demo: {args.tags} emulated tags at {args.rate:g} Hz\n"
+                  f"  viewer   {d.url}\n  API docs {d.url}docs\n  stream   {d.url.replace('http', 'ws')}v1/stream"
+                  f"{token}\nCtrl-C to stop.", flush=True)
+            if on_ready is not None:
+                on_ready(d, emu)
+
+        await run_until_signalled(daemon, ready)
+    finally:
+        await emu.stop()
+        if not args.state_dir:
+            shutil.rmtree(run_dir, ignore_errors=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    _check(args)
+    try:
+        asyncio.run(demo(args))
+    except OSError as exc:
+        print(f"xrloc demo: {exc}", file=sys.stderr)
+        return 1
+    print("xrloc demo: stopped", flush=True)
+    return 0
