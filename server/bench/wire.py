@@ -94,11 +94,10 @@ def _pipeline(reads: list[tuple[float, int, bytes]], n_receivers: int, decoder_c
     return time.perf_counter() - t0, n_rep, n_meas
 
 
-def _decode_only(reads: list[tuple[float, int, bytes]], n_receivers: int) -> float:
+def _decode_only(reads: list[tuple[float, int, bytes]], n_receivers: int, decoder_cls: type) -> float:
     from xrloc_core.wire.dw1000 import decode_report
-    from xrloc_core.wire.min import MinDecoder
 
-    decoders = [MinDecoder() for _ in range(n_receivers)]
+    decoders = [decoder_cls() for _ in range(n_receivers)]
     t0 = time.perf_counter()
     for _, r, chunk in reads:
         for frame in decoders[r].feed(chunk):
@@ -121,10 +120,13 @@ def bench_wire(duration_s: float = 10.0, repeat: int = 3, n_receivers: int = 6, 
         if n_rep != n_reports:
             raise RuntimeError(f"decoder lost reports: {n_rep} of {n_reports}")
         runs.append(n_rep / dt)
-    decode_rates = [n_reports / _decode_only(reads, n_receivers) for _ in range(repeat)]
+    decode_rates = [n_reports / _decode_only(reads, n_receivers, MinDecoder) for _ in range(repeat)]
     cut = max(1, int(len(reads) * baseline_fraction))
-    base_dt, base_rep, _ = _pipeline(reads[:cut], n_receivers, ReferenceMinDecoder)
-    fast_dt, fast_rep, _ = _pipeline(reads[:cut], n_receivers, MinDecoder)
+    part = reads[:cut]
+    base_dt, base_rep, _ = _pipeline(part, n_receivers, ReferenceMinDecoder)
+    fast_dt, fast_rep, _ = _pipeline(part, n_receivers, MinDecoder)
+    base_dec = base_rep / _decode_only(part, n_receivers, ReferenceMinDecoder)
+    fast_dec = fast_rep / _decode_only(part, n_receivers, MinDecoder)
     best = max(runs)
     base_rate = base_rep / base_dt
     return {
@@ -139,6 +141,8 @@ def bench_wire(duration_s: float = 10.0, repeat: int = 3, n_receivers: int = 6, 
         "target_headroom_x": TARGET_HEADROOM_X,
         "baseline_reports_per_s": base_rate,
         "speedup_vs_baseline_x": (fast_rep / fast_dt) / base_rate,
+        "baseline_decode_only_reports_per_s": base_dec,
+        "decode_speedup_vs_baseline_x": fast_dec / base_dec,
         "repeat": repeat,
     }
 
@@ -162,8 +166,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"  full load             {r['full_load_reports_per_s']:>12,.0f} reports/s  "
           f"-> headroom {r['headroom_x']:.1f}x (target {r['target_headroom_x']:.0f}x)")
     print(f"  decode only           {r['decode_only_reports_per_s']:>12,.0f} reports/s")
-    print(f"  per-byte baseline     {r['baseline_reports_per_s']:>12,.0f} reports/s  "
-          f"-> fast path {r['speedup_vs_baseline_x']:.1f}x faster, same run")
+    print(f"  per-byte MIN baseline {r['baseline_reports_per_s']:>12,.0f} reports/s  "
+          f"-> fast path {r['speedup_vs_baseline_x']:.1f}x faster, same run (same assembly)")
+    print(f"    decode only         {r['baseline_decode_only_reports_per_s']:>12,.0f} reports/s  "
+          f"-> fast decoder {r['decode_speedup_vs_baseline_x']:.1f}x faster")
     if args.json:
         print(json.dumps(r, separators=(",", ":")))
     return 0

@@ -31,6 +31,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
+from ..constants import DW_TICK_S
 from ..measurement import Measurement
 from .dw1000 import FullReport, StampUnwrapper
 
@@ -158,7 +159,8 @@ class BlinkAssembler:
     def add(self, receiver: int, report: Report, now_s: float) -> list[Measurement]:
         """Take one report from ``receiver``; returns the measurements this completes, together with
         any whose deadline has passed by ``now_s``."""
-        self._check_receiver(receiver)
+        if not 0 <= receiver < self.n:
+            self._check_receiver(receiver)
         out: list[Measurement] = []
         if self._heap and self._heap[0][0] <= now_s:
             out = self.expire(now_s)
@@ -197,7 +199,7 @@ class BlinkAssembler:
             return out
         b.mask |= bit
         b.last_s = now_s
-        b.toa[receiver] = self.unwrapper.seconds(report.rx_stamp)
+        b.toa[receiver] = self.unwrapper.unwrap(report.rx_stamp) * DW_TICK_S
         b.phase[receiver] = report.phase
         if isinstance(report, FullReport):
             if b.full is None:
