@@ -18,6 +18,7 @@ from __future__ import annotations
 import binascii
 import struct
 from dataclasses import dataclass
+from enum import IntEnum
 from typing import ClassVar, Union
 
 from ..errors import FrameError
@@ -36,7 +37,9 @@ RATE_STEPS_PER_HZ = 10
 _HEAD = struct.Struct(">BB")
 
 
-class LeaveReason:
+class LeaveReason(IntEnum):
+    """Why a tag leaves; other values (4..255) decode as plain integers."""
+
     TAG_REQUEST = 0
     EVICTED = 1
     TIMEOUT = 2
