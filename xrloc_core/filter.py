@@ -78,12 +78,12 @@ class FilterParams:
     divergence_cost: float = 2.5
     """Re-seed when the median over the last blinks of the best particle's -2 log L per degree of
     freedom exceeds this (about 0.75 when the cloud sits on the truth, 3 and more on a wrong peak)."""
-    divergence_blinks: int = 9
+    divergence_blinks: int = 15
     """Blinks in that median (while tight): a median rides out NLOS outliers on single blinks."""
     track_after_blinks: int = 3
     """Blinks after a (re-)seed before the filter may call itself 'tracking'."""
     converge_max_blinks: int = 200
-    """Re-seed a filter that has not converged after this many blinks."""
+    """Re-seed a filter whose cloud has stayed wider than track_sigma_m for this many blinks."""
     gap_reseed_s: float = 5.0
     """After this long without a blink the old cloud says nothing: re-seed."""
     gap_grow_after_s: float = 0.1
@@ -170,6 +170,7 @@ class TagFilter:
         self._t_last: float | None = None
         self._costs.clear()
         self._since_seed = 0
+        self._loose = 0
         self._lost = False
         self._cost = 0.0
         self.reseeds = 0
@@ -232,13 +233,15 @@ class TagFilter:
             self._costs.clear()
         costs = self._costs
         diverged = len(costs) == costs.maxlen and sorted(costs)[len(costs) // 2] > p.divergence_cost
-        stuck = self._since_seed > p.converge_max_blinks and sig >= p.track_sigma_m
+        self._loose = 0 if sig < p.track_sigma_m else self._loose + 1
+        stuck = self._loose > p.converge_max_blinks
         if diverged or stuck:
-            self._seed_cloud()
+            self._seed_cloud(keep=diverged)
             self._lost = True
             self.reseeds += 1
             self._step(0.0)
             self._since_seed = 1
+            self._loose = 0
             sig = self._sigma_max()
         if sig < p.track_sigma_m and self._since_seed >= p.track_after_blinks:
             self.state = "tracking"
@@ -297,13 +300,27 @@ class TagFilter:
         if self._cap < min(2 * n, self._n_max) or self._cap > 8 * n:
             self._reserve(4 * n)
 
-    def _seed_cloud(self) -> None:
+    def _seed_cloud(self, keep: bool = False) -> None:
+        """Spread the initial cloud over the room. With ``keep`` the current particles stay in it
+        with half the weight: when the misfit was only a lag behind a sharp turn, the old cloud
+        wins the next blink and nothing is lost; when it was a wrong peak, the new one takes over."""
         n = self._n_init
+        old = None
+        if keep and 0 < self.n_particles < n:
+            m = self.n_particles
+            old = (self._state[:, :m].copy(), m)
         self._reserve(n)
         sc = _scratch(self._ma.n, self._cap)
         room = self.setup.room
         pf._seed(self._px, self._py, self._vx, self._vy, self._mo, self._logw, n, self._rs, room.min[0],
                  room.max[0], room.min[1], room.max[1], self.params.init_speed_sigma_m_s, sc.z, sc.u)
+        if old is not None:
+            kept, m = old
+            lw = kept[5] - np.max(kept[5])
+            lw -= math.log(np.exp(lw).sum())
+            self._state[:5, :m] = kept[:5]
+            self._logw[:m] = lw + math.log(0.5)
+            self._logw[m:n] = math.log(0.5 / (n - m))
         self.n_particles = n
         self._costs.clear()
         self._since_seed = 0

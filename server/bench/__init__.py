@@ -1,0 +1,34 @@
+"""``xrloc bench core|wire|e2e``: speed measurements that print figures (never assertions).
+
+Each benchmark is a module of this package with ``configure(parser)`` and ``run(args) -> int``;
+one that is not part of this build is left out of the choices.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+BENCHES: dict[str, tuple[str, str]] = {
+    "core": ("server.bench.core", "particle filter: update latency, numpy reference, throughput, memory"),
+    "wire": ("server.bench.wire", "MIN and report decoding, blink assembly throughput"),
+    "e2e": ("server.bench.e2e", "end to end on the emulator: blink to WebSocket latency"),
+}
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="bench", metavar="BENCH", required=True)
+    for name, (modname, help_text) in BENCHES.items():
+        try:
+            module = importlib.import_module(modname)
+        except ModuleNotFoundError as exc:
+            if exc.name is not None and modname.startswith(exc.name):
+                continue  # this benchmark is not part of the build
+            raise
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        module.configure(p)
+        p.set_defaults(_bench_run=module.run)
+
+
+def run(args: argparse.Namespace) -> int:
+    return int(args._bench_run(args) or 0)
