@@ -25,7 +25,7 @@ raises: every byte it drops is counted in :class:`MinStats`.
 from __future__ import annotations
 
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 HEADER_BYTE = 0xAA
 STUFF_BYTE = 0x55
