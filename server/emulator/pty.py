@@ -2,9 +2,9 @@
 
 The slave side (``/dev/pts/N``, plus a stable symlink in the run directory) is what the daemon opens,
 exactly like a USB CDC port. The emulator never blocks on it: the master is non-blocking, bytes the
-kernel does not take yet wait in a bounded buffer flushed by ``loop.add_writer``, and whole frames that
-do not fit are dropped and counted (a reader that stops reading must not stall the emulator, and a
-half-written frame would only cost the reader a resynchronisation anyway).
+kernel does not take yet wait in a bounded buffer flushed by ``loop.add_writer``; when that overflows
+(nobody reads), the queued bytes are discarded and counted (a reader that stops reading must not stall
+the emulator, nor get seconds-old reports when it comes back).
 
 We keep our own slave descriptor open so the terminal survives the reader closing and reopening it
 (a daemon restart), and so the master never reads EIO between readers.
@@ -16,6 +16,7 @@ import asyncio
 import errno
 import logging
 import os
+import termios
 import tty
 from dataclasses import dataclass
 from typing import Callable
@@ -35,6 +36,7 @@ class PortCounters:
     frames_dropped: int = 0
     bytes_read: int = 0
     reopened: int = 0
+    flushes: int = 0
 
 
 class PtyPort:
@@ -105,7 +107,16 @@ class PtyPort:
             self.counters.frames_dropped += 1
             return False
         if len(self._out) + len(data) > OUT_BUFFER_MAX_B:
+            # Nobody has read for seconds (no reader, or a stuck one): discard what is queued, in the
+            # kernel too, so that whoever opens the device next gets fresh reports, not stale ones,
+            # as with a USB CDC device whose host port is closed.
             self.counters.frames_dropped += 1
+            self.counters.flushes += 1
+            self._out.clear()
+            try:
+                termios.tcflush(self.slave, termios.TCIFLUSH)
+            except termios.error:
+                pass
             return False
         self._out += data
         self.counters.frames_written += 1

@@ -1,0 +1,224 @@
+"""The emulator through real pseudo-terminals, read with pyserial-asyncio as the daemon reads them.
+
+Reports are decoded with the wire codecs, assembled into measurements and localized with the
+particle filter; the gateway is driven with the LoRa host protocol. Runs are a few seconds long.
+"""
+
+import asyncio
+import json
+import os
+
+import numpy as np
+import pytest
+import serial_asyncio
+
+from server.emulator import Emulator, EmulatorOptions
+from server.emulator.cli import parse_fault
+from xrloc_core.constants import DW_STAMP_WRAP_S
+from xrloc_core.filter import TagFilter
+from xrloc_core.geometry import load_setup
+from xrloc_core.sim.scenario import Scenario
+from xrloc_core.wire import gateway as gw
+from xrloc_core.wire import mac as wire_mac
+from xrloc_core.wire.assembler import BlinkAssembler
+from xrloc_core.wire.dw1000 import decode_report
+from xrloc_core.wire.min import MinDecoder
+
+
+class Receivers:
+    """Reads the six receiver devices, decodes and assembles their reports."""
+
+    def __init__(self, links, assembler):
+        self.links = links
+        self.asm = assembler
+        self.decoders = [MinDecoder() for _ in links]
+        self.measurements = []
+        self.reports = [[] for _ in links]
+        self.tasks = []
+        self.writers = []
+
+    async def start(self):
+        for i, link in enumerate(self.links):
+            r, w = await serial_asyncio.open_serial_connection(url=link, baudrate=921600)
+            self.writers.append(w)
+            self.tasks.append(asyncio.create_task(self._read(i, r), name=f"test-rx{i}"))
+
+    async def _read(self, i, reader):
+        loop = asyncio.get_running_loop()
+        while True:
+            data = await reader.read(4096)
+            if not data:
+                return
+            for f in self.decoders[i].feed(data):
+                rep = decode_report(f.payload)
+                self.reports[i].append(rep)
+                self.measurements += self.asm.add(i, rep, loop.time())
+
+    async def stop(self):
+        for t in self.tasks:
+            t.cancel()
+        await asyncio.gather(*self.tasks, return_exceptions=True)
+        for w in self.writers:
+            w.close()
+        self.measurements += self.asm.flush(asyncio.get_running_loop().time())
+
+
+async def _localize(scenario, seconds):
+    async with Emulator(EmulatorOptions(scenario, truth_port=None)) as emu:
+        setup = load_setup(emu.config_path)  # the generated daemon config carries the geometry
+        truths = []
+        emu.truth.add_callback(truths.append)
+        rx = Receivers(emu.receiver_links, BlinkAssembler(setup.array.n))
+        await rx.start()
+        await asyncio.sleep(seconds)
+        await rx.stop()
+        status = emu.status()
+    return setup, rx, truths, status
+
+
+@pytest.mark.parametrize("start", [0.0, DW_STAMP_WRAP_S - 1.0])
+async def test_reports_decode_assemble_and_localize_to_a_few_cm(start):
+    sc = Scenario(n_tags=1, rate_hz=100.0, trajectory="static", mac=False, bias=False, seed=3,
+                  rx_clock_start_s=start)
+    setup, rx, truths, status = await _localize(sc, 2.5)
+    assert status["emulator"]["reports_dropped"] == 0
+    n_blinks = len(truths)
+    assert n_blinks > 150
+    # Every blink heard by all six receivers comes out as one complete measurement.
+    complete = [m for m in rx.measurements if m.n_toa == 6]
+    assert len(complete) >= n_blinks - 2
+    stamps = np.array([r.rx_stamp for r in rx.reports[0]])
+    if start > 0:
+        assert np.any(np.diff(stamps) < 0)  # the 40-bit counter wrapped during the run
+    # The assembler's unwrapped times stay monotone and 10 ms apart: the wrap changes nothing.
+    t = np.array([m.t for m in complete])
+    assert np.all(np.abs(np.diff(t) - 0.01) < 1e-4 * 2)
+    f = TagFilter(setup, seed=1)
+    fixes = [fx for fx in (f.update(m) for m in complete) if fx is not None]
+    truth = truths[0].position[:2]
+    err = np.array([np.hypot(fx.x - truth[0], fx.y - truth[1]) for fx in fixes[-100:]])
+    assert np.median(err) < 0.03
+    assert np.percentile(err, 90) < 0.06
+
+
+async def test_gateway_drives_the_mac_over_the_host_protocol():
+    sc = Scenario(n_tags=2, rate_hz=50.0, trajectory="static", mac=True, seed=5)
+    async with Emulator(EmulatorOptions(sc, truth_port=None)) as emu:
+        emu.sim.tags[0].join_interval_s = emu.sim.tags[1].join_interval_s = 0.3
+        r, w = await serial_asyncio.open_serial_connection(url=emu.gateway_link, baudrate=115200)
+        dec = MinDecoder()
+        inbox: asyncio.Queue = asyncio.Queue()
+
+        async def read():
+            while True:
+                for f in dec.feed(await r.read(1024)):
+                    await inbox.put(gw.decode_frame(f))
+
+        reader = asyncio.create_task(read(), name="test-gateway")
+        truths = []
+        emu.truth.add_callback(truths.append)
+        try:
+            async def expect(kind, timeout=3.0):
+                while True:
+                    msg = await asyncio.wait_for(inbox.get(), timeout)
+                    if isinstance(msg, kind):
+                        return msg
+
+            w.write(gw.TimeQuery(1).frame())
+            t0 = (await expect(gw.TimeReply)).t_us
+            join = await expect(gw.RxPacket)
+            req = wire_mac.decode_mac(join.packet)
+            assert isinstance(req, wire_mac.JoinRequest) and req.rate_hz == 50.0
+            assert join.t_us >= t0 and -60 < join.rssi_dbm < 0
+            eui = req.eui
+            assign = wire_mac.SlotAssignment(eui, 77, 3, 20, 0).encode()
+            w.write(gw.TxNow(2, assign).frame())
+            res = await expect(gw.TxResult)
+            assert res.req == 2 and res.status == gw.TxStatus.SENT
+            now = (await (w.write(gw.TimeQuery(3).frame()) or expect(gw.TimeReply))).t_us
+            for k, at in enumerate((now + 100_000, now + 2_100_000)):
+                sync = wire_mac.TimeSync(at, at // 1_000_000).encode()
+                w.write(gw.TxAt(10 + k, at, sync).frame())
+            # A transmission in the past is refused, not silently moved.
+            w.write(gw.TxAt(20, max(0, now - 2_000_000), wire_mac.TimeSync(0, 0).encode()).frame())
+            late = await expect(gw.TxResult)
+            assert late.req == 20 and late.status == gw.TxStatus.TOO_LATE
+            first = await expect(gw.TxResult)
+            assert first.req == 10 and first.status == gw.TxStatus.SENT
+            assert abs(first.t_us - (now + 100_000)) < 1500
+            await asyncio.sleep(2.6)
+            mine = [b for b in truths if b.eui == eui]
+            slotted = [b for b in mine if b.slot is not None]
+            assert slotted and all(b.address == 77 for b in slotted)
+            assert all((b.slot - 3) % 20 == 0 for b in slotted)
+            # Join requests keep coming from the other tag only.
+            assert any(b.slot is None for b in truths if b.eui != eui)
+            # The gateway is half duplex: a muted gateway answers nothing.
+            emu.mute_gateway(0.5)
+            w.write(gw.TimeQuery(30).frame())
+            with pytest.raises(asyncio.TimeoutError):
+                await expect(gw.TimeReply, timeout=0.3)
+        finally:
+            reader.cancel()
+            await asyncio.gather(reader, return_exceptions=True)
+            w.close()
+
+
+async def test_a_receiver_vanishes_and_returns_behind_its_link_and_bit_flips_are_skipped():
+    sc = Scenario(n_tags=1, rate_hz=100.0, trajectory="static", mac=False, seed=2)
+    async with Emulator(EmulatorOptions(sc, truth_port=None)) as emu:
+        link = emu.receiver_links[2]
+        r, w = await serial_asyncio.open_serial_connection(url=link, baudrate=921600)
+        got = await asyncio.wait_for(r.read(64), 1.0)
+        assert got
+        emu.vanish(2, 0.3)
+        assert not os.path.lexists(link)
+        with pytest.raises(Exception):  # the device is gone: EOF/EIO on read, as with a USB unplug
+            while True:
+                if not await asyncio.wait_for(r.read(4096), 1.0):
+                    raise EOFError
+        w.close()
+        await asyncio.sleep(0.5)
+        assert os.path.realpath(link).startswith("/dev/pts/")  # a fresh terminal behind the same name
+        emu.bit_flips(2, 0.01)
+        r, w = await serial_asyncio.open_serial_connection(url=link, baudrate=921600)
+        dec = MinDecoder()
+        frames = []
+        end = asyncio.get_running_loop().time() + 1.5
+        while asyncio.get_running_loop().time() < end:
+            try:
+                frames += dec.feed(await asyncio.wait_for(r.read(4096), 0.5))
+            except asyncio.TimeoutError:
+                break
+        w.close()
+        assert len(frames) > 50
+        assert dec.stats.crc_errors > 0  # corrupted frames are counted and skipped by the decoder
+        for f in frames:
+            decode_report(f.payload)
+        assert emu.status()["ports"]["rx2"]["reopened"] == 1
+
+
+async def test_truth_is_served_as_json_lines_over_tcp(tmp_path):
+    sc = Scenario(n_tags=2, rate_hz=20.0, trajectory="walk", mac=False, seed=4)
+    async with Emulator(EmulatorOptions(sc, run_dir=str(tmp_path))) as emu:
+        meta = json.loads((tmp_path / "emulator.json").read_text(encoding="utf-8"))
+        assert meta["truth_port"] == emu.truth_port and len(meta["receiver_links"]) == 6
+        reader, writer = await asyncio.open_connection("127.0.0.1", emu.truth_port)
+        lines = [json.loads(await asyncio.wait_for(reader.readline(), 2.0)) for _ in range(10)]
+        writer.close()
+        await writer.wait_closed()
+    assert {doc["tag"] for doc in lines} == {"t1", "t2"}
+    for doc in lines:
+        assert 0.0 <= doc["x"] <= 3.0 and 0.0 <= doc["y"] <= 3.0
+        assert len(doc["received"]) == 6 and doc["slot"] is None
+    assert not os.path.lexists(tmp_path / "rx0")  # links go with the emulator
+
+
+def test_fault_specs_parse_and_refuse_nonsense():
+    f = parse_fault("vanish:2@5+3")
+    assert (f.kind, f.rx, f.start_s, f.duration_s) == ("vanish", 2, 5.0, 3.0)
+    assert parse_fault("noise:0@1=2000").value == 2000.0
+    assert parse_fault("gateway@10+5").rx is None
+    for bad in ("vanish@5", "gateway:1@2+1", "noise:0@1", "silence:1@2", "melt:1@2+1"):
+        with pytest.raises(ValueError):
+            parse_fault(bad)
