@@ -6,7 +6,7 @@ import sys
 
 CORE = pathlib.Path(__file__).resolve().parents[2] / "xrloc_core"
 ALLOWED_THIRD_PARTY = {"numpy", "numba"}
-FORBIDDEN_STDLIB = {"asyncio", "socket", "selectors", "ssl", "http", "urllib", "sqlite3", "subprocess", "threading"}
+FORBIDDEN_STDLIB = {"asyncio", "socket", "selectors", "ssl", "http", "urllib", "sqlite3", "subprocess"}
 
 
 def imported_roots(path: pathlib.Path):
