@@ -199,3 +199,17 @@ def test_unwrapper_many_wraps_stays_monotone():
     assert u.wraps == (39 * step) >> 40
     u.reset()
     assert u.unwrap(5) == 5
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.sampled_from([13, 183, 0, 12, 14, 100]).flatmap(lambda n: st.binary(min_size=n, max_size=n)))
+def test_random_report_payloads_decode_or_raise_frame_error(payload):
+    try:
+        r = decode_report(payload)
+    except FrameError:
+        assert len(payload) not in (13, 183) or payload[0] != 0
+    else:
+        assert payload[0] == 0
+        assert isinstance(r.phase, float)
+        if isinstance(r, CompactReport):
+            assert r.encode()[:3] == payload[:3] and r.encode()[4:] == payload[4:]

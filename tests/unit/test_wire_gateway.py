@@ -100,3 +100,14 @@ def test_round_trips(req, t, packet, rssi_q, snr_q):
     for m in (TxAt(req, t, packet), TxNow(req, packet), TimeReply(req, t),
               RxPacket(t, rssi_q / 4, snr_q / 4, packet[:241], req)):
         assert decode_message(m.MIN_ID, m.encode()) == m
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 0xFF), st.binary(max_size=40))
+def test_random_payloads_decode_or_raise_frame_error(min_id, payload):
+    try:
+        msg = decode_message(min_id, payload)
+    except FrameError as exc:
+        assert exc.raw == payload
+    else:
+        assert msg.encode()  # whatever decodes can be encoded again

@@ -96,3 +96,14 @@ def test_round_trips(eui, short, period, data):
     for m in (JoinRequest(eui, rate, 3300), SlotAssignment(eui, short, offset, period, epoch),
               TimeSync(eui, epoch), Reslot(short, offset, period, epoch), Leave(short)):
         assert decode_mac(m.encode()) == m
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=30))
+def test_random_packets_decode_or_raise_frame_error(packet):
+    try:
+        msg = decode_mac(packet)
+    except FrameError as exc:
+        assert exc.raw == packet
+    else:
+        assert msg.encode() == packet
