@@ -20,6 +20,7 @@ Byte layouts: docs/protocols.md. ``encode()`` returns the MIN payload, ``frame()
 from __future__ import annotations
 
 import struct
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import ClassVar, Union
@@ -30,8 +31,13 @@ from .min import MinFrame, encode_frame
 REQ_NONE = 0xFFFF
 """Request id of gateway messages that answer no request."""
 
-MAX_LORA_PAYLOAD_B = 255 - 2 - 8
-"""Largest packet in TX_AT (MIN payload 255 B less req and time); the SX1272 FIFO takes 255."""
+MAX_TX_NOW_PACKET_B = 255 - 2
+"""Largest packet in TX_NOW: the 255-byte MIN payload less the request id."""
+MAX_TX_AT_PACKET_B = 255 - 2 - 8
+"""Largest packet in TX_AT: less the request id and the start time. MAC messages are <= 21 B."""
+MAX_RX_PACKET_B = 255 - 14
+"""Largest packet an RX_PACKET carries (request id, time, RSSI, SNR take 14 B); the gateway drops
+longer ones, which no xrloc tag sends."""
 
 SX1272_FREQ_HZ = (860_000_000, 1_020_000_000)
 """SX1272 synthesiser range."""
@@ -75,11 +81,12 @@ def _packet(packet: bytes, limit: int) -> bytes:
     return packet
 
 
-class _Message:
+class _Message(ABC):
     MIN_ID: ClassVar[int]
 
-    def encode(self) -> bytes:  # pragma: no cover - every message overrides it
-        raise NotImplementedError
+    @abstractmethod
+    def encode(self) -> bytes:
+        """The MIN payload; raises ``ValueError`` when a field is out of range."""
 
     def frame(self) -> bytes:
         """The complete MIN frame for the serial port."""
@@ -96,7 +103,7 @@ class TxNow(_Message):
 
     def encode(self) -> bytes:
         _req(self.req)
-        return struct.pack("<H", self.req) + _packet(self.packet, 253)
+        return struct.pack("<H", self.req) + _packet(self.packet, MAX_TX_NOW_PACKET_B)
 
 
 @dataclass(frozen=True, slots=True)
@@ -112,7 +119,7 @@ class TxAt(_Message):
         _req(self.req)
         if not 0 <= self.t_us < 1 << 64:
             raise ValueError(f"t_us must be a u64 of gateway microseconds, got {self.t_us}")
-        return struct.pack("<HQ", self.req, self.t_us) + _packet(self.packet, MAX_LORA_PAYLOAD_B)
+        return struct.pack("<HQ", self.req, self.t_us) + _packet(self.packet, MAX_TX_AT_PACKET_B)
 
 
 @dataclass(frozen=True, slots=True)
@@ -210,7 +217,7 @@ class RxPacket(_Message):
     def encode(self) -> bytes:
         _req(self.req)
         return struct.pack("<HQhh", self.req, self.t_us, _quarter(self.rssi_dbm, "rssi_dbm"),
-                           _quarter(self.snr_db, "snr_db")) + _packet(self.packet, 255 - 14)
+                           _quarter(self.snr_db, "snr_db")) + _packet(self.packet, MAX_RX_PACKET_B)
 
 
 @dataclass(frozen=True, slots=True)

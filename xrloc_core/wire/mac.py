@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import binascii
 import struct
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import ClassVar, Union
@@ -48,12 +49,13 @@ class LeaveReason(IntEnum):
     """Gateway restarted or lost state: join again."""
 
 
-class _Mac:
+class _Mac(ABC):
     TYPE: ClassVar[int]
     _FMT: ClassVar[struct.Struct]
 
-    def _fields(self) -> tuple[int, ...]:  # pragma: no cover - overridden
-        raise NotImplementedError
+    @abstractmethod
+    def _fields(self) -> tuple[int, ...]:
+        """Body values in ``_FMT`` order."""
 
     def encode(self) -> bytes:
         """The LoRa packet payload; raises ``ValueError`` when a field is out of range."""
@@ -61,8 +63,9 @@ class _Mac:
         body = _HEAD.pack(MAC_VERSION, self.TYPE) + self._FMT.pack(*self._fields())
         return body + binascii.crc_hqx(body, 0xFFFF).to_bytes(2, "big")
 
+    @abstractmethod
     def _check(self) -> None:
-        pass
+        """Raise ``ValueError`` naming the first field out of range."""
 
 
 def _short(name: str, v: int, *, broadcast: bool = False) -> None:
