@@ -94,7 +94,7 @@ class _Blink:
 
 
 class _Tag:
-    __slots__ = ("hi", "hi_raw", "emitted", "alive", "misses", "open")
+    __slots__ = ("hi", "hi_raw", "emitted", "alive", "misses", "missed", "open")
 
     def __init__(self, raw: int, all_mask: int, n: int) -> None:
         self.hi = raw
@@ -102,6 +102,7 @@ class _Tag:
         self.emitted = -1
         self.alive = all_mask
         self.misses = [0] * n
+        self.missed = False
         self.open: list[int] = []
 
 
@@ -278,14 +279,22 @@ class BlinkAssembler:
                 stats.flushed += 1
             elif reason == "overflow":
                 stats.overflow += 1
-        misses = st.misses
-        for r in range(self.n):
-            if mask >> r & 1:
-                misses[r] = 0
-            else:
-                misses[r] += 1
-                if misses[r] >= self.dead_after:
-                    st.alive &= ~(1 << r)
+        if mask == self._all:
+            if st.missed:
+                st.misses = [0] * self.n
+                st.missed = False
+            t = min(b.toa)
+        else:
+            misses = st.misses
+            for r in range(self.n):
+                if mask >> r & 1:
+                    misses[r] = 0
+                else:
+                    misses[r] += 1
+                    if misses[r] >= self.dead_after:
+                        st.alive &= ~(1 << r)
+            st.missed = True
+            t = min(v for v in b.toa if v == v)  # NaN != NaN; at least one receiver reported
         toa = np.array(b.toa)
         name = self._names.get(b.tag)
         if name is None:
@@ -294,7 +303,6 @@ class BlinkAssembler:
                  "reason": reason}
         if b.full:
             extra.update(_power_extra(b.full, self.n))
-        t = min(v for v in b.toa if v == v)  # NaN != NaN; at least one receiver reported
         out.append(Measurement(name, b.useq, t, toa, np.array(b.phase), extra=extra))
 
 
