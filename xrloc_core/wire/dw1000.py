@@ -69,6 +69,7 @@ NLOS_MIN_DB = 10.0
 _ROT = tuple(cmath.exp(-2j * math.pi * k / RCPHASE_STEPS) for k in range(RCPHASE_STEPS))
 _COMPACT = struct.Struct("<BBBBIBhh")
 _FULL = struct.Struct("<BB IB I HHHH I IB IBHHIB HB HHHHH 64h")
+_unpack_compact = _COMPACT.unpack
 assert _COMPACT.size == COMPACT_REPORT_B and _FULL.size == FULL_REPORT_B
 
 
@@ -309,6 +310,9 @@ def decode_report(payload: bytes, diag_tag: int = DIAG_TAG_DEFAULT) -> CompactRe
     """Either report, told apart by length; raises :class:`FrameError` for anything else."""
     n = len(payload)
     if n == COMPACT_REPORT_B:
+        if payload[0] == REPORT_TYPE:  # the full-rate path, inlined
+            _, tag, seq, rcp, lo, hi, i, q = _unpack_compact(payload)
+            return CompactReport(tag, seq, rcp & 0x7F, lo | hi << 32, i, q)
         return decode_compact(payload)
     if n == FULL_REPORT_B:
         return decode_full(payload, diag_tag)
