@@ -63,8 +63,8 @@ class Receivers:
         self.measurements += self.asm.flush(asyncio.get_running_loop().time())
 
 
-async def _localize(scenario, seconds):
-    async with Emulator(EmulatorOptions(scenario, truth_port=None)) as emu:
+async def _localize(scenario, seconds, reports="compact"):
+    async with Emulator(EmulatorOptions(scenario, truth_port=None, reports=reports)) as emu:
         setup = load_setup(emu.config_path)  # the generated daemon config carries the geometry
         truths = []
         emu.truth.add_callback(truths.append)
@@ -73,14 +73,15 @@ async def _localize(scenario, seconds):
         await asyncio.sleep(seconds)
         await rx.stop()
         status = emu.status()
-    return setup, rx, truths, status
+        bias = emu.room.bias
+    return setup, rx, truths, status, bias
 
 
-@pytest.mark.parametrize("start", [0.0, DW_STAMP_WRAP_S - 1.0])
-async def test_reports_decode_assemble_and_localize_to_a_few_cm(start):
-    sc = Scenario(n_tags=1, rate_hz=100.0, trajectory="static", mac=False, bias=False, seed=3,
+@pytest.mark.parametrize("start,biased,reports", [(0.0, False, "compact"), (DW_STAMP_WRAP_S - 1.0, True, "full")])
+async def test_reports_decode_assemble_and_localize_to_a_few_cm(start, biased, reports):
+    sc = Scenario(n_tags=1, rate_hz=100.0, trajectory="static", mac=False, bias=biased, seed=3,
                   rx_clock_start_s=start)
-    setup, rx, truths, status = await _localize(sc, 2.5)
+    setup, rx, truths, status, bias = await _localize(sc, 2.5, reports)
     assert status["emulator"]["reports_dropped"] == 0
     n_blinks = len(truths)
     assert n_blinks > 150
@@ -90,10 +91,16 @@ async def test_reports_decode_assemble_and_localize_to_a_few_cm(start):
     stamps = np.array([r.rx_stamp for r in rx.reports[0]])
     if start > 0:
         assert np.any(np.diff(stamps) < 0)  # the 40-bit counter wrapped during the run
-    # The assembler's unwrapped times stay monotone and 10 ms apart: the wrap changes nothing.
-    t = np.array([m.t for m in complete])
-    assert np.all(np.abs(np.diff(t) - 0.01) < 1e-4 * 2)
-    f = TagFilter(setup, seed=1)
+    # The assembler's unwrapped times stay monotone, on the tag's 10 ms grid: the wrap changes nothing.
+    gaps = np.diff([m.t for m in complete]) / 0.01
+    assert np.all(np.round(gaps) >= 1), gaps.min()
+    assert np.all(np.abs(gaps - np.round(gaps)) < 0.01), gaps
+    if reports == "full":
+        # Diagnostics decode to the simulated levels: line of sight, a plausible level at ~1.6 m.
+        assert all(r.los() == "los" for r in rx.reports[0])
+        assert all(-90 < r.rx_power_dbm() < -70 for r in rx.reports[0])
+    # With biases on, the filter gets the true ones, as after a perfect calibration.
+    f = TagFilter(setup, bias=bias, seed=1)
     fixes = [fx for fx in (f.update(m) for m in complete) if fx is not None]
     truth = truths[0].position[:2]
     err = np.array([np.hypot(fx.x - truth[0], fx.y - truth[1]) for fx in fixes[-100:]])
