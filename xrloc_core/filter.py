@@ -387,7 +387,7 @@ class _Scratch:
         self.idx = np.zeros(cap, dtype=np.int64)
         self.tmp = np.zeros((5, cap))
         self.table = np.zeros(4 * cap, dtype=np.int64)
-        self.z = np.zeros(4 * cap)
+        self.z = np.zeros(8 * cap)
         self.u = np.zeros(2 * cap + 2)
 
 

@@ -69,7 +69,7 @@ def model_arrays(setup: Setup, bias: HardwareBias | None = None) -> ModelArrays:
     b = HardwareBias.identity(n) if bias is None else bias
     if b.n != n:
         raise ValueError(f"bias has {b.n} receivers, the array has {n}")
-    c = lambda a: np.ascontiguousarray(a, dtype=np.float64)
+    c = lambda a: np.array(a, dtype=np.float64, order="C")  # writeable copies: one kernel specialisation
     return ModelArrays(c(setup.array.antennas), TWO_PI / setup.array.wavelength_m, c(b.alpha),
                        c(b.beta), c(b.gamma), c(b.delta * C_M_S), float(setup.room.tag_z))
 

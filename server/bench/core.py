@@ -4,7 +4,8 @@
   looking hardware bias), ``TagFilter.update`` timed per call after the filter has converged;
 - initial update latency: the first blink of a fresh filter (uniform cloud, 4500 particles);
 - numpy reference p50: :mod:`xrloc_core.kernels.reference` (same algorithm and draws, plain numpy)
-  on the same converged states and blinks; the speed-up is reference / full update;
+  on the same converged states and blinks, interleaved with the numba updates so that both see the
+  same machine load; the speed-up is reference / full ``TagFilter.update`` from those pairs;
 - updates per second over many tags in a thread pool on all cores (the kernels release the GIL);
 - memory per converged tag (tracemalloc).
 
@@ -84,15 +85,19 @@ def bench_core(updates: int = 3000, tags: int = 64, tag_seconds: float = 4.0, th
     h = TagFilter(setup, bias, seed=3)
     for m in meas[:warm]:
         h.update(m)
+    # interleaved with the numba update of the same blink, so both see the same machine load
     ref = []
+    pair = []
     ma = h._ma
-    for m in meas[warm:warm + min(300, updates)]:
+    for m in meas[warm:warm + min(500, updates)]:
         n = h.n_particles
         snap = [a[:n].copy() for a in (h._px, h._py, h._vx, h._vy, h._mo, h._logw)]
         big = [np.concatenate([a, np.zeros(h._cap - n)]) for a in snap]
         rs = h._rs.copy()
         dt = m.t - h._t_last
+        t0 = clock()
         h.update(m)
+        pair.append((clock() - t0) / 1e3)
         st = np.zeros(pf.ST_SIZE)
         t0 = clock()
         reference.step(*big, n, dt, rs, h._fp, ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta,
@@ -138,7 +143,8 @@ def bench_core(updates: int = 3000, tags: int = 64, tag_seconds: float = 4.0, th
         "particles_converged_median": float(np.median(ns)),
         "update_us_p50": p50, "update_us_p99": _pct(lat, 99),
         "init_particles": n_init, "init_update_us_p50": _pct(init, 50),
-        "numpy_reference_update_us_p50": ref50, "speedup_vs_numpy_x": ref50 / p50,
+        "numpy_reference_update_us_p50": ref50, "update_us_p50_interleaved": _pct(pair, 50),
+        "speedup_vs_numpy_x": ref50 / _pct(pair, 50),
         "threads": n_threads, "tags": tags, "updates_per_s": total / wall,
         "memory_per_tag_kb": cur / len(mem_filters) / 1024,
     }
@@ -169,7 +175,8 @@ def run(args: argparse.Namespace) -> int:
           "   (one tag, one core)")
     print(f"  initial update        p50 {r['init_update_us_p50']:8.1f} us   ({r['init_particles']} particles)")
     print(f"  numpy reference       p50 {r['numpy_reference_update_us_p50']:8.1f} us   "
-          f"-> numba {r['speedup_vs_numpy_x']:.1f}x faster")
+          f"-> numba {r['speedup_vs_numpy_x']:.1f}x faster (interleaved, numba p50 "
+          f"{r['update_us_p50_interleaved']:.1f} us)")
     print(f"  throughput            {r['updates_per_s']:10,.0f} updates/s   ({r['tags']} tags, "
           f"{r['threads']} threads)")
     print(f"  memory per tag        {r['memory_per_tag_kb']:8.1f} kB (converged)")

@@ -35,8 +35,9 @@ _C2, _C4, _C6, _C8, _C10, _C12 = -1 / 2, 1 / 24, -1 / 720, 1 / 40320, -1 / 36288
 BIAS_BAND0_M = 0.05
 """Centre of the first distance band of the bias series; bands double up to 12.8 m."""
 BIAS_BANDS = 9
-BIAS_TERMS = 17
-"""Binomial-series terms of (1 + u)**gamma for |u| <= 1/3: truncation below 1e-9 relative."""
+BIAS_TERMS = 12
+"""Binomial-series terms of (1 + u)**gamma for |u| <= 1/3: truncation below 2e-8 relative for
+0.5 <= gamma <= 1.5 (below 1e-6 rad for any bias the released calibrations fit)."""
 BIAS_MIN_DISTANCE_M = BIAS_BAND0_M * 2.0 / 3.0
 """Below 3.3 cm from an antenna (inside its own near field) the distance bias is held constant."""
 

@@ -114,10 +114,14 @@ def _predict(px, py, vx, vy, mo, n, dt, za, um, fp):
         vy[k] = v
 
 
+LOG_FLOOR = -1e300
+"""Start of running maxima of log-weights (fastmath kernels assume no infinities)."""
+
+
 @njit(cache=True, nogil=True, fastmath=True)
 def _ess(logw, ll, n, beta, w):
     """Effective sample size of weights exp(logw + beta ll) over n particles; w (>= n,) scratch."""
-    m = -np.inf
+    m = LOG_FLOOR
     for k in range(n):
         a = logw[k] + beta * ll[k]
         w[k] = a
@@ -150,11 +154,11 @@ def _temper(logw, ll, n, fp, w):
     return math.exp(lo)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=True)
 def _normalise_and_moments(px, py, vx, vy, logw, ll, n, beta, w, st):
     """logw += beta ll, normalised with log-sum-exp; w = weights; weighted moments into st."""
-    m = -np.inf
-    best = -np.inf
+    m = LOG_FLOOR
+    best = LOG_FLOOR
     for k in range(n):
         logw[k] += beta * ll[k]
         m = max(m, logw[k])
@@ -303,7 +307,8 @@ def _roughen(px, py, vx, vy, mo, n, zr, st, fp):
     impoverishment and the shrinkage keeps the cloud's mean and covariance, so repeated resampling
     does not inflate it. Standing particles keep a zero velocity.
 
-    zr (>= 4n,) standard normals.
+    zr (>= 8n,) uniforms: each jitter is sqrt(6) (u1 + u2 - 1), a triangular kernel of unit
+    variance (compact like the optimal Epanechnikov kernel, and a third of the cost of normals).
     """
     h = min(fp[FP_ROUGH] * n ** (-1.0 / 6.0), 0.9)
     a = math.sqrt(1.0 - h * h)
@@ -322,14 +327,17 @@ def _roughen(px, py, vx, vy, mo, n, zr, st, fp):
     j11 = h * l11
     j21 = h * l21
     j22 = h * l22
+    r6 = math.sqrt(6.0)
     for k in range(n):
-        z1 = zr[4 * k]
-        z2 = zr[4 * k + 1]
+        z1 = r6 * (zr[8 * k] + zr[8 * k + 1] - 1.0)
+        z2 = r6 * (zr[8 * k + 2] + zr[8 * k + 3] - 1.0)
+        z3 = r6 * (zr[8 * k + 4] + zr[8 * k + 5] - 1.0)
+        z4 = r6 * (zr[8 * k + 6] + zr[8 * k + 7] - 1.0)
         px[k] = a * px[k] + mx + j11 * z1
         py[k] = a * py[k] + my + j21 * z1 + j22 * z2
         m = mo[k]
-        vx[k] = m * (a * vx[k] + mu + svx * zr[4 * k + 2])
-        vy[k] = m * (a * vy[k] + mv + svy * zr[4 * k + 3])
+        vx[k] = m * (a * vx[k] + mu + svx * z3)
+        vy[k] = m * (a * vy[k] + mv + svy * z4)
 
 
 @njit(cache=True, nogil=True)
@@ -340,8 +348,8 @@ def _pf_step(px, py, vx, vy, mo, logw, n, dt, rs, fp,
     moments into st, and when the ESS falls below ess_frac * n: resample, resize (KLD), roughen.
 
     Returns the new particle count. rs (4,) uint64 generator state; draws, in this order: 2n
-    normals and n uniforms (predict, only when dt > 0), 2 uniforms (resampler) and 4 n_new
-    normals (roughening), only when resampling. z (>= 4 n_max) and u (>= n_max) are scratch.
+    normals and n uniforms (predict, only when dt > 0), 2 uniforms (resampler) and 8 n_new
+    uniforms (roughening), only when resampling. z (>= 8 n_max) and u (>= n_max) are scratch.
     """
     st[ST_RESAMPLED] = 0.0
     st[ST_N] = n
@@ -357,6 +365,6 @@ def _pf_step(px, py, vx, vy, mo, logw, n, dt, rs, fp,
     if st[ST_ESS] < fp[FP_ESS_FRAC] * n:
         _fill_uniform(rs, u, 2)
         n = _resample(px, py, vx, vy, mo, logw, n, w, u[0], u[1], fp, idx, tmp, table, st)
-        _fill_normal(rs, z, 4 * n)
+        _fill_uniform(rs, z, 8 * n)
         _roughen(px, py, vx, vy, mo, n, z, st, fp)
     return n

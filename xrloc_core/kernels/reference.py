@@ -152,8 +152,9 @@ def step(px: np.ndarray, py: np.ndarray, vx: np.ndarray, vy: np.ndarray, mo: np.
     n_new = min(max(int(math.ceil(want)), int(fp[pf.FP_N_MIN])), int(fp[pf.FP_N_MAX]))
     sel = np.minimum(((np.arange(n_new) + ur[1]) * n / n_new).astype(np.int64), n - 1)
     x, y, u, v, m = (r[sel] for r in res)
-    zr = np.empty(4 * n_new)
-    _fill_normal(rs, zr, 4 * n_new)
+    zr = np.empty(8 * n_new)
+    _fill_uniform(rs, zr, 8 * n_new)
+    zr = math.sqrt(6.0) * (zr[0::2] + zr[1::2] - 1.0)  # triangular kernel, unit variance
     h = min(fp[pf.FP_ROUGH] * n_new ** (-1.0 / 6.0), 0.9)
     a = math.sqrt(1.0 - h * h)
     cov = np.array([[st[pf.ST_CXX] + 1e-12, st[pf.ST_CXY]], [st[pf.ST_CXY], st[pf.ST_CYY] + 1e-12]])
