@@ -24,6 +24,8 @@ USB_POLL_S = 1e-3
 WIRE_BYTES_PER_S = 1e6
 """Bytes of one report spread over time at about USB full-speed payload rate."""
 TARGET_HEADROOM_X = 20.0
+BURST_READ_B = 4096
+"""Read size after a stall (a typical tty buffer): about 170 reports in one read."""
 
 
 def make_streams(n_receivers: int = 6, tags: int = 10, rate_hz: float = 100.0, duration_s: float = 10.0,
@@ -105,6 +107,18 @@ def _decode_only(reads: list[tuple[float, int, bytes]], n_receivers: int, decode
     return time.perf_counter() - t0
 
 
+def coalesce(reads: list[tuple[float, int, bytes]], n_receivers: int, size_b: int = BURST_READ_B
+             ) -> list[tuple[float, int, bytes]]:
+    """The same bytes in ``size_b`` reads per receiver: a host catching up after a stall."""
+    streams = [bytearray() for _ in range(n_receivers)]
+    for _, r, chunk in reads:
+        streams[r] += chunk
+    out = []
+    for r, data in enumerate(streams):
+        out += [(0.0, r, bytes(data[k:k + size_b])) for k in range(0, len(data), size_b)]
+    return out
+
+
 def bench_wire(duration_s: float = 10.0, repeat: int = 3, n_receivers: int = 6, tags: int = 10,
                rate_hz: float = 100.0, baseline_fraction: float = 0.2, seed: int = 1) -> dict[str, Any]:
     """Run the benchmark; returns the figures (rates in reports per second)."""
@@ -114,21 +128,29 @@ def bench_wire(duration_s: float = 10.0, repeat: int = 3, n_receivers: int = 6, 
         raise ValueError("duration_s > 0, repeat >= 1 and 0 < baseline_fraction <= 1 are required")
     reads, n_reports = make_streams(n_receivers, tags, rate_hz, duration_s, seed)
     n_bytes = sum(len(c) for _, _, c in reads)
-    runs = []
+    part = reads[:max(1, int(len(reads) * baseline_fraction))]
+    runs, decode_rates = [], []
+    base_runs, fast_part_runs, base_dec, fast_part_dec = [], [], [], []
+    # fast and baseline alternate within each round so that load from other processes hits both
     for _ in range(repeat):
         dt, n_rep, n_meas = _pipeline(reads, n_receivers, MinDecoder)
         if n_rep != n_reports:
             raise RuntimeError(f"decoder lost reports: {n_rep} of {n_reports}")
         runs.append(n_rep / dt)
-    decode_rates = [n_reports / _decode_only(reads, n_receivers, MinDecoder) for _ in range(repeat)]
-    cut = max(1, int(len(reads) * baseline_fraction))
-    part = reads[:cut]
-    base_dt, base_rep, _ = _pipeline(part, n_receivers, ReferenceMinDecoder)
-    fast_dt, fast_rep, _ = _pipeline(part, n_receivers, MinDecoder)
-    base_dec = base_rep / _decode_only(part, n_receivers, ReferenceMinDecoder)
-    fast_dec = fast_rep / _decode_only(part, n_receivers, MinDecoder)
+        decode_rates.append(n_reports / _decode_only(reads, n_receivers, MinDecoder))
+        dt, n_part, _ = _pipeline(part, n_receivers, ReferenceMinDecoder)
+        base_runs.append(n_part / dt)
+        dt, _, _ = _pipeline(part, n_receivers, MinDecoder)
+        fast_part_runs.append(n_part / dt)
+        base_dec.append(n_part / _decode_only(part, n_receivers, ReferenceMinDecoder))
+        fast_part_dec.append(n_part / _decode_only(part, n_receivers, MinDecoder))
+    burst_part = coalesce(part, n_receivers)
+    burst_fast, burst_base = [], []
+    for _ in range(repeat):
+        burst_fast.append(n_part / _decode_only(burst_part, n_receivers, MinDecoder))
+        burst_base.append(n_part / _decode_only(burst_part, n_receivers, ReferenceMinDecoder))
     best = max(runs)
-    base_rate = base_rep / base_dt
+    base_rate = max(base_runs)
     return {
         "receivers": n_receivers, "tags": tags, "rate_hz": rate_hz, "duration_s": duration_s,
         "reports": n_reports, "measurements": n_meas, "reads": len(reads),
@@ -140,9 +162,12 @@ def bench_wire(duration_s: float = 10.0, repeat: int = 3, n_receivers: int = 6, 
         "headroom_x": best / FULL_LOAD_REPORTS_PER_S,
         "target_headroom_x": TARGET_HEADROOM_X,
         "baseline_reports_per_s": base_rate,
-        "speedup_vs_baseline_x": (fast_rep / fast_dt) / base_rate,
-        "baseline_decode_only_reports_per_s": base_dec,
-        "decode_speedup_vs_baseline_x": fast_dec / base_dec,
+        "speedup_vs_baseline_x": max(fast_part_runs) / base_rate,
+        "baseline_decode_only_reports_per_s": max(base_dec),
+        "decode_speedup_vs_baseline_x": max(fast_part_dec) / max(base_dec),
+        "burst_decode_only_reports_per_s": max(burst_fast),
+        "burst_baseline_decode_only_reports_per_s": max(burst_base),
+        "burst_decode_speedup_vs_baseline_x": max(burst_fast) / max(burst_base),
         "repeat": repeat,
     }
 
@@ -167,9 +192,12 @@ def run(args: argparse.Namespace) -> int:
           f"-> headroom {r['headroom_x']:.1f}x (target {r['target_headroom_x']:.0f}x)")
     print(f"  decode only           {r['decode_only_reports_per_s']:>12,.0f} reports/s")
     print(f"  per-byte MIN baseline {r['baseline_reports_per_s']:>12,.0f} reports/s  "
-          f"-> fast path {r['speedup_vs_baseline_x']:.1f}x faster, same run (same assembly)")
+          f"-> fast path {r['speedup_vs_baseline_x']:.2f}x faster, same run (same assembly)")
     print(f"    decode only         {r['baseline_decode_only_reports_per_s']:>12,.0f} reports/s  "
-          f"-> fast decoder {r['decode_speedup_vs_baseline_x']:.1f}x faster")
+          f"-> fast decoder {r['decode_speedup_vs_baseline_x']:.2f}x faster")
+    print(f"  4 KiB reads (catch-up after a stall), decode only: {r['burst_decode_only_reports_per_s']:,.0f}"
+          f" vs per-byte {r['burst_baseline_decode_only_reports_per_s']:,.0f} reports/s "
+          f"-> {r['burst_decode_speedup_vs_baseline_x']:.1f}x")
     if args.json:
         print(json.dumps(r, separators=(",", ":")))
     return 0

@@ -38,4 +38,13 @@ def test_bench_wire_counts_every_report_and_blink(capsys):
     assert wire.run(parser.parse_args(["--duration", "0.1", "--repeat", "1", "--json"])) == 0
     last = capsys.readouterr().out.strip().splitlines()[-1]
     doc = json.loads(last)
-    assert {"reports_per_s", "full_load_reports_per_s", "headroom_x", "baseline_reports_per_s"} <= set(doc)
+    assert {"reports_per_s", "full_load_reports_per_s", "headroom_x", "baseline_reports_per_s",
+            "burst_decode_only_reports_per_s"} <= set(doc)
+
+
+def test_coalesced_reads_keep_every_byte_in_order():
+    reads, n_reports = wire.make_streams(duration_s=0.2, seed=4)
+    burst = wire.coalesce(reads, 6, size_b=1000)
+    for r in range(6):
+        assert b"".join(c for _, q, c in burst if q == r) == b"".join(c for _, q, c in reads if q == r)
+    assert max(len(c) for _, _, c in burst) == 1000
