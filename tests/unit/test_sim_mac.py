@@ -6,8 +6,8 @@ import pytest
 from xrloc_core.geometry import paper_setup
 from xrloc_core.sim import trajectory as tr
 from xrloc_core.sim.controller import ReferenceController, period_for_rate
-from xrloc_core.sim.engine import BlinkTruth, RoomConfig, RoomSimulation
-from xrloc_core.sim.messages import SLOT_S, SlotAssign
+from xrloc_core.sim.engine import BlinkTruth, RoomConfig, RoomSimulation, TxDoneOutput, UplinkOutput
+from xrloc_core.sim.messages import SLOT_S, SlotAssign, TimeSync
 from xrloc_core.sim.tag import TagSpec
 
 SETUP = paper_setup()
@@ -114,3 +114,51 @@ def test_slot_assignment_validates_fields():
         SlotAssign(1, 0, 0)
     with pytest.raises(ValueError, match="low byte"):
         RoomConfig(SETUP, (TagSpec("a", 0x100, tr.static((1, 1))), TagSpec("b", 0x200, tr.static((1, 1)))))
+
+
+def _joins(cfg, seed, duration_s, busy_gateway=False):
+    sim = RoomSimulation(cfg, seed=seed)
+    t = 0.0
+    heard = 0
+    while t < duration_s:
+        t += 0.01
+        outs = sim.run_until(t)
+        heard += sum(isinstance(o, UplinkOutput) for o in outs)
+        if busy_gateway and sim._gw_queue_end < t + 0.05:
+            sim.gateway_transmit(TimeSync(), 200)  # back-to-back long downlinks: ~0.33 s each at SF7
+    return heard, sim.counters
+
+
+def test_the_gateway_hears_nothing_while_it_transmits():
+    cfg = RoomConfig(SETUP, _tags(3, seed=1), mac=True, reports=False)
+    quiet, c_quiet = _joins(cfg, 2, 40.0)
+    busy, c_busy = _joins(cfg, 2, 40.0, busy_gateway=True)
+    assert c_quiet.uplinks_sent > 40 and quiet > 0.7 * c_quiet.uplinks_sent  # ALOHA at G = 0.07: 87 %
+    # The gateway is on air all the time but for its 1 ms turnarounds: nearly every join is lost.
+    assert busy < 0.05 * c_busy.uplinks_sent
+
+
+def test_lora_loss_and_uplink_collisions_are_counted():
+    lossy = RoomConfig(SETUP, _tags(2, seed=1), mac=True, reports=False, lora_loss_prob=1.0)
+    heard, c = _joins(lossy, 3, 10.0)
+    assert heard == 0 and c.uplinks_sent > 5
+    # Joins at random intervals are pure ALOHA: success exp(-2 G) at offered load G.
+    for seed in (3, 4):
+        crowded = RoomConfig(SETUP, _tags(10, seed=seed), mac=True, reports=False, join_interval_s=1.0)
+        heard, c = _joins(crowded, seed, 30.0)
+        g = c.uplinks_sent * crowded.lora_airtime(16) / 30.0
+        assert 0.3 < g < 0.6
+        assert heard / c.uplinks_sent == pytest.approx(np.exp(-2 * g), abs=0.1)
+
+
+def test_timed_downlinks_start_on_the_gateway_clock_or_are_refused():
+    sim = RoomSimulation(RoomConfig(SETUP, _tags(1), mac=True, reports=False), seed=4)
+    sim.run_until(1.0)
+    g = sim.gateway_time()
+    status, start = sim.gateway_transmit(TimeSync(), at_gateway_s=g + 0.5)
+    assert status == "sent" and sim.gateway_clock.local(start) == pytest.approx(g + 0.5, abs=1e-9)
+    assert sim.gateway_transmit(TimeSync(), at_gateway_s=g + 0.51)[0] == "busy"   # overlaps the first
+    assert sim.gateway_transmit(TimeSync(), at_gateway_s=g - 0.5)[0] == "too_late"
+    outs = sim.run_until(2.0)
+    done = [o for o in outs if isinstance(o, TxDoneOutput)]
+    assert len(done) == 1 and done[0].message.gateway_time_s is not None
