@@ -60,6 +60,12 @@ def test_decoder_matches_golden_whole_and_byte_by_byte(frame, wire):
     assert d2.stats.frames == 1 and d2.stats.bytes_skipped == 0 and d2.pending == 0
 
 
+@pytest.mark.parametrize("frame,wire", GOLDEN)
+def test_reference_decoder_matches_golden(frame, wire):
+    from xrloc_core.wire.min import ReferenceMinDecoder
+    assert ReferenceMinDecoder().feed(b"\x00\xaa" + wire + wire) == [frame, frame]
+
+
 def test_frame_flags():
     ack = MinDecoder().feed(GOLDEN[3][1])[0]
     assert ack.is_transport and ack.is_ack and not ack.is_reset and ack.seq == 3
