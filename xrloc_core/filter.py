@@ -80,6 +80,10 @@ class FilterParams:
     freedom exceeds this (about 0.75 when the cloud sits on the truth, 3 and more on a wrong peak)."""
     divergence_blinks: int = 15
     """Blinks in that median (while tight): a median rides out NLOS outliers on single blinks."""
+    divergence_fast_cost: float = 8.0
+    """A far worse misfit (a wrong phase ambiguity costs ~12) re-seeds after fewer blinks."""
+    divergence_fast_blinks: int = 5
+    """Blinks in the median of the fast rule."""
     track_after_blinks: int = 3
     """Blinks after a (re-)seed before the filter may call itself 'tracking'."""
     converge_max_blinks: int = 200
@@ -105,8 +109,8 @@ class FilterParams:
                 and self.manoeuvre_prob + self.stop_prob <= 1):
             raise ValueError("manoeuvre_prob, stop_prob, start_prob must be probabilities "
                              "(manoeuvre_prob + stop_prob <= 1)")
-        if self.divergence_blinks < 1 or self.track_after_blinks < 1:
-            raise ValueError("divergence_blinks and track_after_blinks must be at least 1")
+        if min(self.divergence_blinks, self.divergence_fast_blinks, self.track_after_blinks) < 1:
+            raise ValueError("divergence_blinks, divergence_fast_blinks and track_after_blinks must be >= 1")
         if self.min_receivers < 2:
             raise ValueError("min_receivers must be at least 2")
 
@@ -233,6 +237,10 @@ class TagFilter:
             self._costs.clear()
         costs = self._costs
         diverged = len(costs) == costs.maxlen and sorted(costs)[len(costs) // 2] > p.divergence_cost
+        k = p.divergence_fast_blinks
+        if not diverged and len(costs) >= k:
+            recent = sorted(list(costs)[-k:])
+            diverged = recent[k // 2] > p.divergence_fast_cost
         self._loose = 0 if sig < p.track_sigma_m else self._loose + 1
         stuck = self._loose > p.converge_max_blinks
         if diverged or stuck:
@@ -315,12 +323,16 @@ class TagFilter:
         pf._seed(self._px, self._py, self._vx, self._vy, self._mo, self._logw, n, self._rs, room.min[0],
                  room.max[0], room.min[1], room.max[1], self.params.init_speed_sigma_m_s, sc.z, sc.u)
         if old is not None:
+            # the old cloud, tiled to half the particles so that it alone can carry the ESS
             kept, m = old
-            lw = kept[5] - np.max(kept[5])
+            half = n // 2
+            tiled = kept[:, np.arange(half) % m] if half > m else kept
+            mt = tiled.shape[1]
+            lw = tiled[5] - np.max(tiled[5])
             lw -= math.log(np.exp(lw).sum())
-            self._state[:5, :m] = kept[:5]
-            self._logw[:m] = lw + math.log(0.5)
-            self._logw[m:n] = math.log(0.5 / (n - m))
+            self._state[:5, :mt] = tiled[:5]
+            self._logw[:mt] = lw + math.log(0.5)
+            self._logw[mt:n] = math.log(0.5 / (n - mt))
         self.n_particles = n
         self._costs.clear()
         self._since_seed = 0
