@@ -118,14 +118,15 @@ def test_slot_assignment_validates_fields():
 
 def _joins(cfg, seed, duration_s, busy_gateway=False):
     sim = RoomSimulation(cfg, seed=seed)
-    t = 0.0
+    t = next_tx = 0.0
     heard = 0
     while t < duration_s:
         t += 0.01
         outs = sim.run_until(t)
         heard += sum(isinstance(o, UplinkOutput) for o in outs)
-        if busy_gateway and sim._gw_queue_end < t + 0.05:
-            sim.gateway_transmit(TimeSync(), 200)  # back-to-back long downlinks: ~0.33 s each at SF7
+        if busy_gateway and t >= next_tx:
+            _, start = sim.gateway_transmit(TimeSync(), 200)  # back-to-back long downlinks: 0.33 s at SF7
+            next_tx = start + sim.lora_airtime(200) - 0.05
     return heard, sim.counters
 
 
@@ -155,10 +156,15 @@ def test_timed_downlinks_start_on_the_gateway_clock_or_are_refused():
     sim = RoomSimulation(RoomConfig(SETUP, _tags(1), mac=True, reports=False), seed=4)
     sim.run_until(1.0)
     g = sim.gateway_time()
-    status, start = sim.gateway_transmit(TimeSync(), at_gateway_s=g + 0.5)
-    assert status == "sent" and sim.gateway_clock.local(start) == pytest.approx(g + 0.5, abs=1e-9)
-    assert sim.gateway_transmit(TimeSync(), at_gateway_s=g + 0.51)[0] == "busy"   # overlaps the first
+    status, start = sim.gateway_transmit(TimeSync(), at_gateway_s=g + 0.3)
+    assert status == "sent" and sim.gateway_clock.local(start) == pytest.approx(g + 0.3, abs=1e-9)
+    assert sim.gateway_transmit(TimeSync(), at_gateway_s=g + 0.31)[0] == "busy"   # overlaps the first
     assert sim.gateway_transmit(TimeSync(), at_gateway_s=g - 0.5)[0] == "too_late"
-    outs = sim.run_until(2.0)
+    # A short immediate downlink fits in before the booked one; a 0.4 s one has to wait until after it.
+    status, now_start = sim.gateway_transmit(TimeSync())
+    assert status == "sent" and now_start == pytest.approx(1.0)
+    _, after = sim.gateway_transmit(TimeSync(), 255)
+    assert after >= start + sim.lora_airtime(20)
+    outs = sim.run_until(3.0)
     done = [o for o in outs if isinstance(o, TxDoneOutput)]
-    assert len(done) == 1 and done[0].message.gateway_time_s is not None
+    assert len(done) == 3 and all(o.message.gateway_time_s is not None for o in done)

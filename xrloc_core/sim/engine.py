@@ -212,7 +212,7 @@ class RoomSimulation:
         self.config = config
         self.now = 0.0
         ss = np.random.SeedSequence(seed)
-        r_tags, r_chan, r_rx, r_lora, r_gw = (np.random.default_rng(s) for s in ss.spawn(5))
+        r_chan, r_rx, r_lora, r_gw = (np.random.default_rng(s) for s in ss.spawn(4))
         self._rng_chan, self._rng_rx, self._rng_lora = r_chan, r_rx, r_lora
         self.rx_clock = Crystal(config.rx_ppm, offset_s=config.rx_clock_start_s)
         self.gateway_clock = tag_crystal(r_gw, ppm_max=config.gateway_ppm_max,
@@ -234,9 +234,8 @@ class RoomSimulation:
         self._outputs: list[tuple[float, int, Output]] = []
         self._recent: list[_Blink] = []
         self._uplinks: list[_Uplink] = []
-        self._gw_busy_until = -1.0
         self._gw_tx: list[tuple[float, float]] = []  # (start, end) of recent gateway transmissions
-        self._gw_queue_end = 0.0
+        self._gw_booked: list[tuple[float, float]] = []  # (start, end) of queued and ongoing downlinks
         for i, tag in enumerate(self.tags):
             t, slot = tag.next_blink(0.0)
             self._push(t, _BLINK, (i, tag.generation, slot))
@@ -270,17 +269,22 @@ class RoomSimulation:
         """
         size = self.config.sizer(message) if size_bytes is None else int(size_bytes)
         air = self.lora_airtime(size)
-        gap = LORA_TURNAROUND_S if self._gw_queue_end > 0 else 0.0
+        gap = LORA_TURNAROUND_S
+        self._gw_booked = [b for b in self._gw_booked if b[1] > self.now]
         if at_gateway_s is None:
-            start = max(self.now, self._gw_queue_end + gap)
+            start = self.now
+            for s0, e0 in sorted(self._gw_booked):  # the first free stretch long enough
+                if start + air + gap <= s0:
+                    break
+                start = max(start, e0 + gap)
         else:
             start = self.gateway_clock.true(max(at_gateway_s, self.gateway_clock.offset_s))
             if start < self.now - LORA_TURNAROUND_S:
                 return "too_late", math.nan
             start = max(start, self.now)
-            if start < self._gw_queue_end + gap:
+            if any(start < e0 + gap and s0 < start + air + gap for s0, e0 in self._gw_booked):
                 return "busy", math.nan
-        self._gw_queue_end = max(self._gw_queue_end, start + air)
+        self._gw_booked.append((start, start + air))
         self._push(start, _GW_TX, (message, size))
         return "sent", start
 
