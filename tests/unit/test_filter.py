@@ -1,0 +1,318 @@
+"""The particle filter: kernels vs the numpy twin on the same draws, reproducibility, state
+handling (gaps, late blinks, missing receivers), adaptive count, divergence recovery, threads."""
+
+from __future__ import annotations
+
+import math
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+
+from tests.naive import reference_step
+from xrloc_core.filter import FilterParams, TagFilter, _scratch
+from xrloc_core.geometry import paper_setup
+from xrloc_core.kernels import pf, reference
+from xrloc_core.kernels.rng import _fill_normal, _fill_uniform, seed_state
+from xrloc_core.likelihood import log_likelihood
+from xrloc_core.measurement import STATES, Measurement
+from xrloc_core.model import HardwareBias
+from xrloc_core.sim.blinks import simulate_blinks, simulate_track
+from xrloc_core.sim.trajectory import static, walk
+
+SETUP = paper_setup((3.0, 3.0))
+
+
+def track(seed, seconds=2.0, path=None, **kw):
+    rng = np.random.default_rng(seed)
+    path = path or walk(SETUP.room, rng, seconds + 1)
+    return simulate_track(SETUP, path, rng, duration_s=seconds, **kw)
+
+
+def run(f, meas):
+    return [f.update(m) for m in meas]
+
+
+def err(fix, truth):
+    return math.hypot(fix.x - truth[0], fix.y - truth[1])
+
+
+# -- kernels against the numpy twin, same inputs and draws ---------------------------------------
+
+def snapshot(f):
+    n = f.n_particles
+    return [a.copy() for a in (f._px, f._py, f._vx, f._vy, f._mo, f._logw)], n, f._rs.copy()
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_step_kernel_equals_numpy_reference(seed):
+    meas, _ = track(seed, 1.0)
+    f = TagFilter(SETUP, seed=seed)
+    f.update(meas[0])
+    compared = resampled = 0
+    for k, m in enumerate(meas[1:40], start=1):
+        arrays, n, rs = snapshot(f)
+        dt = m.t - f._t_last
+        f.update(m)
+        if f.reseeds:
+            break
+        st = np.zeros(pf.ST_SIZE)
+        ma = f._ma
+        n_ref = reference_step(*arrays, n, dt, rs, f._fp, ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta,
+                               ma.gamma, ma.delta_m, f._rho, f._ph, f._vt, f._vp, f._lp, st)
+        # same moments (the kernels' polynomial sine and bias series differ by < 1e-6 rad)
+        np.testing.assert_allclose(st[[pf.ST_X, pf.ST_Y]], f._st[[pf.ST_X, pf.ST_Y]], atol=1e-6)
+        np.testing.assert_allclose(st[[pf.ST_VX, pf.ST_VY]], f._st[[pf.ST_VX, pf.ST_VY]], atol=1e-4)
+        assert st[pf.ST_ESS] == pytest.approx(f._st[pf.ST_ESS], rel=1e-3)
+        assert st[pf.ST_RESAMPLED] == f._st[pf.ST_RESAMPLED]
+        assert n_ref == f.n_particles
+        same = np.abs(arrays[0][:n_ref] - f._px[:n_ref]) < 1e-6
+        assert same.mean() > 0.97  # a rounding difference may move a few resampling boundaries
+        assert np.array_equal(rs, f._rs)  # both consumed the same draws
+        compared += 1
+        resampled += int(st[pf.ST_RESAMPLED])
+    assert compared >= 30 and resampled >= 5
+
+
+def test_predict_kernel_equals_numpy():
+    rng = np.random.default_rng(3)
+    n = 500
+    fp = TagFilter(SETUP, seed=0)._fp.copy()
+    px, py = rng.uniform(0.0, 3.0, (2, n))
+    vx, vy = rng.normal(0, 1.5, (2, n))
+    mo = (rng.random(n) < 0.6).astype(float)
+    vx *= mo
+    vy *= mo
+    za = rng.normal(size=2 * n)
+    um = rng.random(n)
+    a = [x.copy() for x in (px, py, vx, vy, mo)]
+    b = [x.copy() for x in (px, py, vx, vy, mo)]
+    pf._predict(*a, n, 0.05, za, um, fp)
+    reference._predict(*b, 0.05, za, um, fp)
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-12)
+    assert np.all(np.hypot(a[2], a[3]) <= fp[pf.FP_V_MAX] + 1e-12)
+    assert np.all((a[0] >= fp[pf.FP_XMIN]) & (a[0] <= fp[pf.FP_XMAX]))
+    still = b[4] == 0
+    np.testing.assert_array_equal(a[2][still], 0.0)
+
+
+def test_systematic_resampling_offspring_and_roundoff_clamp():
+    rng = np.random.default_rng(4)
+    w = rng.random(1000) ** 4
+    w /= w.sum()
+    idx = np.zeros(1000, dtype=np.int64)
+    pf._systematic(w, 1000, 1000, 0.37, idx)
+    counts = np.bincount(idx, minlength=1000)
+    # systematic resampling gives every particle floor or ceil of n w offspring
+    assert np.all(counts >= np.floor(1000 * w) - 1e-9) and np.all(counts <= np.ceil(1000 * w) + 1e-9)
+    want = np.minimum(np.searchsorted(np.cumsum(w), (np.arange(1000) + 0.37) / 1000), 999)
+    np.testing.assert_array_equal(idx, want)
+    # weights that sum to a hair below 1 must not index past the end
+    short = np.full(10, 0.1 - 1e-15)
+    pf._systematic(short, 10, 10, 0.999999, idx)
+    assert idx[:10].max() == 9
+
+
+def test_kld_count_and_bins_hand_computed():
+    # k = 4 bins, eps 0.05, z 2.326: 3 / 0.1 * (1 - 2/27 + sqrt(2/27) * 2.326)^3
+    a = 2 / 27
+    assert pf._kld_count(4, 0.05, 2.326) == pytest.approx(30 * (1 - a + math.sqrt(a) * 2.326) ** 3)
+    assert pf._kld_count(1, 0.05, 2.326) == 1.0
+    px = np.array([0.001, 0.019, 0.021, 0.5, 0.5, -0.001])
+    py = np.array([0.0, 0.0, 0.0, 0.5, 0.51, 0.0])
+    assert pf._occupied_bins(px, py, 6, 0.02, np.zeros(64, dtype=np.int64)) == 4
+
+
+def test_rng_is_reproducible_and_sane():
+    a, b = seed_state(11), seed_state(11)
+    x, y = np.empty(100_000), np.empty(100_000)
+    _fill_normal(a, x, len(x))
+    _fill_normal(b, y, len(y))
+    np.testing.assert_array_equal(x, y)
+    assert abs(x.mean()) < 0.02 and abs(x.std() - 1) < 0.02
+    u = np.empty(100_000)
+    _fill_uniform(a, u, len(u))
+    assert 0 <= u.min() and u.max() < 1 and abs(u.mean() - 0.5) < 0.01
+    assert not np.array_equal(seed_state(11), seed_state(12))
+
+
+# -- behaviour -------------------------------------------------------------------------------------
+
+def test_reproducible_from_seed():
+    meas, _ = track(5, 1.0)
+    a = run(TagFilter(SETUP, seed=42), meas)
+    b = run(TagFilter(SETUP, seed=42), meas)
+    c = run(TagFilter(SETUP, seed=43), meas)
+    assert [(f.x, f.y, f.cov) for f in a] == [(f.x, f.y, f.cov) for f in b]
+    assert [f.x for f in a] != [f.x for f in c]
+    f = TagFilter(SETUP, seed=42)
+    run(f, meas[:30])
+    f.reset()
+    assert [g.x for g in run(f, meas)] == [g.x for g in a]
+
+
+def test_fix_fields_and_convergence():
+    meas, truth = track(6, 2.0)
+    f = TagFilter(SETUP, seed=1, tag="t9")
+    fixes = run(f, meas)
+    assert fixes[0].state == "converging" and f.n_particles > 0
+    assert all(x.state in STATES for x in fixes)
+    assert fixes[-1].state == "tracking" and fixes[-1].tag == "t9" and fixes[-1].z == SETUP.room.tag_z
+    cov = np.array(fixes[-1].cov)
+    np.testing.assert_allclose(cov, cov.T)
+    assert np.all(np.linalg.eigvalsh(cov) >= 0)
+    e = [err(x, t) for x, t in zip(fixes, truth)]
+    assert max(e[10:]) < 0.2 and np.median(e[10:]) < 0.02
+
+
+def test_adaptive_particle_count():
+    meas, _ = track(7, 2.0)
+    f = TagFilter(SETUP, seed=2)
+    f.update(meas[0])
+    first = f._st[pf.ST_N]
+    assert first == math.ceil(500 * 9.0)  # 500 per m^2 over 3 x 3 m for the first blink
+    run(f, meas[1:100])
+    converged = f.n_particles
+    assert converged <= 3 * FilterParams().n_min
+    # half a second of silence spreads the cloud: it grows before the next blink is weighted
+    late = meas[150]
+    f.update(late)
+    assert f._st[pf.ST_N] > 2 * converged
+    # and shrinks again, memory included, once the blinks have pinned it down
+    run(f, meas[151:])
+    assert f.n_particles <= 3 * FilterParams().n_min
+    assert f._cap * 6 * 8 < 100_000
+
+
+def test_predict_only_below_three_receivers_and_recovery():
+    meas, truth = track(8, 1.5)
+    f = TagFilter(SETUP, seed=3)
+    run(f, meas[:60])
+    m = meas[60]
+    toa = m.toa.copy()
+    ph = m.phase.copy()
+    toa[2:] = np.nan
+    ph[2:] = np.nan
+    before = f.n_particles
+    assert f.update(Measurement(m.tag, m.seq, m.t, toa, ph)) is None
+    assert f.n_particles == before
+    fixes = run(f, meas[61:])
+    assert err(fixes[-1], truth[-1]) < 0.05
+    # the very first blink too: nothing to report from two receivers
+    g = TagFilter(SETUP, seed=3)
+    assert g.update(Measurement("t", 0, 0.0, toa, ph)) is None and g.n_particles == 0
+
+
+def test_late_and_repeated_timestamps():
+    meas, truth = track(9, 1.0)
+    f = TagFilter(SETUP, seed=4)
+    run(f, meas[:50])
+    t_last = f._t_last
+    m = meas[50]
+    again = f.update(Measurement(m.tag, m.seq, meas[49].t, m.toa, m.phase))   # dt = 0
+    late = f.update(Measurement(m.tag, m.seq, meas[40].t, m.toa, m.phase))    # dt < 0
+    assert again is not None and late is not None and f._t_last == t_last
+    fixes = run(f, meas[51:])
+    assert err(fixes[-1], truth[-1]) < 0.05
+
+
+def test_long_gap_reseeds_and_reconverges():
+    meas, truth = track(10, 1.0, path=static((1.2, 1.6), 100.0))
+    f = TagFilter(SETUP, seed=5)
+    run(f, meas[:50])
+    later = [Measurement(m.tag, m.seq, m.t + 30.0, m.toa, m.phase) for m in meas[50:]]
+    first = f.update(later[0])
+    assert first.state == "converging" and f._st[pf.ST_N] == 4500
+    fixes = run(f, later[1:20])
+    assert fixes[-1].state == "tracking" and err(fixes[-1], truth[-1]) < 0.03
+
+
+def test_bad_measurement_is_rejected_and_the_filter_unchanged():
+    meas, _ = track(11, 0.5)
+    f = TagFilter(SETUP, seed=6)
+    run(f, meas[:20])
+    state = f._state[:, :f.n_particles].copy()
+    m = meas[20]
+    with pytest.raises(ValueError, match="shape"):
+        f.update(Measurement(m.tag, m.seq, m.t, m.toa[:5], m.phase[:5]))
+    bad = m.toa.copy()
+    bad[1] = np.inf
+    with pytest.raises(ValueError, match="finite"):
+        f.update(Measurement(m.tag, m.seq, m.t, bad, m.phase))
+    with pytest.raises(ValueError, match="time"):
+        f.update(Measurement(m.tag, m.seq, math.nan, m.toa, m.phase))
+    np.testing.assert_array_equal(f._state[:, :f.n_particles], state)
+    assert f.update(m) is not None
+
+
+def test_params_validation():
+    for bad in ({"n_min": 1}, {"ess_threshold": 0.0}, {"manoeuvre_prob": 0.9, "stop_prob": 0.2},
+                {"init_density_per_m2": -1.0}, {"divergence_blinks": 0}, {"kld_bin_m": math.nan}):
+        with pytest.raises(ValueError):
+            FilterParams(**bad)
+
+
+def wrong_ambiguity(truth):
+    """The best local maximum of a noise-free blink's likelihood at least 10 cm from the truth."""
+    toa, ph = simulate_blinks(SETUP, np.array([truth]), np.random.default_rng(0), noise_scale=0.0)
+    g = np.arange(-0.4, 0.4001, 0.004)
+    X, Y = np.meshgrid(truth[0] + g, truth[1] + g)
+    ll = log_likelihood(SETUP, toa[0], ph[0], np.column_stack([X.ravel(), Y.ravel()])).reshape(X.shape)
+    c = ll[1:-1, 1:-1]
+    peak = np.ones_like(c, dtype=bool)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dx or dy:
+                peak &= c >= ll[1 + dy:ll.shape[0] - 1 + dy, 1 + dx:ll.shape[1] - 1 + dx]
+    js, is_ = np.nonzero(peak)
+    far = [(c[j, i], X[j + 1, i + 1], Y[j + 1, i + 1]) for j, i in zip(js, is_)
+           if math.hypot(X[j + 1, i + 1] - truth[0], Y[j + 1, i + 1] - truth[1]) > 0.1]
+    return max(far)[1:]
+
+
+@pytest.mark.parametrize("truth", [(1.9, 2.0), (1.1, 1.4), (2.2, 0.9)])
+def test_divergence_recovery_from_a_wrong_ambiguity(truth):
+    x, y = wrong_ambiguity(truth)
+    meas, tr = track(12, 1.0, path=static(truth, 100.0))
+    f = TagFilter(SETUP, seed=7)
+    rng = np.random.default_rng(1)
+    f.set_particles(np.column_stack([x + rng.normal(0, 0.002, 300), y + rng.normal(0, 0.002, 300),
+                                     np.zeros(300), np.zeros(300)]), meas[0].t - 0.01)
+    fixes = run(f, meas)
+    assert err(fixes[0], truth) > 0.1          # it really started on the wrong peak
+    assert f.reseeds >= 1
+    assert max(err(x, truth) for x in fixes[30:]) < 0.05
+    assert fixes[-1].state == "tracking"
+
+
+def test_set_bias_swaps_the_model_at_run_time():
+    rng = np.random.default_rng(13)
+    bias = HardwareBias.from_deg_mm(rng.uniform(-180, 180, 6), rng.uniform(0.09, 1.0, 6),
+                                    rng.uniform(0.74, 1.0, 6), np.zeros(6))
+    meas, truth = track(13, 2.0, path=static((1.4, 1.8), 100.0), bias=bias)
+    f = TagFilter(SETUP, seed=8)   # uncalibrated: phases are wrong by hundreds of degrees
+    early = run(f, meas[:50])
+    assert np.median([err(x, t) for x, t in zip(early[10:], truth[10:50])]) > 0.05
+    f.set_bias(bias)
+    late = run(f, meas[50:])
+    assert np.median([err(x, t) for x, t in zip(late[-50:], truth[-50:])]) < 0.01
+
+
+def test_filters_in_a_thread_pool_match_sequential_runs():
+    tracks = [track(20 + k, 1.0)[0] for k in range(4)]
+
+    def go(k):
+        return [(x.x, x.y) for x in run(TagFilter(SETUP, seed=k), tracks[k])]
+
+    sequential = [go(k) for k in range(4)]
+    with ThreadPoolExecutor(2) as pool:
+        threaded = list(pool.map(go, range(4)))
+    assert threaded == sequential
+
+
+def test_scratch_is_per_thread():
+    mine = _scratch(6, 100)
+    with ThreadPoolExecutor(1) as pool:
+        other = pool.submit(_scratch, 6, 100).result()
+    assert other is not mine
