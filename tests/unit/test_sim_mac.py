@@ -7,7 +7,7 @@ from xrloc_core.geometry import paper_setup
 from xrloc_core.sim import trajectory as tr
 from xrloc_core.sim.controller import ReferenceController, period_for_rate
 from xrloc_core.sim.engine import BlinkTruth, RoomConfig, RoomSimulation, TxDoneOutput, UplinkOutput
-from xrloc_core.sim.messages import SLOT_S, SlotAssign, TimeSync
+from xrloc_core.sim.messages import SLOT_S, Release, SlotAssign, TimeSync
 from xrloc_core.sim.tag import TagSpec
 
 SETUP = paper_setup()
@@ -102,8 +102,10 @@ def test_lost_syncs_make_a_tag_fall_back_to_unscheduled_blinks():
     ctl = ReferenceController(sim, sync_period_s=5.0)
     early = _run(sim, 20.0, ctl)
     assert early[-1].slot is not None
+    sent = sim.counters.uplinks_sent
     late = _run(sim, 45.0, None)  # the controller stops; slots expire after the timeout
     assert late[-1].slot is None
+    assert sim.counters.uplinks_sent > sent  # and the tag asks to join again
     assert period_for_rate(50.0) == 20
 
 
@@ -168,3 +170,23 @@ def test_timed_downlinks_start_on_the_gateway_clock_or_are_refused():
     outs = sim.run_until(3.0)
     done = [o for o in outs if isinstance(o, TxDoneOutput)]
     assert len(done) == 3 and all(o.message.gateway_time_s is not None for o in done)
+
+
+def test_a_released_tag_rejoins_and_gets_its_slot_back():
+    spec = TagSpec("a", 0x44, tr.static((1.2, 1.4), 100.0), 100.0)
+    sim = RoomSimulation(RoomConfig(SETUP, (spec,), mac=True, reports=False), seed=9)
+    ctl = ReferenceController(sim, sync_period_s=10.0)
+    assert _run(sim, 12.0, ctl)[-1].slot is not None
+    sim.gateway_transmit(Release(spec.eui))
+    sent = sim.counters.uplinks_sent
+    after = []
+    t = 12.0
+    while t < 20.0:
+        t += 0.25
+        outs = sim.run_until(t)
+        after += [o for o in outs if isinstance(o, BlinkTruth)]
+        if t > 13.0:  # the controller answers again from here on
+            ctl.step(outs)
+    assert any(b.slot is None for b in after)          # unscheduled while released
+    assert sim.counters.uplinks_sent > sent            # asked to join again
+    assert after[-1].slot is not None and after[-1].address == 1

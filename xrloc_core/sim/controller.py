@@ -63,3 +63,53 @@ class ReferenceController:
             self.sim.gateway_transmit(TimeSync())
             if now >= self._next_sync:
                 self._next_sync = now + self.sync_period_s
+
+
+def success_study(n_tags: int = 10, rate_hz: float = 100.0, duration_s: float = 1800.0, *, mac: bool,
+                  seed: int = 0, warmup_s: float = 30.0, sync_period_s: float = 100.0) -> dict[str, float]:
+    """Blink success per tag for static tags, the paper's MAC experiment (section 7.5).
+
+    With ``mac`` the :class:`ReferenceController` assigns slots; blinks in the first ``warmup_s`` (joining)
+    are not counted. Returns ``{tag name: fraction of blinks heard by at least one receiver}``.
+    """
+    from ..geometry import paper_setup
+    from . import trajectory
+    from .engine import BlinkTruth, RoomConfig
+    from .tag import TagSpec
+
+    setup = paper_setup()
+    tags = tuple(TagSpec(f"t{i + 1}", 0x70B3D5_9000_000000 + i + 1,
+                         trajectory.static((0.6 + 1.8 * (i % 5) / 4, 1.0 + 0.8 * (i // 5)), duration_s), rate_hz)
+                 for i in range(n_tags))
+    sim = RoomSimulation(RoomConfig(setup, tags, mac=mac, reports=False), seed=seed)
+    ctl = ReferenceController(sim, sync_period_s=sync_period_s) if mac else None
+    sent = dict.fromkeys((t.name for t in tags), 0)
+    heard = dict(sent)
+    t = 0.0
+    while t < duration_s:
+        t = min(duration_s, t + 0.5)
+        outs = sim.run_until(t)
+        if ctl is not None:
+            ctl.step(outs)
+        for o in outs:
+            if isinstance(o, BlinkTruth) and (not mac or o.t >= warmup_s):
+                sent[o.tag] += 1
+                heard[o.tag] += bool(o.received.any())
+    return {k: heard[k] / sent[k] for k in sent if sent[k]}
+
+
+if __name__ == "__main__":
+    import argparse
+    import statistics
+
+    ap = argparse.ArgumentParser(description="blink success of static tags with and without the MAC")
+    ap.add_argument("--tags", type=int, default=10)
+    ap.add_argument("--rate", type=float, default=100.0)
+    ap.add_argument("--duration", type=float, default=1800.0)
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args()
+    for use_mac in (False, True):
+        s = success_study(a.tags, a.rate, a.duration, mac=use_mac, seed=a.seed)
+        v = list(s.values())
+        print(f"MAC {'on ' if use_mac else 'off'}: mean {100 * statistics.mean(v):.1f} %, "
+              f"per tag {100 * min(v):.1f}-{100 * max(v):.1f} %")

@@ -390,6 +390,8 @@ class RoomSimulation:
         if nxt is None:
             return
         self._push(nxt, _JOIN, i)
+        if not tag.wants_join(self.now):
+            return
         msg = JoinRequest(tag.spec.eui, tag.spec.rate_hz)
         size = self.config.sizer(msg)
         air = self.lora_airtime(size)

@@ -5,8 +5,8 @@ Without a slot (MAC off, or no controller has answered yet) a tag blinks *unsche
 clocks differ by a few ppm slide past each other slowly and collide in long bursts, which is what
 the paper measured (10 tags at 100 Hz: 76 % mean success, 56-87 % per tag).
 
-With the MAC on, the tag sends join requests over LoRa until it is assigned a slot, then listens for
-time syncs. Each sync gives a pair (own clock L_k, gateway clock G_k); the tag maps its clock to the
+With the MAC on, the tag sends join requests over LoRa until it is assigned a slot (and again if it
+loses it, or hears no sync for ``sync_timeout_s``), then listens for time syncs. Each sync gives a pair (own clock L_k, gateway clock G_k); the tag maps its clock to the
 gateway's by ``G = G_k + b (L - L_k)`` with the rate ``b`` estimated from successive syncs, so a tag and
 a gateway that are 20 ppm apart still agree within microseconds after 100 s. Without a sync for
 ``sync_timeout_s`` the tag gives up its slot timing and blinks unscheduled again.
@@ -78,6 +78,7 @@ class SimTag:
         self.join_interval_s = join_interval_s
         self.seq = int(rng.integers(256))
         self.assignment: SlotAssign | None = None
+        self._assigned_local = 0.0
         self._syncs: list[tuple[float, float]] = []   # (own clock, gateway clock) at each sync
         self._rate = 1.0
         self._next_local = clock.local(0.0) + rng.uniform(0.0, 1.0 / spec.rate_hz)
@@ -97,9 +98,19 @@ class SimTag:
         return (self.mac and self.assignment is not None and bool(self._syncs)
                 and self.clock.local(t) - self._syncs[-1][0] < self.sync_timeout_s)
 
+    def wants_join(self, t: float) -> bool:
+        """Whether the tag asks to join at true time ``t``: it has no slot, or its controller has gone
+        quiet (no sync for ``sync_timeout_s``, counted from the assignment if no sync came at all)."""
+        if not self.mac:
+            return False
+        if self.assignment is None:
+            return True
+        last = self._syncs[-1][0] if self._syncs else self._assigned_local
+        return self.clock.local(t) - last >= self.sync_timeout_s
+
     def next_join(self, t: float) -> float | None:
-        """True time of the next join request after ``t``, or ``None`` if the tag has a slot."""
-        if not self.mac or self.assignment is not None:
+        """True time of the next join opportunity after ``t`` (``None``: MAC off)."""
+        if not self.mac:
             return None
         return t + self.join_interval_s * float(self.rng.uniform(0.5, 1.5))
 
@@ -109,6 +120,7 @@ class SimTag:
             return False
         if isinstance(message, SlotAssign) and message.eui == self.spec.eui:
             self.assignment = message
+            self._assigned_local = self.clock.local(t)
             self.generation += 1
             return True
         if isinstance(message, Release) and message.eui == self.spec.eui:
