@@ -80,6 +80,11 @@ def _box(setup: Setup, region: tuple[float, float, float, float] | None):
     return x0, y0, x1, y1
 
 
+def _cells(length_m: float, step_m: float) -> int:
+    """Grid points over [0, length_m] at step_m, both ends included (robust to 0.3 / 0.001 = 299.99..)."""
+    return int(math.floor(length_m / step_m + 1e-9)) + 1
+
+
 def _best_cells(ll: np.ndarray, k: int, min_sep_cells: int) -> list[tuple[int, int]]:
     """Up to k (row, col) cells of highest ll, pairwise at least min_sep_cells apart (Chebyshev)."""
     order = np.argsort(ll, axis=None)[::-1]
@@ -105,16 +110,16 @@ def grid_search(setup: Setup, toa: np.ndarray, phase: np.ndarray, bias: Hardware
     params = params or LikelihoodParams()
     x0, y0, x1, y1 = _box(setup, region)
     if exhaustive:
-        nx = int(math.floor((x1 - x0) / step_m)) + 1
-        ny = int(math.floor((y1 - y0) / step_m)) + 1
+        nx = _cells(x1 - x0, step_m)
+        ny = _cells(y1 - y0, step_m)
         ll = likelihood_map(setup, toa, phase, x0, y0, step_m, nx, ny, bias, params)
         j, i = np.unravel_index(int(np.argmax(ll)), ll.shape)
         return GridResult(x0 + i * step_m, y0 + j * step_m, float(ll[j, i]), nx * ny)
     if candidates < 1 or coarse_step_m <= step_m:
         raise ValueError("candidates must be >= 1 and coarse_step_m larger than step_m")
     coarse = replace(params, pdoa_inflation=params.pdoa_inflation * COARSE_PDOA_INFLATION)
-    nx = int(math.floor((x1 - x0) / coarse_step_m)) + 1
-    ny = int(math.floor((y1 - y0) / coarse_step_m)) + 1
+    nx = _cells(x1 - x0, coarse_step_m)
+    ny = _cells(y1 - y0, coarse_step_m)
     ll = likelihood_map(setup, toa, phase, x0, y0, coarse_step_m, nx, ny, bias, coarse)
     evals = nx * ny
     best = (-math.inf, x0, y0)
