@@ -76,8 +76,8 @@ class FilterParams:
     track_sigma_m: float = 0.05
     """The filter is 'tracking' once the largest position sigma is below 5 cm."""
     divergence_cost: float = 2.5
-    """Re-seed when the median over the last blinks of the best particle's -2 log L per degree of
-    freedom exceeds this (about 0.75 when the cloud sits on the truth, 3 and more on a wrong peak)."""
+    """Re-seed when the median over the last blinks of the best particle's misfit (-2 log L per
+    degree of freedom without its worst receiver) exceeds this: ~0.75 on the truth, 3+ off it."""
     divergence_blinks: int = 15
     """Blinks in that median (while tight): a median rides out NLOS outliers on single blinks."""
     divergence_fast_cost: float = 8.0
@@ -185,7 +185,8 @@ class TagFilter:
 
     @property
     def last_cost(self) -> float:
-        """The last blink's -2 log L of the best particle per degree of freedom."""
+        """The last blink's misfit: -2 log L per degree of freedom of the best particle, without
+        its worst receiver (about 0.75 on the truth)."""
         return self._cost
 
     def update(self, m: Measurement) -> Fix | None:
@@ -228,8 +229,7 @@ class TagFilter:
             self._grow_for_gap(dt)
         self._step(dt)
         self._since_seed += 1
-        dof = max(nt - 1, 0) + max(npp - 1, 0)
-        self._cost = -2.0 * self._st[pf.ST_LL_BEST] / max(dof, 1)
+        self._cost = float(self._st[pf.ST_COST])
         sig = self._sigma_max()
         if sig < p.track_sigma_m:
             self._costs.append(self._cost)

@@ -16,7 +16,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .likelihood import _loglik
+from .likelihood import _loglik, _residuals
 from .rng import _fill_normal, _fill_uniform
 
 (FP_SIGMA_A, FP_SIGMA_A_MAN, FP_P_MAN, FP_V_MAX, FP_XMIN, FP_XMAX, FP_YMIN, FP_YMAX, FP_ESS_FRAC,
@@ -25,8 +25,8 @@ from .rng import _fill_normal, _fill_uniform
 FP_SIZE = 19
 
 (ST_X, ST_Y, ST_VX, ST_VY, ST_CXX, ST_CXY, ST_CYY, ST_CVXX, ST_CVYY, ST_ESS, ST_LL_BEST, ST_BETA,
- ST_N, ST_RESAMPLED, ST_BINS) = range(15)
-ST_SIZE = 15
+ ST_N, ST_RESAMPLED, ST_BINS, ST_COST) = range(16)
+ST_SIZE = 16
 
 TEMPER_STEPS = 10
 """Bisection steps on log(beta): resolution (1/beta_min)**(2**-10), about 1 % for beta_min = 1e-4."""
@@ -341,6 +341,57 @@ def _roughen(px, py, vx, vy, mo, n, zr, st, fp):
 
 
 @njit(cache=True, nogil=True)
+def _misfit(x, y, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp):
+    """-2 log L per degree of freedom of the position (x, y), leaving out its worst receiver.
+
+    The divergence detector watches this for the best particle: one NLOS receiver (all its pairs
+    at the cap) does not raise it, a wrong peak (every receiver somewhat off) does.
+    """
+    nr = ants.shape[0]
+    px = np.empty(1)
+    py = np.empty(1)
+    px[0] = x
+    py[0] = y
+    work = np.empty((3, nr, 1))
+    _residuals(px, py, 1, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, work)
+    st_ = np.zeros(nr)
+    sp_ = np.zeros(nr)
+    nt = 0.0
+    npp = 0.0
+    for i in range(nr):
+        nt += vt[i]
+        npp += vp[i]
+    tt = 0.0
+    tp = 0.0
+    for i in range(nr):
+        for j in range(i + 1, nr):
+            if vt[i] > 0.0 and vt[j] > 0.0:
+                e = work[0, i, 0] - work[0, j, 0]
+                q = min(e * e * lp[0], lp[1])
+                tt += q
+                st_[i] += q
+                st_[j] += q
+            if vp[i] > 0.0 and vp[j] > 0.0:
+                q = min((1.0 - work[1, i, 0] * work[1, j, 0] - work[2, i, 0] * work[2, j, 0]) * lp[2],
+                        lp[3])
+                tp += q
+                sp_[i] += q
+                sp_[j] += q
+    dof = max(nt - 1.0, 0.0) + max(npp - 1.0, 0.0)
+    full = 2.0 * ((tt / nt if nt >= 2.0 else 0.0) + (tp / npp if npp >= 2.0 else 0.0))
+    best = full / max(dof, 1.0)
+    for i in range(nr):
+        mt = nt - vt[i]
+        mp = npp - vp[i]
+        d = max(mt - 1.0, 0.0) + max(mp - 1.0, 0.0)
+        if d < 3.0 or (mt < 3.0 and vt[i] > 0.0) or (mp < 3.0 and vp[i] > 0.0):
+            continue  # too few receivers left to judge the fit
+        c = 2.0 * (((tt - st_[i]) / mt if mt >= 2.0 else 0.0) + ((tp - sp_[i]) / mp if mp >= 2.0 else 0.0))
+        best = min(best, c / d)
+    return best
+
+
+@njit(cache=True, nogil=True)
 def _pf_step(px, py, vx, vy, mo, logw, n, dt, rs, fp,
              tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
              ll, w, work, idx, tmp, table, z, u, st):
@@ -362,6 +413,12 @@ def _pf_step(px, py, vx, vy, mo, logw, n, dt, rs, fp,
             work, ll)
     b = _temper(logw, ll, n, fp, w)
     _normalise_and_moments(px, py, vx, vy, logw, ll, n, b, w, st)
+    kb = 0
+    for k in range(1, n):
+        if ll[k] > ll[kb]:
+            kb = k
+    st[ST_COST] = _misfit(px[kb], py[kb], tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase,
+                          vt, vp, lp)
     if st[ST_ESS] < fp[FP_ESS_FRAC] * n:
         _fill_uniform(rs, u, 2)
         n = _resample(px, py, vx, vy, mo, logw, n, w, u[0], u[1], fp, idx, tmp, table, st)

@@ -134,6 +134,9 @@ def step(px: np.ndarray, py: np.ndarray, vx: np.ndarray, vy: np.ndarray, mo: np.
     st[pf.ST_ESS] = 1.0 / (w @ w)
     st[pf.ST_LL_BEST] = ll.max()
     st[pf.ST_BETA] = b
+    kb = int(np.argmax(ll))
+    st[pf.ST_COST] = pf._misfit(x[kb], y[kb], tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho,
+                                phase, vt, vp, lp)
     if st[pf.ST_ESS] >= fp[pf.FP_ESS_FRAC] * n:
         return n
     ur = np.empty(2)
