@@ -91,6 +91,8 @@ TICK_S = 0.1
 """Housekeeping period: assignment repeats and silence timeouts need no finer grain."""
 DOWNLINK_ATTEMPTS = 3
 """A downlink the gateway could not send (busy, not ready, timeout) is tried this often in all."""
+UNASSIGNED_MEMORY = 256
+"""Refused tags remembered so that no short id equal to their factory address is handed out."""
 SETTLE_S = 0.05
 """After the sync that gives a tag its time reference, blinks older than this were unscheduled."""
 
@@ -296,6 +298,10 @@ class MacController:
         self._extra_syncs: list[float] = []
         self._next_sync = 0.0
         self._last_sync: dict[str, Any] | None = None
+        self._freed: dict[int, tuple[str, float]] = {}
+        """Short id -> (last owner, loop time freed)."""
+        self._unassigned: dict[str, None] = {}
+        """Tags heard joining that got no short id (policy, capacity): they blink with factory addresses."""
         self._warn = LogOnce(log)
         self._running = False
         gateway.on_packet = self.packet_received
@@ -385,6 +391,11 @@ class MacController:
             self.counters.unknown_blinks += 1
             return
         tag = self._tags[eui]
+        if tag.state == "reserved":
+            # Not told its short id yet: whoever blinks with that address is another tag (a factory
+            # address of an unassigned tag).
+            self.counters.unknown_blinks += 1
+            return
         now = self._now()
         tag.last_heard = now
         tag.blinks += 1
@@ -457,14 +468,17 @@ class MacController:
         if tag is None:
             if not self._may_join(eui):
                 self.counters.joins_rejected += 1
+                self._note_unassigned(eui)
                 self._warn(f"reject:{eui}", "MAC: join of %s refused by the join policy", eui)
                 return
             try:
                 tag = self._allocate(eui, rate_hz)
             except (CapacityError, ScheduleError) as exc:
                 self.counters.joins_refused += 1
+                self._note_unassigned(eui)
                 self._warn(f"full:{eui}", "MAC: cannot admit %s: %s", eui, exc)
                 return
+            self._unassigned.pop(eui, None)
             self._call(self.on_assignment, tag.assignment())
         self.counters.joins_accepted += 1
         now = self._now()
@@ -477,6 +491,12 @@ class MacController:
         self.monitor.forget(eui)
         tag.watch_after = None
         self._assign(tag, now)
+
+    def _note_unassigned(self, eui: str) -> None:
+        self._unassigned.pop(eui, None)
+        self._unassigned[eui] = None
+        while len(self._unassigned) > UNASSIGNED_MEMORY:
+            del self._unassigned[next(iter(self._unassigned))]
 
     def _may_join(self, eui: str) -> bool:
         if self.allow_join is not None:
@@ -491,7 +511,7 @@ class MacController:
     # -- assignments ----------------------------------------------------------------------------
 
     def _allocate(self, eui: str, rate_hz: float) -> _Tag:
-        short = self._free_short_id()
+        short = self._free_short_id(eui)
         if short is None:
             g = self.schedule.grant(rate_hz)
             raise CapacityError(rate_hz, g.rate_hz, g.period_slots, self.schedule.free_slots,
@@ -521,10 +541,26 @@ class MacController:
             self._send_reslot(tag)
         self._call(self.on_assignment, tag.assignment())
 
-    def _free_short_id(self) -> int | None:
-        for s in range(SHORT_ID_MIN, SHORT_ID_MAX + 1):
-            if s not in self._by_short:
-                return s
+    def _free_short_id(self, eui: str) -> int | None:
+        """The EUI's low byte when free, else the lowest free id.
+
+        Before it has a short id a tag blinks with its factory address, its EUI's low byte; keeping
+        that as its short id means its address never changes, and no other tag is given an address
+        that an unassigned tag may still be blinking with. An id freed less than a silence timeout
+        ago goes to another tag only when nothing else is left: its old owner may not have heard
+        the leave and still blink with it.
+        """
+        now = self._now()
+        quarantined = {s for s, (owner, t) in self._freed.items()
+                       if owner != eui and now - t < self.config.silence_timeout_s}
+        own = eui_int(eui) & 0xFF
+        if SHORT_ID_MIN <= own <= SHORT_ID_MAX and own not in self._by_short and own not in quarantined:
+            return own
+        taken_by_factory = {eui_int(t) & 0xFF for t in self._unassigned}
+        for avoid in (taken_by_factory | quarantined, quarantined, set()):
+            for s in range(SHORT_ID_MIN, SHORT_ID_MAX + 1):
+                if s not in self._by_short and s not in avoid:
+                    return s
         return None
 
     def _assign(self, tag: _Tag, now: float) -> None:
@@ -583,6 +619,7 @@ class MacController:
         self._tags.pop(tag.eui, None)
         if self._by_short.get(tag.short_id) == tag.eui:
             del self._by_short[tag.short_id]
+            self._freed[tag.short_id] = (tag.eui, self._now())
         if tag.eui in self.schedule:
             self.schedule.free(tag.eui)
         self.monitor.forget(tag.eui)
@@ -745,7 +782,11 @@ class MacController:
     def _tick(self, now: float) -> None:
         cfg = self.config
         for tag in list(self._tags.values()):
-            if tag.last_heard is not None and now - tag.last_heard > cfg.silence_timeout_s:
+            # A tag still being assigned may be quiet while it waits for its epoch or a lost downlink
+            # is repeated: its silence counts once the repeats are spent.
+            assigning = tag.state == "assigning" and tag.assign_attempts < cfg.assign_attempts
+            if (not assigning and tag.last_heard is not None
+                    and now - tag.last_heard > cfg.silence_timeout_s):
                 log.info("MAC: tag %s silent for %.0f s: removed", tag.eui, now - tag.last_heard)
                 self.counters.timeouts += 1
                 self._send_leave(tag.short_id, LeaveReason.TIMEOUT)
