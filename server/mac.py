@@ -427,12 +427,30 @@ class MacController:
                 "residual_us": None if self.monitor.residual_s(t.eui) is None
                 else round(self.monitor.residual_s(t.eui) * 1e6, 1),
             }
+        occ = self.schedule.occupancy()
+        c = self.counters
         return {
             "running": self._running,
             "join": self.config.join,
             "sync_period_s": self.config.sync_period_s,
-            "occupancy": self.schedule.occupancy(),
-            "counters": self.counters.as_dict(),
+            # flat figures first (exported as metrics), then the detail
+            "occupancy": occ["fraction"],
+            "used_slots": occ["used_slots"],
+            "free_slots": occ["free_slots"],
+            "max_free_rate_hz": occ["max_free_rate_hz"],
+            "tags_assigned": len(self._tags),
+            "tags_active": sum(1 for t in self._tags.values() if t.state == "active"),
+            "syncs": c.syncs_sent,
+            "reslots": c.reslots,
+            "moves": c.moves,
+            "joins": c.joins,
+            "joins_refused": c.joins_refused,
+            "joins_rejected": c.joins_rejected,
+            "timeouts": c.timeouts,
+            "uplink_errors": c.uplink_errors,
+            "downlink_failures": c.downlink_failures,
+            "schedule": occ,
+            "counters": c.as_dict(),
             "last_sync": self._last_sync,
             "tags": tags,
             "gateway": self.gateway.status(),

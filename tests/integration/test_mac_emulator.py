@@ -137,7 +137,7 @@ async def test_ten_tags_at_100_hz_join_and_get_distinct_slots(seed):
         counts = [r.rx.count_since(t["short_id"], t0) for t in tags.values()]
         assert min(counts) >= 0.97 * 100 * span, counts
         st = r.mac.status()
-        assert st["counters"]["syncs_sent"] >= 2 and st["occupancy"]["free_slots"] == 0
+        assert st["counters"]["syncs_sent"] >= 2 and st["free_slots"] == 0
         assert r.emu.status()["emulator"]["tx_refused"] == 0
     finally:
         await teardown(r)
@@ -150,11 +150,11 @@ async def test_capacity_refusal_and_a_silent_tag_timing_out():
     reserve += [(f"{EUI_RESERVED + 20 + i:016x}", 10.0) for i in range(9)]
     r = await rig(2, 5, rate_hz=10.0, reserve=reserve)
     try:
-        assert r.mac.status()["occupancy"]["free_slots"] == 10
+        assert r.mac.status()["free_slots"] == 10
         assert await wait_for(lambda: len(r.active()) == 1 and r.mac.status()["counters"]["joins_refused"] >= 1,
                               15.0), r.mac.status()["counters"]
         (eui, tag), = r.active().items()
-        assert tag["period_slots"] == 100 and r.mac.status()["occupancy"]["free_slots"] == 0
+        assert tag["period_slots"] == 100 and r.mac.status()["free_slots"] == 0
         refused = [t for t in r.emu.room.tags if f"{t.eui:016x}" != eui]
         assert len(refused) == 1 and f"{refused[0].eui:016x}" not in r.mac.status()["tags"]
         # Now the admitted tag goes out of the receivers' reach: it times out and its slots are freed.

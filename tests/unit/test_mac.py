@@ -187,7 +187,7 @@ async def test_ten_tags_at_100_hz_get_distinct_slots_and_the_eleventh_is_refused
     assert sorted(m.slot_offset for m in msgs.values()) == list(range(10))
     assert len({m.short_id for m in msgs.values()}) == 10
     st = mac.status()
-    assert st["counters"]["joins_refused"] >= 1 and st["occupancy"]["free_slots"] == 0
+    assert st["counters"]["joins_refused"] >= 1 and st["free_slots"] == 0
     with pytest.raises(CapacityError) as err:
         mac.add_tag(eui(20), 1.0)
     assert err.value.free_slots == 0 and "0 of 1000 slots are free" in str(err.value)
@@ -296,7 +296,7 @@ async def test_a_silent_tag_times_out(mac):
     assert mac.eui_for(quiet.short_id) is None and mac.assignment(loud.eui) is not None
     leave = mac.gateway.of(Leave)
     assert leave and leave[-1].short_id == quiet.short_id and leave[-1].reason == LeaveReason.TIMEOUT
-    assert mac.status()["occupancy"]["used_slots"] == 100
+    assert mac.status()["used_slots"] == 100
 
 
 async def test_remove_tag_sends_leave_and_frees_slots(mac):
@@ -305,7 +305,7 @@ async def test_remove_tag_sends_leave_and_frees_slots(mac):
     mac.remove_tag(gone.eui)
     await until(lambda: mac.gateway.of(Leave))
     assert mac.gateway.of(Leave)[-1] == Leave(gone.short_id, LeaveReason.EVICTED)
-    assert mac.eui_for(gone.short_id) is None and mac.status()["occupancy"]["used_slots"] == 100
+    assert mac.eui_for(gone.short_id) is None and mac.status()["used_slots"] == 100
     assert mac.events["removed"] == []  # the caller asked for it
     mac.remove_tag(gone.eui)  # unknown now: nothing happens
 
@@ -385,5 +385,57 @@ async def test_registered_join_policy_without_callback():
         await until(lambda: gw.of(SlotAssignment))
         assert {x.eui for x in gw.of(SlotAssignment)} == {EUI0 + 2}
         assert m.status()["counters"]["joins_rejected"] == 1
+    finally:
+        await m.stop()
+
+
+async def test_status_has_flat_figures_for_the_metrics(mac):
+    await joined(mac, 3, rate=50.0)
+    st = mac.status()
+    assert st["tags_assigned"] == st["tags_active"] == 3
+    assert st["used_slots"] == 150 and st["free_slots"] == 850 and st["occupancy"] == pytest.approx(0.15)
+    assert st["syncs"] == st["counters"]["syncs_sent"] >= 1 and st["schedule"]["tags"] == 3
+    assert st["gateway"] == {"fake": True}
+
+
+def test_short_ids_follow_the_factory_address_and_are_not_reused_at_once():
+    gw = FakeGateway()
+    t = [0.0]
+    m = MacController(gw, MacConfig(**FAST), clock=lambda: t[0])
+    a = m.add_tag(f"{0x70B3D50000000007:016x}", 10.0)
+    assert a.short_id == 7  # the EUI's low byte: the address it blinks with before joining
+    b = m.add_tag(f"{0x1122330000000007:016x}", 10.0)  # same low byte: another id
+    assert b.short_id not in (0, 7, 255)
+    m.remove_tag(b.eui)
+    c = m.add_tag(f"{0x99AA000000000000:016x}", 10.0)  # low byte 0 is no short id
+    assert c.short_id not in (0, 7, b.short_id)  # b's id rests for a silence timeout
+    t[0] += FAST["silence_timeout_s"] + 0.1
+    m.remove_tag(c.eui)
+    t[0] += FAST["silence_timeout_s"] + 0.1
+    d = m.add_tag(f"{0x99AA000000000000:016x}", 10.0)
+    assert d.short_id == b.short_id  # the lowest free one again
+
+
+def test_blinks_of_a_reserved_address_are_not_its_tag():
+    gw = FakeGateway()
+    m = MacController(gw, MacConfig(**FAST))
+    a = m.add_tag(eui(9), 100.0)
+    m.observe_blink(a.short_id, 1, 10.0)  # someone's factory address: the reserved tag never joined
+    st = m.status()
+    assert st["tags"][a.eui]["state"] == "reserved" and st["tags"][a.eui]["blinks"] == 0
+    assert st["counters"]["unknown_blinks"] == 1
+
+
+async def test_a_tag_being_assigned_is_not_timed_out_while_repeats_remain():
+    gw = FakeGateway()
+    cfg = MacConfig(**{**FAST, "assign_retry_s": 0.1, "assign_attempts": 6, "silence_timeout_s": 0.2})
+    removed = []
+    m = MacController(gw, cfg, on_removed=removed.append)
+    await m.start()
+    try:
+        gw.join(EUI0 + 1)
+        await asyncio.sleep(0.4)  # silent for twice the timeout, but still being assigned
+        assert removed == [] and len(gw.of(SlotAssignment)) >= 3
+        await until(lambda: removed == [eui(1)], timeout_s=3.0)  # repeats spent, still silent
     finally:
         await m.stop()
