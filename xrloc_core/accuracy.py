@@ -95,34 +95,45 @@ def run_once(setup: Setup, path: Path, seed: int, *, duration_s: float, rate_hz:
     return err, tracking, f
 
 
-def evaluate(scenario: str, room_size: tuple[float, float] = (3.0, 3.0),
-             seeds: Iterable[int] = range(4), *, duration_s: float = 10.0, rate_hz: float = 100.0,
-             params: FilterParams | None = None, bias: HardwareBias | None = None,
-             impair: Impairments = Impairments()) -> AccuracyReport:
-    """Run ``scenario`` once per seed in the paper's setup for ``room_size`` and pool the errors."""
+def run_scenario(scenario: str, room_size: tuple[float, float] = (3.0, 3.0),
+                 seeds: Iterable[int] = range(4), *, duration_s: float = 10.0, rate_hz: float = 100.0,
+                 params: FilterParams | None = None, bias: HardwareBias | None = None,
+                 impair: Impairments = Impairments()) -> tuple[np.ndarray, np.ndarray, int]:
+    """Run ``scenario`` once per seed: pooled errors after convergence (M,) m, convergence blinks
+    per run (R,), and the total number of re-seeds."""
     setup = paper_setup(room_size)
-    pooled: list[np.ndarray] = []
+    pooled_err: list[np.ndarray] = []
     conv: list[int] = []
     reseeds = 0
-    seeds = list(seeds)
     for seed in seeds:
         rng = np.random.default_rng([seed, SCENARIOS.index(scenario) if scenario in SCENARIOS else 99])
         path = scenario_path(scenario, setup, rng, duration_s)
         err, tracking, f = run_once(setup, path, int(rng.integers(2**31)), duration_s=duration_s,
                                     rate_hz=rate_hz, params=params, bias=bias, impair=impair)
         first = int(np.argmax(tracking)) if tracking.any() else len(err)
-        pooled.append(err[first:][np.isfinite(err[first:])])
+        pooled_err.append(err[first:][np.isfinite(err[first:])])
         ok = np.flatnonzero(err < CONVERGED_M)
         conv.append(int(ok[0]) + 1 if len(ok) else len(err) + 1)
         reseeds += f.reseeds
-    e = np.concatenate(pooled) if pooled else np.zeros(0)
-    if len(e) == 0:
-        e = np.array([np.inf])
-    c = np.array(conv)
-    return AccuracyReport(scenario, (float(room_size[0]), float(room_size[1])), len(seeds), len(e),
+    e = np.concatenate(pooled_err) if pooled_err else np.zeros(0)
+    return e, np.array(conv, dtype=np.int64), reseeds
+
+
+def report(scenario: str, room_size: tuple[float, float], errors: np.ndarray, conv: np.ndarray,
+           reseeds: int) -> AccuracyReport:
+    """Summarise pooled errors (M,) m and convergence blinks (R,)."""
+    e = errors if len(errors) else np.array([np.inf])
+    return AccuracyReport(scenario, (float(room_size[0]), float(room_size[1])), len(conv), len(errors),
                           float(np.median(e)), float(np.percentile(e, 90)), float(np.max(e)),
-                          float(np.mean(e > GROSS_ERROR_M)), float(np.mean(c <= 5)),
-                          float(np.median(c)), int(np.max(c)), reseeds)
+                          float(np.mean(e > GROSS_ERROR_M)), float(np.mean(conv <= 5)),
+                          float(np.median(conv)), int(np.max(conv)), reseeds)
+
+
+def evaluate(scenario: str, room_size: tuple[float, float] = (3.0, 3.0),
+             seeds: Iterable[int] = range(4), **kwargs) -> AccuracyReport:
+    """Run ``scenario`` once per seed in the paper's setup for ``room_size`` and pool the errors
+    (keyword arguments as :func:`run_scenario`)."""
+    return report(scenario, room_size, *run_scenario(scenario, room_size, list(seeds), **kwargs))
 
 
 def evaluate_all(rooms: Sequence[tuple[float, float]] = ((3.0, 3.0), (4.0, 3.0)),
@@ -133,9 +144,30 @@ def evaluate_all(rooms: Sequence[tuple[float, float]] = ((3.0, 3.0), (4.0, 3.0))
     return [evaluate(s, r, seeds, **kwargs) for r in rooms for s in scenarios]
 
 
-def pooled(reports: Sequence[AccuracyReport], scenarios: Sequence[str]) -> dict[str, float]:
-    """Update-weighted mean of median, p90 and gross rate over reports of the given scenarios
-    (an approximation of the pooled figures, good enough for a summary line)."""
-    rs = [r for r in reports if r.scenario in scenarios]
-    n = sum(r.updates for r in rs)
-    return {k: sum(getattr(r, k) * r.updates for r in rs) / n for k in ("median_m", "p90_m", "gross_rate")}
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m xrloc_core.accuracy``: print the reports of every room and scenario."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m xrloc_core.accuracy", description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=8, help="runs per room and scenario (default 8)")
+    ap.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds per run (default 10)")
+    ap.add_argument("--scenario", action="append", choices=SCENARIOS, help="default: all")
+    args = ap.parse_args(argv)
+    scenarios = args.scenario or list(SCENARIOS)
+    groups: dict[str, list[tuple[np.ndarray, np.ndarray, int]]] = {"moving": [], "static": []}
+    for room in ((3.0, 3.0), (4.0, 3.0)):
+        for sc in scenarios:
+            res = run_scenario(sc, room, range(args.seeds), duration_s=args.duration)
+            print(report(sc, room, *res).summary())
+            groups["static" if sc == "static" else "moving"].append(res)
+    for label, runs in groups.items():
+        if runs:
+            e = np.concatenate([r[0] for r in runs])
+            c = np.concatenate([r[1] for r in runs])
+            print("overall " + report(label, (0.0, 0.0), e, c, sum(r[2] for r in runs)).summary()
+                  .replace(" 0x0 m", " both rooms"))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
