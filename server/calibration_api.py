@@ -1,0 +1,162 @@
+"""REST routes of the live calibration workflow (``/v1/calibration``), an APIRouter for server.api.
+
+    POST   /v1/calibration/sessions                       start a session            -> 201 session
+    GET    /v1/calibration/sessions                       all sessions
+    GET    /v1/calibration/sessions/{id}                  a session, its points' progress and result
+    DELETE /v1/calibration/sessions/{id}                  discard it and its blinks  -> 204
+    POST   /v1/calibration/sessions/{id}/points           capture N blinks of a tag at a point -> 202
+    DELETE /v1/calibration/sessions/{id}/points/{name}    stop and discard a point   -> 204
+    POST   /v1/calibration/sessions/{id}/solve            fit (422 with the solver's refusal)
+    POST   /v1/calibration/sessions/{id}/apply            store as a new version and use it now
+    GET    /v1/calibration                                running calibration and stored versions
+    GET    /v1/calibration/versions/{version}             one version, with its TOML text
+    PUT    /v1/calibration/active                         {"version": n}: roll back (or forward)
+
+Writes need the API's bearer token when one is configured. Errors use the API's JSON error shape;
+see docs/api.md and docs/calibration.md.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Annotated, Any
+
+from fastapi import APIRouter, Body, Path
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from xrloc_core.calibration import MIN_BLINKS
+from xrloc_core.errors import CalibrationError
+
+from .api import ApiError
+from .calibration_session import DEFAULT_BLINKS, MAX_BLINKS, CalibrationService, SessionError
+
+if TYPE_CHECKING:
+    from .daemon import Daemon
+
+MAX_SESSION_NAME_LEN = 64
+MAX_SURVEY_SIGMA_MM = 100.0
+"""A point known no better than 10 cm cannot calibrate phase (10 cm is more than a wavelength)."""
+
+SessionId = Annotated[int, Path(ge=1, description="calibration session id")]
+Blinks = Annotated[int, Field(ge=MIN_BLINKS, le=MAX_BLINKS, description="blinks to capture at the point")]
+
+
+class SessionCreate(BaseModel):
+    """A new session: an optional label and the default number of blinks per point."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    name: str = Field("", max_length=MAX_SESSION_NAME_LEN)
+    blinks: Blinks = DEFAULT_BLINKS
+
+
+class PointCapture(BaseModel):
+    """A surveyed point to capture: ``position`` [x, y] or [x, y, z] metres in the array frame
+    (z defaults to the room's tag height), the tag held there, and optionally how many blinks."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    name: str = Field(min_length=1, max_length=32, examples=["p1"])
+    position: list[float] = Field(min_length=2, max_length=3, examples=[[0.7, 1.0, 0.0]])
+    tag: str = Field(min_length=1, max_length=32, examples=["70b3d59000000001"])
+    blinks: Blinks | None = None
+
+    @field_validator("position")
+    @classmethod
+    def _finite(cls, v: list[float]) -> list[float]:
+        if not all(math.isfinite(x) for x in v):
+            raise ValueError("position must be finite numbers (metres)")
+        return v
+
+
+class SolveOptions(BaseModel):
+    """Solver options: the reference receiver (default: nearest the array centre) and the survey
+    uncertainty of the points in millimetres (default 1 mm)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    reference: int | None = Field(None, ge=0)
+    survey_sigma_mm: float | None = Field(None, ge=0.0, le=MAX_SURVEY_SIGMA_MM)
+
+
+class ActiveVersion(BaseModel):
+    """Which stored calibration version to use."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    version: int = Field(ge=1)
+
+
+def calibration_router(daemon: "Daemon", auth: Any) -> APIRouter:
+    """The routes, bound to ``daemon``; ``auth`` is the API's bearer-token dependency for writes."""
+    service = CalibrationService(daemon)
+    router = APIRouter(prefix="/v1/calibration", tags=["calibration"])
+
+    async def call(coro: Any) -> Any:
+        try:
+            return await coro
+        except SessionError as exc:
+            raise ApiError(exc.status, exc.code, exc.message) from None
+        except CalibrationError as exc:
+            raise ApiError(422, "calibration_refused", str(exc)) from None
+
+    @router.get("")
+    async def overview() -> dict[str, Any]:
+        """The running calibration (``source`` file, store or none; ``active`` version) and every
+        stored version with its predicted accuracy and whether it fits this array."""
+        return await call(service.overview())
+
+    @router.get("/versions/{version}")
+    async def version(version: Annotated[int, Path(ge=1)]) -> dict[str, Any]:
+        return await call(service.version(version))
+
+    @router.put("/active", dependencies=[auth],
+                responses={404: {"description": "no such version"},
+                           422: {"description": "made for another array, or unreadable"}})
+    async def set_active(body: ActiveVersion) -> dict[str, Any]:
+        """Use a stored version from now on (rollback); the running filters switch at their next blink."""
+        return await call(service.activate(body.version))
+
+    @router.post("/sessions", status_code=201, dependencies=[auth])
+    async def create_session(body: Annotated[SessionCreate | None, Body()] = None) -> dict[str, Any]:
+        """Start a session (persisted); returns it with its ``id``."""
+        b = body or SessionCreate()
+        return await call(service.create_session(b.name, b.blinks))
+
+    @router.get("/sessions")
+    async def list_sessions() -> list[dict[str, Any]]:
+        return await call(service.list_sessions())
+
+    @router.get("/sessions/{sid}")
+    async def get_session(sid: SessionId) -> dict[str, Any]:
+        """A session: each point's ``captured`` / ``required`` blinks and ``state``, and the result once solved."""
+        return await call(service.get_session(sid))
+
+    @router.delete("/sessions/{sid}", status_code=204, dependencies=[auth])
+    async def delete_session(sid: SessionId) -> None:
+        await call(service.delete_session(sid))
+
+    @router.post("/sessions/{sid}/points", status_code=202, dependencies=[auth],
+                 responses={409: {"description": "the tag is busy at another point, or the point exists elsewhere"}})
+    async def capture_point(sid: SessionId, body: PointCapture) -> dict[str, Any]:
+        """Capture ``blinks`` blinks of ``tag`` held still at ``position``. Answers at once; watch the
+        progress with GET. Posting an incomplete point again resumes it."""
+        return await call(service.capture_point(sid, body.name, body.position, body.tag, body.blinks))
+
+    @router.delete("/sessions/{sid}/points/{name}", status_code=204, dependencies=[auth])
+    async def delete_point(sid: SessionId, name: Annotated[str, Path(max_length=32)]) -> None:
+        await call(service.delete_point(sid, name))
+
+    @router.post("/sessions/{sid}/solve", dependencies=[auth],
+                 responses={409: {"description": "a point is still capturing"},
+                            422: {"description": "the solver refused the points (message says why)"}})
+    async def solve(sid: SessionId, body: Annotated[SolveOptions | None, Body()] = None) -> dict[str, Any]:
+        """Fit the receivers' biases: per-point and per-receiver residuals, predicted accuracy, warnings."""
+        o = body or SolveOptions()
+        sigma = None if o.survey_sigma_mm is None else o.survey_sigma_mm * 1e-3
+        return await call(service.solve(sid, reference=o.reference, survey_sigma_m=sigma))
+
+    @router.post("/sessions/{sid}/apply", dependencies=[auth],
+                 responses={409: {"description": "not solved, or applied already"},
+                            422: {"description": "made for another array"}})
+    async def apply(sid: SessionId) -> dict[str, Any]:
+        """Store the solved calibration as a new version and make it active now."""
+        return await call(service.apply(sid))
+
+    return router

@@ -1,0 +1,806 @@
+"""Live calibration capture: sessions, surveyed points and the blinks captured at them.
+
+A *session* collects K >= 3 *points*. For each point an operator holds a tag still at a surveyed
+position and asks for N blinks of it; the service takes them from the pipeline's assembled blinks
+(the pipeline's measurement tap), persists them, and counts them as captured only once they are
+committed. Solving fits the hardware bias (:func:`xrloc_core.calibration.solve_calibration`, in a
+worker thread); applying stores the result as a new calibration version in the daemon's store and
+hands the bias to every running filter (``Pipeline.set_bias``) and to the filters made later
+(``Daemon.bias``). Any stored version can be made active again (rollback).
+
+Sessions and captured blinks live in their own SQLite file beside the daemon's state database
+(``state_dir/calibration.sqlite3``): captures are bulk data (a three-point session at 200 blinks is
+about 60 kB, and abandoned sessions pile up) that the small state database need not carry or back up.
+The same rules hold as for the state store: WAL, ``synchronous=FULL``, numbered migrations in
+``PRAGMA user_version``, an integrity check on open, and a single writer thread. Tables::
+
+    sessions(id PK, created_s, name, fingerprint, blinks_default, state, result_toml, error,
+             calibration_id, updated_s)
+    points(session_id -> sessions, name, x, y, z, tag, required, created_s;  PK (session_id, name))
+    blinks(session_id, point -> points, seq, t, toa BLOB, phase BLOB)   float64 (N,) each, NaN = missed
+
+Session states: ``open`` (collecting points), ``solved`` (a result is ready to apply), ``applied``
+(stored as calibration version ``calibration_id``; the session is closed). Point states:
+``capturing``, ``complete`` (captured == required) and ``incomplete`` (stopped early: deleted capture
+or a restart; posting the point again resumes it).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import os
+import re
+import sqlite3
+import threading
+import time
+import tomllib
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Callable, Iterable
+
+import numpy as np
+
+from xrloc_core.errors import CalibrationError, XrlocError
+from xrloc_core.measurement import Measurement
+
+if TYPE_CHECKING:
+    from xrloc_core.calibration import Calibration
+
+    from .daemon import Daemon
+
+log = logging.getLogger(__name__)
+
+DB_NAME = "calibration.sqlite3"
+BUSY_TIMEOUT_S = 5.0
+"""An operator's sqlite3 shell may hold a read lock briefly; wait rather than fail a capture."""
+FLUSH_PERIOD_S = 0.2
+"""Captured blinks are committed in batches this often: 20 blinks at 100 Hz per fsync, and the
+progress an operator sees lags the tag by no more than this."""
+BANNER_REPEAT_S = 2.0
+"""The calibration banner is re-sent this often, so that a viewer that connects late shows it."""
+DEFAULT_BLINKS = 200
+"""Blinks per point: the circular mean of a 3.5 deg per-receiver noise to 0.35 deg; 2 to 4 s at
+50 to 100 Hz."""
+MAX_BLINKS = 10_000
+"""More blinks per point improve nothing once the survey error (about 2 deg per mm) dominates."""
+MAX_POINTS = 16
+"""Five points already match the unbiased accuracy; more are almost certainly a mistake."""
+POINT_NAME_RE = re.compile(r"^[A-Za-z0-9_.-]{1,32}$")
+
+MIGRATIONS: tuple[str, ...] = (
+    # 1: sessions, points, captured blinks
+    """
+    CREATE TABLE sessions (
+        id             INTEGER PRIMARY KEY AUTOINCREMENT,
+        created_s      REAL NOT NULL,
+        name           TEXT NOT NULL DEFAULT '',
+        fingerprint    TEXT NOT NULL,
+        blinks_default INTEGER NOT NULL,
+        state          TEXT NOT NULL DEFAULT 'open',
+        result_toml    TEXT,
+        error          TEXT NOT NULL DEFAULT '',
+        calibration_id INTEGER,
+        updated_s      REAL NOT NULL
+    );
+    CREATE TABLE points (
+        session_id INTEGER NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+        name       TEXT NOT NULL,
+        x          REAL NOT NULL,
+        y          REAL NOT NULL,
+        z          REAL NOT NULL,
+        tag        TEXT NOT NULL,
+        required   INTEGER NOT NULL,
+        created_s  REAL NOT NULL,
+        PRIMARY KEY (session_id, name)
+    );
+    CREATE TABLE blinks (
+        session_id INTEGER NOT NULL,
+        point      TEXT NOT NULL,
+        seq        INTEGER NOT NULL,
+        t          REAL NOT NULL,
+        toa        BLOB NOT NULL,
+        phase      BLOB NOT NULL,
+        FOREIGN KEY (session_id, point) REFERENCES points(session_id, name) ON DELETE CASCADE
+    );
+    CREATE INDEX blinks_by_point ON blinks(session_id, point);
+    """,
+)
+
+SESSION_STATES = ("open", "solved", "applied")
+
+
+class SessionError(XrlocError):
+    """A request the session cannot honour now; ``status`` is the HTTP status it maps to."""
+
+    def __init__(self, status: int, code: str, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+        self.code = code
+        self.message = message
+
+
+# -- records -----------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class PointRecord:
+    """A surveyed point of a session: ``position`` (x, y, z) metres, the ``tag`` captured there,
+    ``required`` blinks and ``captured`` (committed) blinks."""
+
+    session_id: int
+    name: str
+    position: tuple[float, float, float]
+    tag: str
+    required: int
+    captured: int
+    created_s: float
+
+
+@dataclass(frozen=True)
+class SessionRecord:
+    """A stored session; ``result_toml`` is the last successful solve (``None`` until solved)."""
+
+    id: int
+    created_s: float
+    name: str
+    fingerprint: str
+    blinks_default: int
+    state: str
+    result_toml: str | None
+    error: str
+    calibration_id: int | None
+    updated_s: float
+    points: tuple[PointRecord, ...] = ()
+
+
+@dataclass(frozen=True)
+class CapturedBlink:
+    """One captured blink: ``toa`` (N,) s and ``phase`` (N,) rad as the pipeline assembled them."""
+
+    seq: int
+    t: float
+    toa: np.ndarray
+    phase: np.ndarray
+
+
+# -- persistence -------------------------------------------------------------------------------------
+
+class SessionStore:
+    """The sessions database. Synchronous and short calls; the service runs them on one thread."""
+
+    def __init__(self, conn: sqlite3.Connection, path: str) -> None:
+        self._conn = conn
+        self.path = path
+        self._lock = threading.Lock()
+
+    @classmethod
+    def open(cls, state_dir: str) -> "SessionStore":
+        """Open (creating if needed) ``state_dir/calibration.sqlite3``, check it, migrate it."""
+        try:
+            os.makedirs(state_dir, exist_ok=True)
+        except OSError as exc:
+            raise XrlocError(f"cannot create state directory {state_dir}: {exc.strerror}") from None
+        path = os.path.join(state_dir, DB_NAME)
+        try:
+            conn = sqlite3.connect(path, timeout=BUSY_TIMEOUT_S, isolation_level=None, check_same_thread=False)
+            conn.execute("PRAGMA journal_mode=WAL")
+            conn.execute("PRAGMA synchronous=FULL")
+            conn.execute("PRAGMA foreign_keys=ON")
+            ok = conn.execute("PRAGMA integrity_check").fetchone()[0]
+        except sqlite3.DatabaseError as exc:
+            raise XrlocError(f"{path}: not a usable SQLite database ({exc}); move it aside to start "
+                             f"without the stored calibration sessions") from None
+        if ok != "ok":
+            conn.close()
+            raise XrlocError(f"{path}: integrity check failed ({ok}); move it aside to start without the "
+                             f"stored calibration sessions")
+        store = cls(conn, path)
+        store._migrate()
+        return store
+
+    def _migrate(self) -> None:
+        version = self._conn.execute("PRAGMA user_version").fetchone()[0]
+        if version > len(MIGRATIONS):
+            self._conn.close()
+            raise XrlocError(f"{self.path}: schema version {version} is newer than this xrloc "
+                             f"({len(MIGRATIONS)}); upgrade xrloc")
+        for n in range(version, len(MIGRATIONS)):
+            with self._lock:
+                c = self._conn
+                c.execute("BEGIN IMMEDIATE")
+                try:
+                    # executescript() would COMMIT first: run the statements one by one in the transaction
+                    for stmt in (s.strip() for s in MIGRATIONS[n].split(";")):
+                        if stmt:
+                            c.execute(stmt)
+                    c.execute(f"PRAGMA user_version = {n + 1}")
+                    c.execute("COMMIT")
+                except BaseException:
+                    c.execute("ROLLBACK")
+                    raise
+
+    def close(self) -> None:
+        with self._lock:
+            self._conn.close()
+
+    def _write(self, fn: Callable[[sqlite3.Connection], Any]) -> Any:
+        """Run ``fn`` in one ``BEGIN IMMEDIATE`` .. ``COMMIT`` transaction (rolled back on error)."""
+        with self._lock:
+            c = self._conn
+            c.execute("BEGIN IMMEDIATE")
+            try:
+                out = fn(c)
+                c.execute("COMMIT")
+            except BaseException:
+                c.execute("ROLLBACK")
+                raise
+            return out
+
+    # -- sessions ----------------------------------------------------------------------------------
+
+    def create_session(self, name: str, fingerprint: str, blinks_default: int) -> SessionRecord:
+        now = time.time()
+        sid = self._write(lambda c: c.execute(
+            "INSERT INTO sessions (created_s, name, fingerprint, blinks_default, updated_s) VALUES (?, ?, ?, ?, ?)",
+            (now, name, fingerprint, int(blinks_default), now)).lastrowid)
+        rec = self.session(int(sid))
+        assert rec is not None
+        return rec
+
+    def session(self, sid: int) -> SessionRecord | None:
+        with self._lock:
+            row = self._conn.execute("SELECT * FROM sessions WHERE id = ?", (sid,)).fetchone()
+            if row is None:
+                return None
+            points = self._points(sid)
+        return _session(row, points)
+
+    def sessions(self) -> list[SessionRecord]:
+        with self._lock:
+            rows = self._conn.execute("SELECT * FROM sessions ORDER BY id").fetchall()
+            return [_session(r, self._points(int(r[0]))) for r in rows]
+
+    def _points(self, sid: int) -> tuple[PointRecord, ...]:
+        rows = self._conn.execute(
+            "SELECT p.session_id, p.name, p.x, p.y, p.z, p.tag, p.required, p.created_s, "
+            "(SELECT COUNT(*) FROM blinks b WHERE b.session_id = p.session_id AND b.point = p.name) "
+            "FROM points p WHERE p.session_id = ? ORDER BY p.created_s, p.name", (sid,)).fetchall()
+        return tuple(PointRecord(int(r[0]), r[1], (float(r[2]), float(r[3]), float(r[4])), r[5], int(r[6]),
+                                 int(r[8]), float(r[7])) for r in rows)
+
+    def set_state(self, sid: int, state: str, *, result_toml: str | None = None, error: str = "",
+                  calibration_id: int | None = None) -> None:
+        """Change a session's state; ``result_toml`` is cleared unless given (a changed point set
+        invalidates the last solve)."""
+        if state not in SESSION_STATES:
+            raise ValueError(f"unknown session state {state!r}")
+        self._write(lambda c: c.execute(
+            "UPDATE sessions SET state = ?, result_toml = ?, error = ?, calibration_id = ?, updated_s = ? "
+            "WHERE id = ?", (state, result_toml, error, calibration_id, time.time(), sid)))
+
+    def set_error(self, sid: int, error: str) -> None:
+        self._write(lambda c: c.execute("UPDATE sessions SET error = ?, updated_s = ? WHERE id = ?",
+                                        (error, time.time(), sid)))
+
+    def delete_session(self, sid: int) -> bool:
+        def tx(c: sqlite3.Connection) -> int:
+            c.execute("DELETE FROM blinks WHERE session_id = ?", (sid,))
+            c.execute("DELETE FROM points WHERE session_id = ?", (sid,))
+            return c.execute("DELETE FROM sessions WHERE id = ?", (sid,)).rowcount
+        return self._write(tx) > 0
+
+    # -- points and blinks -------------------------------------------------------------------------
+
+    def upsert_point(self, sid: int, name: str, position: tuple[float, float, float], tag: str,
+                     required: int) -> None:
+        """Add a point, or update the tag and blink count of an existing one (its blinks stay)."""
+        now = time.time()
+
+        def tx(c: sqlite3.Connection) -> None:
+            c.execute("INSERT INTO points VALUES (?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT (session_id, name) "
+                      "DO UPDATE SET tag = excluded.tag, required = excluded.required",
+                      (sid, name, *map(float, position), tag, int(required), now))
+            c.execute("UPDATE sessions SET state = 'open', result_toml = NULL, updated_s = ? WHERE id = ?",
+                      (now, sid))
+        self._write(tx)
+
+    def delete_point(self, sid: int, name: str) -> bool:
+        now = time.time()
+
+        def tx(c: sqlite3.Connection) -> int:
+            c.execute("DELETE FROM blinks WHERE session_id = ? AND point = ?", (sid, name))
+            n = c.execute("DELETE FROM points WHERE session_id = ? AND name = ?", (sid, name)).rowcount
+            if n:
+                c.execute("UPDATE sessions SET state = 'open', result_toml = NULL, updated_s = ? WHERE id = ?",
+                          (now, sid))
+            return n
+        return self._write(tx) > 0
+
+    def add_blinks(self, sid: int, point: str, blinks: Iterable[CapturedBlink]) -> int:
+        """Append captured blinks to a point; returns how many were committed."""
+        rows = [(sid, point, int(b.seq), float(b.t), np.ascontiguousarray(b.toa, dtype="<f8").tobytes(),
+                 np.ascontiguousarray(b.phase, dtype="<f8").tobytes()) for b in blinks]
+        if rows:
+            self._write(lambda c: c.executemany("INSERT INTO blinks VALUES (?, ?, ?, ?, ?, ?)", rows))
+        return len(rows)
+
+    def blinks(self, sid: int, point: str) -> list[CapturedBlink]:
+        with self._lock:
+            rows = self._conn.execute("SELECT seq, t, toa, phase FROM blinks WHERE session_id = ? AND point = ? "
+                                      "ORDER BY rowid", (sid, point)).fetchall()
+        return [CapturedBlink(int(r[0]), float(r[1]), np.frombuffer(r[2], dtype="<f8"),
+                              np.frombuffer(r[3], dtype="<f8")) for r in rows]
+
+
+def _session(r: tuple, points: tuple[PointRecord, ...]) -> SessionRecord:
+    return SessionRecord(int(r[0]), float(r[1]), r[2], r[3], int(r[4]), r[5], r[6], r[7],
+                         None if r[8] is None else int(r[8]), float(r[9]), points)
+
+
+# -- the live service --------------------------------------------------------------------------------
+
+@dataclass(eq=False)
+class _Capture:
+    """A point being captured: blinks taken (committed + pending) until ``required``."""
+
+    session_id: int
+    point: str
+    tag: str
+    required: int
+    committed: int
+    pending: list[CapturedBlink] = field(default_factory=list)
+    last_blink_s: float = 0.0
+    started_s: float = 0.0
+
+    @property
+    def taken(self) -> int:
+        return self.committed + len(self.pending)
+
+
+def tag_id(value: str) -> str:
+    """A tag as the pipeline names it: an EUI-64 (16 hex digits, ``:``/``-`` allowed) or ``addr-<n>``
+    (0..255, tags blinking without the MAC); ``ValueError`` with a hint otherwise."""
+    s = value.strip().lower()
+    m = re.fullmatch(r"addr-(\d{1,3})", s)
+    if m and int(m[1]) <= 255:
+        return f"addr-{int(m[1])}"
+    h = s.replace(":", "").replace("-", "")
+    if re.fullmatch(r"[0-9a-f]{16}", h):
+        return h
+    raise ValueError(f"tag must be an EUI-64 (16 hex digits) or addr-<0..255> as GET /v1/tags shows it, "
+                     f"got {value!r}")
+
+
+def _nan_to_none(v: Any) -> Any:
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, list):
+        return [_nan_to_none(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _nan_to_none(x) for k, x in v.items()}
+    return v
+
+
+def calibration_view(cal: "Calibration") -> dict[str, Any]:
+    """A JSON-able summary of a solved calibration: per receiver, per point, accuracy, warnings.
+
+    Degrees and the released code's units as in the calibration file; ``null`` for the reference
+    receiver's residuals and for receivers missing at a point.
+    """
+    from xrloc_core.calibration import calibration_to_mapping
+
+    doc = _nan_to_none(calibration_to_mapping(cal))
+    rx = doc["receivers"]
+    n = len(rx["alpha_deg"])
+    receivers = [{"index": i, "reference": i == doc["reference"], **{k: v[i] for k, v in rx.items()}}
+                 for i in range(n)]
+    return {
+        "fingerprint": doc["array_fingerprint"], "created_utc": doc["created_utc"], "reference": doc["reference"],
+        "receivers": receivers, "points": doc["points"], "accuracy": doc["accuracy"], "warnings": doc["warnings"],
+    }
+
+
+class CalibrationService:
+    """The REST workflow's state on a running :class:`~server.daemon.Daemon`.
+
+    Opened lazily by the first request (:meth:`ready`): that opens the sessions database, registers
+    the pipeline tap and starts the flush task (a daemon task, stopped with the daemon).
+    """
+
+    def __init__(self, daemon: "Daemon") -> None:
+        self.daemon = daemon
+        self.db: SessionStore | None = None
+        self._executor: ThreadPoolExecutor | None = None
+        self._ready = asyncio.Lock()
+        self._captures: dict[str, _Capture] = {}   # by tag: one place per tag at a time
+        self._wake = asyncio.Event()
+        self._banner: dict[str, Any] | None = None
+        self.running_version: int | None = None
+        self.running_source: str | None = None
+        self.capture_errors = 0
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+
+    @property
+    def setup(self) -> Any:
+        return self.daemon.config.setup
+
+    @property
+    def fingerprint(self) -> str:
+        return self.setup.array.fingerprint()
+
+    async def ready(self) -> None:
+        """Open the database and start capturing (once)."""
+        async with self._ready:
+            if self.db is not None:
+                return
+            d = self.daemon
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="xrloc-calsessions")
+            loop = asyncio.get_running_loop()
+            try:
+                self.db = await loop.run_in_executor(self._executor, SessionStore.open, d.config.server.state_dir)
+            except BaseException:
+                self._executor.shutdown(wait=False)
+                self._executor = None
+                raise
+            if d.config.calibration_file is not None:
+                self.running_source = "file"
+            elif d.bias is not None:
+                rec = await self._main_db(d.store.active_calibration, self.fingerprint)
+                if rec is not None:
+                    self.running_source, self.running_version = "store", rec.id
+            d.pipeline.taps.append(self.measurement_received)
+            d.tasks.spawn("calibration-capture", self._flush_loop())
+
+    async def _db(self, fn: Callable[..., Any], *args: Any, **kw: Any) -> Any:
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self._executor, lambda: fn(*args, **kw))
+
+    async def _main_db(self, fn: Callable[..., Any], *args: Any, **kw: Any) -> Any:
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self.daemon.store.executor(), lambda: fn(*args, **kw))
+
+    # -- the tap -----------------------------------------------------------------------------------
+
+    def measurement_received(self, tag: str, m: Measurement) -> None:
+        """Pipeline tap: every assembled blink with the tag name it is localized under."""
+        c = self._captures.get(tag)
+        if c is None or c.taken >= c.required:
+            return
+        toa = np.array(m.toa, dtype=np.float64)
+        phase = np.array(m.phase, dtype=np.float64)
+        if toa.shape != (self.setup.array.n,) or phase.shape != toa.shape:
+            self.capture_errors += 1
+            return
+        c.pending.append(CapturedBlink(int(m.seq), float(m.t), toa, phase))
+        c.last_blink_s = time.time()
+        if c.taken >= c.required:
+            self._wake.set()
+
+    async def _flush_loop(self) -> None:
+        last_banner = 0.0
+        try:
+            while True:
+                try:
+                    await asyncio.wait_for(self._wake.wait(), FLUSH_PERIOD_S)
+                except asyncio.TimeoutError:
+                    pass
+                self._wake.clear()
+                await self._flush()
+                now = time.monotonic()
+                if self._banner is not None and now - last_banner >= BANNER_REPEAT_S:
+                    self._publish_banner()
+                    last_banner = now
+        finally:
+            try:
+                await self._flush()
+            except Exception as exc:
+                log.error("calibration blinks not saved at shutdown: %s", exc)
+            self._captures.clear()
+            if self._executor is not None:
+                self._executor.shutdown(wait=True)
+                self._executor = None
+            if self.db is not None:
+                self.db.close()
+                self.db = None
+            taps = self.daemon.pipeline.taps if self.daemon.pipeline is not None else []
+            if self.measurement_received in taps:
+                taps.remove(self.measurement_received)
+
+    async def _flush(self) -> None:
+        for c in list(self._captures.values()):
+            if not c.pending:
+                continue
+            batch, c.pending = c.pending, []
+            try:
+                n = await self._db(self.db.add_blinks, c.session_id, c.point, batch)
+            except Exception as exc:
+                c.pending = batch + c.pending  # kept for the next attempt; nothing was committed
+                self.capture_errors += 1
+                log.error("calibration session %d point %s: cannot save blinks: %s", c.session_id, c.point, exc)
+                continue
+            c.committed += n
+            if c.committed >= c.required and self._captures.get(c.tag) is c:
+                del self._captures[c.tag]
+                self.announce("captured", f"point {c.point}: {c.committed} blinks captured", session=c.session_id,
+                              point=c.point)
+            else:
+                self.announce("capturing", f"point {c.point}: {c.committed} / {c.required} blinks",
+                              session=c.session_id, point=c.point, captured=c.committed, required=c.required)
+
+    # -- the viewer banner -------------------------------------------------------------------------
+
+    def announce(self, state: str, text: str, **extra: Any) -> None:
+        """Show ``text`` on every viewer (a ``calibration`` stream message) and keep it for late ones."""
+        self._banner = {"type": "calibration", "state": state, "text": text, **extra}
+        self._publish_banner()
+
+    def _publish_banner(self) -> None:
+        from .stream import plain_message
+
+        if self._banner is not None and len(self.daemon.hub):
+            self.daemon.hub.publish("calibration", "", plain_message(self._banner))
+
+    # -- views -------------------------------------------------------------------------------------
+
+    def _point_view(self, p: PointRecord) -> dict[str, Any]:
+        c = self._captures.get(p.tag)
+        capturing = c is not None and c.session_id == p.session_id and c.point == p.name
+        state = "complete" if p.captured >= p.required else "capturing" if capturing else "incomplete"
+        return {"name": p.name, "position": list(p.position), "tag": p.tag, "captured": p.captured,
+                "required": p.required, "state": state,
+                "idle_s": round(time.time() - (c.last_blink_s or c.started_s), 3) if capturing else None}
+
+    def _session_view(self, s: SessionRecord, *, with_result: bool = True) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "id": s.id, "name": s.name, "created_s": s.created_s, "updated_s": s.updated_s, "state": s.state,
+            "fingerprint": s.fingerprint, "array_matches": s.fingerprint == self.fingerprint,
+            "blinks_default": s.blinks_default, "error": s.error or None, "calibration_version": s.calibration_id,
+            "points": [self._point_view(p) for p in s.points],
+            "capturing": any(c.session_id == s.id for c in self._captures.values()),
+        }
+        if with_result:
+            out["result"] = None
+            if s.result_toml is not None:
+                from xrloc_core.calibration import calibration_from_toml
+                try:
+                    out["result"] = calibration_view(calibration_from_toml(s.result_toml, self.setup.array,
+                                                                           f"session {s.id}"))
+                except CalibrationError as exc:
+                    out["result"] = {"error": str(exc)}
+        return out
+
+    async def _session(self, sid: int) -> SessionRecord:
+        rec = await self._db(self.db.session, sid)
+        if rec is None:
+            raise SessionError(404, "not_found", f"no calibration session {sid}; GET /v1/calibration/sessions "
+                                                 f"lists them, POST creates one")
+        return rec
+
+    # -- sessions ----------------------------------------------------------------------------------
+
+    async def create_session(self, name: str, blinks: int) -> dict[str, Any]:
+        await self.ready()
+        s = await self._db(self.db.create_session, name, self.fingerprint, blinks)
+        self.announce("session", f"calibration session {s.id} started", session=s.id)
+        return self._session_view(s)
+
+    async def list_sessions(self) -> list[dict[str, Any]]:
+        await self.ready()
+        return [self._session_view(s, with_result=False) for s in await self._db(self.db.sessions)]
+
+    async def get_session(self, sid: int) -> dict[str, Any]:
+        await self.ready()
+        return self._session_view(await self._session(sid))
+
+    async def delete_session(self, sid: int) -> None:
+        await self.ready()
+        await self._session(sid)
+        self._stop_captures(sid)
+        await self._db(self.db.delete_session, sid)
+
+    def _stop_captures(self, sid: int, point: str | None = None) -> None:
+        for tag, c in list(self._captures.items()):
+            if c.session_id == sid and (point is None or c.point == point):
+                del self._captures[tag]
+
+    def _check_open(self, s: SessionRecord) -> None:
+        if s.state == "applied":
+            raise SessionError(409, "conflict", f"session {s.id} was applied as calibration version "
+                                                f"{s.calibration_id} and is closed; start a new session")
+        if s.fingerprint != self.fingerprint:
+            raise SessionError(422, "wrong_array", f"session {s.id} was started for array {s.fingerprint}, but "
+                                                   f"this daemon runs array {self.fingerprint}; start a new session")
+
+    # -- points ------------------------------------------------------------------------------------
+
+    async def capture_point(self, sid: int, name: str, position: list[float], tag: str,
+                            blinks: int | None) -> dict[str, Any]:
+        """Start (or resume) capturing ``blinks`` blinks of ``tag`` at the surveyed point ``name``."""
+        from xrloc_core.calibration import ROOM_MARGIN_M
+
+        await self.ready()
+        s = await self._session(sid)
+        self._check_open(s)
+        if not POINT_NAME_RE.match(name):
+            raise SessionError(422, "invalid_request", f"point name must be 1 to 32 letters, digits, '_', '.' or "
+                                                       f"'-', got {name!r}")
+        try:
+            tag = tag_id(tag)
+        except ValueError as exc:
+            raise SessionError(422, "invalid_request", str(exc)) from None
+        room = self.setup.room
+        pos = [float(v) for v in position] + ([room.tag_z] if len(position) == 2 else [])
+        if len(pos) != 3 or not all(math.isfinite(v) for v in pos):
+            raise SessionError(422, "invalid_request", f"position must be [x, y] or [x, y, z] in metres, "
+                                                       f"got {position!r}")
+        lo, hi = room.min, room.max
+        if not (lo[0] - ROOM_MARGIN_M <= pos[0] <= hi[0] + ROOM_MARGIN_M
+                and lo[1] - ROOM_MARGIN_M <= pos[1] <= hi[1] + ROOM_MARGIN_M):
+            raise SessionError(422, "invalid_request", f"point {name!r} at ({pos[0]:.3f}, {pos[1]:.3f}) m is outside "
+                                                       f"the room ({lo[0]:g}..{hi[0]:g} x {lo[1]:g}..{hi[1]:g} m); "
+                                                       f"positions are in the array frame")
+        required = s.blinks_default if blinks is None else int(blinks)
+        old = next((p for p in s.points if p.name == name), None)
+        if old is not None and max(abs(a - b) for a, b in zip(old.position, pos)) > 1e-6:
+            raise SessionError(409, "conflict", f"point {name!r} exists at {list(old.position)}; DELETE "
+                                                f"/v1/calibration/sessions/{sid}/points/{name} first to move it")
+        if old is None and len(s.points) >= MAX_POINTS:
+            raise SessionError(409, "conflict", f"session {sid} has {MAX_POINTS} points already")
+        busy = self._captures.get(tag)
+        if busy is not None and not (busy.session_id == sid and busy.point == name):
+            raise SessionError(409, "busy", f"tag {tag} is being captured at point {busy.point!r} of session "
+                                            f"{busy.session_id}; wait for it or DELETE that point")
+        for c in self._captures.values():
+            if c.session_id == sid and c.point == name and c.tag != tag:
+                raise SessionError(409, "busy", f"point {name!r} is being captured with tag {c.tag}")
+        if old is not None and old.captured > required:
+            raise SessionError(409, "conflict", f"point {name!r} has {old.captured} blinks already, more than "
+                                                f"the {required} asked for")
+        await self._db(self.db.upsert_point, sid, name, tuple(pos), tag, required)
+        captured = 0 if old is None else old.captured
+        if captured < required and tag not in self._captures:
+            self._captures[tag] = _Capture(sid, name, tag, required, captured, started_s=time.time())
+            self.announce("capturing", f"point {name}: capturing {required} blinks of {tag}", session=sid,
+                          point=name, captured=captured, required=required)
+        s = await self._session(sid)
+        return next(self._point_view(p) for p in s.points if p.name == name)
+
+    async def delete_point(self, sid: int, name: str) -> None:
+        await self.ready()
+        s = await self._session(sid)
+        self._check_open(s)
+        self._stop_captures(sid, name)
+        if not await self._db(self.db.delete_point, sid, name):
+            raise SessionError(404, "not_found", f"session {sid} has no point {name!r}")
+
+    # -- solve and apply ---------------------------------------------------------------------------
+
+    async def solve(self, sid: int, *, reference: int | None = None,
+                    survey_sigma_m: float | None = None) -> dict[str, Any]:
+        """Fit the bias from the session's points; a :class:`CalibrationError` is kept as the session's
+        error and raised (the API answers 422 with its message)."""
+        from xrloc_core.calibration import (SURVEY_SIGMA_M, PointSamples, calibration_to_toml,
+                                            solve_calibration)
+
+        await self.ready()
+        s = await self._session(sid)
+        self._check_open(s)
+        busy = [c.point for c in self._captures.values() if c.session_id == sid]
+        if busy:
+            raise SessionError(409, "busy", f"point {busy[0]!r} is still being captured; wait until it is "
+                                            f"complete or DELETE it")
+        n = self.setup.array.n
+        samples = []
+        for p in s.points:
+            got = await self._db(self.db.blinks, sid, p.name)
+            toa = np.array([b.toa for b in got]).reshape(len(got), n)
+            phase = np.array([b.phase for b in got]).reshape(len(got), n)
+            samples.append(PointSamples(p.name, np.array(p.position), toa, phase))
+        sigma = SURVEY_SIGMA_M if survey_sigma_m is None else survey_sigma_m
+        self.announce("solving", f"session {sid}: solving from {len(samples)} points", session=sid)
+        try:
+            cal = await asyncio.to_thread(solve_calibration, self.setup, samples, reference=reference,
+                                          survey_sigma_m=sigma)
+        except CalibrationError as exc:
+            await self._db(self.db.set_state, sid, "open", error=str(exc))
+            self.announce("failed", f"session {sid}: {exc}", session=sid)
+            raise
+        text = calibration_to_toml(cal)
+        await self._db(self.db.set_state, sid, "solved", result_toml=text)
+        acc = cal.predicted_position_error_m
+        self.announce("solved", f"session {sid} solved: predicted error {acc * 100:.1f} cm"
+                      + (f", {len(cal.warnings)} warning(s)" if cal.warnings else ""), session=sid)
+        return self._session_view(await self._session(sid))
+
+    async def apply(self, sid: int) -> dict[str, Any]:
+        """Store the session's result as a new calibration version and make it active now."""
+        from xrloc_core.calibration import calibration_from_toml
+
+        await self.ready()
+        s = await self._session(sid)
+        if s.state == "applied":
+            raise SessionError(409, "conflict", f"session {sid} is already applied as version {s.calibration_id}; "
+                                                f"PUT /v1/calibration/active makes a version active again")
+        self._check_open(s)
+        if s.state != "solved" or s.result_toml is None:
+            raise SessionError(409, "not_solved", f"session {sid} has no solved calibration"
+                                                  + (f" (last solve failed: {s.error})" if s.error else "")
+                                                  + f"; POST /v1/calibration/sessions/{sid}/solve first")
+        cal = calibration_from_toml(s.result_toml, self.setup.array, f"session {sid}")
+        name = f"session {sid}" + (f": {s.name}" if s.name else "")
+        rec = await self._main_db(self.daemon.store.add_calibration, s.result_toml, cal.fingerprint,
+                                  name=name, activate=True)
+        await self._db(self.db.set_state, sid, "applied", result_toml=s.result_toml, calibration_id=rec.id)
+        self._use(cal, rec.id)
+        return await self.overview()
+
+    async def activate(self, version: int) -> dict[str, Any]:
+        """Make stored calibration ``version`` active (rollback); refused if it does not fit this array."""
+        from xrloc_core.calibration import calibration_from_toml
+
+        await self.ready()
+        rec = await self._main_db(self.daemon.store.calibration, version)
+        if rec is None:
+            raise SessionError(404, "not_found", f"no calibration version {version}; GET /v1/calibration lists them")
+        if rec.fingerprint != self.fingerprint:
+            raise SessionError(422, "wrong_array", f"calibration version {version} was made for array "
+                                                   f"{rec.fingerprint}, but this daemon runs array "
+                                                   f"{self.fingerprint}; it cannot be used here")
+        cal = calibration_from_toml(rec.toml, self.setup.array, f"calibration version {version}")
+        await self._main_db(self.daemon.store.activate_calibration, version)
+        self._use(cal, version)
+        return await self.overview()
+
+    def _use(self, cal: "Calibration", version: int) -> None:
+        d = self.daemon
+        d.bias = cal.bias            # filters made from now on
+        d.pipeline.set_bias(cal.bias)  # filters running now, from their next blink on
+        self.running_source, self.running_version = "store", version
+        log.warning("calibration version %d is active (predicted error %.1f cm)", version,
+                    cal.predicted_position_error_m * 100)
+        self.announce("applied", f"calibration version {version} active: predicted error "
+                      f"{cal.predicted_position_error_m * 100:.1f} cm", version=version)
+
+    async def overview(self) -> dict[str, Any]:
+        """The running calibration and every stored version (newest last)."""
+        await self.ready()
+        recs = await self._main_db(self.daemon.store.calibrations)
+        versions = [_version_view(r, self.fingerprint) for r in recs]
+        cfg_file = self.daemon.config.calibration_file
+        return {
+            "fingerprint": self.fingerprint,
+            "calibrated": self.daemon.bias is not None,
+            "source": self.running_source,
+            "active": self.running_version,
+            "file": cfg_file,
+            "note": (f"the [calibration] file {cfg_file} is used again at the next start; remove it from the "
+                     f"config to keep the stored active version") if cfg_file and self.running_source == "store"
+                    else None,
+            "versions": versions,
+        }
+
+    async def version(self, version: int) -> dict[str, Any]:
+        await self.ready()
+        rec = await self._main_db(self.daemon.store.calibration, version)
+        if rec is None:
+            raise SessionError(404, "not_found", f"no calibration version {version}; GET /v1/calibration lists them")
+        return {**_version_view(rec, self.fingerprint), "toml": rec.toml}
+
+
+def _version_view(rec: Any, fingerprint: str) -> dict[str, Any]:
+    acc: dict[str, Any] = {}
+    warnings: list[str] = []
+    try:
+        doc = tomllib.loads(rec.toml)
+        acc = doc.get("accuracy", {}) if isinstance(doc.get("accuracy"), dict) else {}
+        warnings = [w for w in doc.get("warnings", []) if isinstance(w, str)]
+    except tomllib.TOMLDecodeError:
+        pass
+    return _nan_to_none({
+        "version": rec.id, "created_s": rec.created_s, "name": rec.name, "fingerprint": rec.fingerprint,
+        "stored_active": rec.active, "array_matches": rec.fingerprint == fingerprint,
+        "predicted_position_error_m": acc.get("predicted_position_error_m"),
+        "predicted_phase_error_deg": acc.get("predicted_phase_error_deg"), "warnings": warnings,
+    })
