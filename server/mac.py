@@ -781,6 +781,7 @@ class MacController:
         self.counters.syncs_sent += 1
         self._last_sync = {"gateway_time_us": int(getattr(res, "t_us", at_us) or at_us),
                            "superframe": int(at_us // superframe_us), "host_time_s": sent_at}
+        self._refresh_epochs(int(at_us // superframe_us))
         # Tags that were waiting for a time reference blink in their slots from now on.
         settle = self._now() + SETTLE_S
         for t in self._tags.values():
@@ -788,6 +789,24 @@ class MacController:
                 t.waiting_sync = False
                 t.watch_after = max(settle, t.hold_until)
         return True
+
+    def _refresh_epochs(self, superframe: int) -> None:
+        """Move assignments whose epoch lies beyond reach to a near one.
+
+        A gateway that rebooted restarts its clock (and so its superframe count); assignments restored
+        from the store may then start thousands of superframes ahead, and their tags would wait that
+        long before blinking. Such tags are re-slotted to their own slots with a fresh epoch.
+        """
+        lead = self.config.reslot_lead_superframes
+        for tag in list(self._tags.values()):
+            if tag.epoch <= superframe + lead + 1:
+                continue
+            log.info("MAC: tag %s had epoch %d, the gateway is at superframe %d: re-slotting",
+                     tag.eui, tag.epoch, superframe)
+            tag.epoch = superframe + lead
+            if tag.state != "reserved":
+                self._send_reslot(tag)
+            self._call(self.on_assignment, tag.assignment())
 
     async def _housekeeping(self) -> None:
         while True:

@@ -439,3 +439,22 @@ async def test_a_tag_being_assigned_is_not_timed_out_while_repeats_remain():
         await until(lambda: removed == [eui(1)], timeout_s=3.0)  # repeats spent, still silent
     finally:
         await m.stop()
+
+
+async def test_assignments_from_a_later_gateway_clock_get_a_fresh_epoch():
+    """The gateway rebooted (its clock restarted) since these assignments were stored."""
+    gw = FakeGateway(offset_us=0)
+    assigned = []
+    m = MacController(gw, MacConfig(**FAST), on_assignment=assigned.append)
+    far = gw.gateway_time_us() // 1_000_000 + 50_000
+    m.restore([TagAssignment(eui(1), 1, 3, 10, 100.0, far), TagAssignment(eui(2), 2, 4, 10, 100.0, 5)])
+    await m.start()
+    try:
+        await until(lambda: gw.of(Reslot))
+        r = gw.of(Reslot)[0]
+        now_sf = gw.gateway_time_us() // 1_000_000
+        assert (r.short_id, r.slot_offset, r.period_slots) == (1, 3, 10) and now_sf <= r.effective <= now_sf + 3
+        assert [a.eui for a in assigned] == [eui(1)] and m.assignment(eui(1)).epoch == r.effective
+        assert m.assignment(eui(2)).epoch == 5  # in the past: nothing to do
+    finally:
+        await m.stop()
