@@ -100,6 +100,18 @@ def test_kernel_equals_naive_reference_on_the_same_draws(seed):
         np.testing.assert_allclose(got, want, rtol=2e-6, atol=2e-5)
 
 
+@pytest.mark.parametrize("seed", [3, 4])
+def test_tight_cloud_bias_series_equals_naive(seed):
+    # a converged cloud (all particles within a few cm) takes the kernel's one-reference series
+    rng = np.random.default_rng(seed)
+    bias = random_bias(rng)
+    truth = rng.uniform([0.5, 0.6], [2.5, 2.8])
+    toa, ph = blink(truth, bias)
+    pos = truth + rng.normal(0, 0.005, (64, 2))
+    np.testing.assert_allclose(log_likelihood(SETUP, toa, ph, pos, bias),
+                               naive_loglik(SETUP, toa, ph, pos, bias), rtol=2e-6, atol=2e-5)
+
+
 @pytest.mark.parametrize("n_rx", [3, 4, 5, 6])
 def test_any_subset_of_receivers_peaks_at_the_truth(n_rx):
     rng = np.random.default_rng(10 + n_rx)

@@ -38,6 +38,9 @@ BIAS_BANDS = 9
 BIAS_TERMS = 12
 """Binomial-series terms of (1 + u)**gamma for |u| <= 1/3: truncation below 2e-8 relative for
 0.5 <= gamma <= 1.5 (below 1e-6 rad for any bias the released calibrations fit)."""
+BIAS_TIGHT_U = 0.03
+BIAS_TIGHT_TERMS = 6
+"""Series of a cloud within +-3 % in range of one receiver: truncation below 1e-10 relative."""
 BIAS_MIN_DISTANCE_M = BIAS_BAND0_M * 2.0 / 3.0
 """Below 3.3 cm from an antenna (inside its own near field) the distance bias is held constant."""
 
@@ -86,12 +89,38 @@ def _residuals(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, 
                 cp[k] = c
                 sp[k] = s
         else:
-            # d**gamma as c_b**gamma * (1 + u)**gamma, u = d / c_b - 1 in [-1/3, 1/3] for the band b
-            # of d (centres c_b doubling): a vectorisable polynomial instead of exp(gamma log d).
             coef = np.empty(BIAS_TERMS)
             coef[0] = 1.0
             for m in range(1, BIAS_TERMS):
                 coef[m] = coef[m - 1] * (gi - (m - 1)) / m
+            # distances first (kept in rt); a tight cloud (converged filter) then needs one
+            # reference distance d0 and BIAS_TIGHT_TERMS terms, since |d / d0 - 1| <= BIAS_TIGHT_U
+            dmin = 1e300
+            dmax = 0.0
+            for k in range(n):
+                dx = px[k] - ax
+                dy = py[k] - ay
+                d = math.sqrt(dx * dx + dy * dy + dz2)
+                rt[k] = d
+                dmin = min(dmin, d)
+                dmax = max(dmax, d)
+            d0 = 0.5 * (dmin + dmax)
+            if dmin >= BIAS_MIN_DISTANCE_M and dmax - d0 <= BIAS_TIGHT_U * d0:
+                inv0 = 1.0 / d0
+                g0 = bi * math.pow(d0, gi)
+                for k in range(n):
+                    d = rt[k]
+                    u = d * inv0 - 1.0
+                    acc = coef[BIAS_TIGHT_TERMS - 1]
+                    for m in range(BIAS_TIGHT_TERMS - 2, -1, -1):
+                        acc = acc * u + coef[m]
+                    rt[k] = ri - d
+                    s, c = _sincos(pi0 - kwave * d - g0 * acc)
+                    cp[k] = c
+                    sp[k] = s
+                continue
+            # otherwise d**gamma as c_b**gamma * (1 + u)**gamma, u = d / c_b - 1 in [-1/3, 1/3] for
+            # the band b of d (centres c_b doubling): a vectorisable polynomial, not exp(gamma log d)
             inv_c = np.empty(BIAS_BANDS)
             bcg = np.empty(BIAS_BANDS)
             dbcg = np.empty(BIAS_BANDS)
@@ -105,9 +134,7 @@ def _residuals(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, 
             for m in range(BIAS_BANDS - 1):
                 dbcg[m] = bcg[m + 1] - bcg[m]
             for k in range(n):
-                dx = px[k] - ax
-                dy = py[k] - ay
-                d = math.sqrt(dx * dx + dy * dy + dz2)
+                d = rt[k]
                 rt[k] = ri - d
                 db = max(d, BIAS_MIN_DISTANCE_M)
                 ic = inv_c[0]

@@ -137,10 +137,9 @@ def _ess(logw, ll, n, beta, w):
 
 @njit(cache=True, nogil=True)
 def _temper(logw, ll, n, fp, w):
-    """Largest beta in [beta_min, 1] whose ESS stays above temper_frac * n (1.0 when beta = 1 does)."""
+    """Largest beta in [beta_min, 1) whose ESS stays above temper_frac * n (the caller has found
+    that beta = 1 does not)."""
     target = fp[FP_TEMPER_FRAC] * n
-    if _ess(logw, ll, n, 1.0, w) >= target:
-        return 1.0
     lo = math.log(fp[FP_BETA_MIN])
     hi = 0.0
     if _ess(logw, ll, n, math.exp(lo), w) < target:
@@ -155,19 +154,28 @@ def _temper(logw, ll, n, fp, w):
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def _normalise_and_moments(px, py, vx, vy, logw, ll, n, beta, w, st):
-    """logw += beta ll, normalised with log-sum-exp; w = weights; weighted moments into st."""
+def _normalise_and_moments(px, py, vx, vy, logw, ll, n, beta, w, st, fp):
+    """logw += beta ll, normalised with log-sum-exp; w = weights; weighted moments into st.
+
+    With beta = 1 and an ESS below temper_frac * n nothing is changed and False returned (the
+    caller tempers and calls again with beta < 1); otherwise True.
+    """
     m = LOG_FLOOR
     best = LOG_FLOOR
     for k in range(n):
-        logw[k] += beta * ll[k]
-        m = max(m, logw[k])
+        a = logw[k] + beta * ll[k]
+        w[k] = a
+        m = max(m, a)
         best = max(best, ll[k])
     s = 0.0
+    s2 = 0.0
     for k in range(n):
-        e = math.exp(logw[k] - m)
+        e = math.exp(w[k] - m)
         w[k] = e
         s += e
+        s2 += e * e
+    if beta == 1.0 and s * s / s2 < fp[FP_TEMPER_FRAC] * n:
+        return False
     lse = m + math.log(s)
     inv = 1.0 / s
     mx = 0.0
@@ -176,7 +184,7 @@ def _normalise_and_moments(px, py, vx, vy, logw, ll, n, beta, w, st):
     mvy = 0.0
     s2 = 0.0
     for k in range(n):
-        logw[k] -= lse
+        logw[k] += beta * ll[k] - lse
         wk = w[k] * inv
         w[k] = wk
         s2 += wk * wk
@@ -212,6 +220,7 @@ def _normalise_and_moments(px, py, vx, vy, logw, ll, n, beta, w, st):
     st[ST_ESS] = 1.0 / s2
     st[ST_LL_BEST] = best
     st[ST_BETA] = beta
+    return True
 
 
 @njit(cache=True, nogil=True)
@@ -411,8 +420,8 @@ def _pf_step(px, py, vx, vy, mo, logw, n, dt, rs, fp,
         _predict(px, py, vx, vy, mo, n, dt, z, u, fp)
     _loglik(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
             work, ll)
-    b = _temper(logw, ll, n, fp, w)
-    _normalise_and_moments(px, py, vx, vy, logw, ll, n, b, w, st)
+    if not _normalise_and_moments(px, py, vx, vy, logw, ll, n, 1.0, w, st, fp):
+        _normalise_and_moments(px, py, vx, vy, logw, ll, n, _temper(logw, ll, n, fp, w), w, st, fp)
     kb = 0
     for k in range(1, n):
         if ll[k] > ll[kb]:
