@@ -366,7 +366,17 @@ class MacController:
         if tag is None:
             raise KeyError(eui)
         old = tag.alloc
-        new = self.schedule.reallocate(eui, rate_hz)
+        try:
+            new = self.schedule.reallocate(eui, rate_hz)
+        except CapacityError:
+            # It may fit if other tags move: a fresh packing, applied by re-slotting who moves.
+            plan = self.schedule.plan_repack(rates={eui: rate_hz})
+            if plan is None:
+                raise
+            for a in self.schedule.apply(plan):
+                if a.key != eui:
+                    self._moved(self._tags[a.key], a)
+            new = self.schedule.get(eui)
         if new != old:
             tag.alloc = new
             tag.epoch = self._effective_superframe()

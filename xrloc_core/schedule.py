@@ -311,14 +311,26 @@ class Schedule:
             raise ScheduleError(f"tag {key} is not scheduled")
         return self._drop(key)
 
-    def plan_repack(self, extra: Iterable[tuple[str, float]] = ()) -> dict[str, Allocation] | None:
+    def plan_repack(self, extra: Iterable[tuple[str, float]] = (),
+                    rates: dict[str, float] | None = None) -> dict[str, Allocation] | None:
         """A fresh packing of every tag plus ``extra`` (key, rate) requests, or ``None`` if none fits.
 
+        ``rates`` gives scheduled tags a new rate (a rate change that fits only if others move).
         Tags are placed fastest first with the same placement policy, keeping a tag's current offset
         when it is still free so that as few tags as possible move. The schedule is not changed:
         apply the plan with :meth:`apply`.
         """
-        want = [(a.key, a.period_slots, a.slot) for a in self._alloc.values()]
+        rates = rates or {}
+        unknown = sorted(set(rates) - set(self._alloc))
+        if unknown:
+            raise ScheduleError(f"tag {unknown[0]} is not scheduled")
+        want = []
+        for a in self._alloc.values():
+            if a.key in rates:
+                period = self.grant(rates[a.key]).period_slots
+                want.append((a.key, period, a.slot if period == a.period_slots else -1))
+            else:
+                want.append((a.key, a.period_slots, a.slot))
         for key, rate in extra:
             if key in self._alloc:
                 raise ScheduleError(f"tag {key} already has a slot")
@@ -334,13 +346,21 @@ class Schedule:
     def _pack(self, want: list[tuple[str, int, int]], keep_current: bool) -> dict[str, Allocation] | None:
         busy = np.zeros(self.superframe_slots, dtype=bool)
         plan: dict[str, Allocation] = {}
-        for key, period, current in want:
-            keep = keep_current and current >= 0 and not busy[current::period].any()
-            slot = current if keep else self._choose(period, busy)
-            if slot is None:
-                return None
-            busy[slot::period] = True
-            plan[key] = Allocation(key, slot, period, self.rate_of(period))
+        for period in sorted({w[1] for w in want}):
+            group = [w for w in want if w[1] == period]
+            movers = []
+            for key, _, current in group:  # those who can stay go first, so that fewer move
+                if keep_current and current >= 0 and not busy[current::period].any():
+                    busy[current::period] = True
+                    plan[key] = Allocation(key, current, period, self.rate_of(period))
+                else:
+                    movers.append(key)
+            for key in movers:
+                slot = self._choose(period, busy)
+                if slot is None:
+                    return None
+                busy[slot::period] = True
+                plan[key] = Allocation(key, slot, period, self.rate_of(period))
         return plan
 
     def apply(self, plan: dict[str, Allocation]) -> list[Allocation]:

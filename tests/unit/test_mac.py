@@ -458,3 +458,25 @@ async def test_assignments_from_a_later_gateway_clock_get_a_fresh_epoch():
         assert m.assignment(eui(2)).epoch == 5  # in the past: nothing to do
     finally:
         await m.stop()
+
+
+async def test_set_rate_moves_others_when_only_a_repack_fits():
+    gw = FakeGateway()
+    assigned = []
+    m = MacController(gw, MacConfig(**FAST), on_assignment=assigned.append)
+    saved = [TagAssignment(eui(i), 10 + i, i, 10, 100.0, 0) for i in range(9)]
+    saved += [TagAssignment(eui(20), 30, 9, 100, 10.0, 0), TagAssignment(eui(21), 31, 19, 100, 10.0, 0),
+              TagAssignment(eui(22), 32, 29, 100, 10.0, 0)]
+    m.restore(saved)
+    await m.start()
+    try:
+        new = m.set_rate(eui(22), 50.0)
+        assert new.period_slots == 20 and new.rate_hz == 50.0
+        await until(lambda: len(gw.of(Reslot)) >= 2)
+        moved = [a for a in assigned if a.eui != eui(22)]
+        assert len(moved) == 1 and moved[0].eui in (eui(20), eui(21))
+        assert {r.short_id for r in gw.of(Reslot)} == {32, m.assignment(moved[0].eui).short_id}
+        slots = [set(range(a.slot, 1000, a.period_slots)) for a in (m.assignment(e) for e in m.status()["tags"])]
+        assert sum(len(x) for x in slots) == len(set().union(*slots)) == 970
+    finally:
+        await m.stop()

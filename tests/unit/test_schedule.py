@@ -204,6 +204,28 @@ def test_repack_defragments_after_frees():
     assert_consistent(s)
 
 
+def test_repack_can_make_room_for_a_rate_change():
+    s = Schedule()
+    for i in range(9):
+        s.place(f"f{i}", i, 10)
+    # Three 10 Hz tags in the last class mod 10, one in each half of it mod 20: no whole class
+    # mod 20 is left for 'a' to speed up to 50 Hz in place, though 80 slots are free.
+    s.place("b", 9, 100)
+    s.place("d", 19, 100)
+    s.place("a", 29, 100)
+    with pytest.raises(CapacityError):
+        s.reallocate("a", 50)
+    plan = s.plan_repack(rates={"a": 50})
+    assert plan is not None and plan["a"].period_slots == 20
+    moved = {c.key for c in s.apply(plan)}
+    assert "a" in moved and len(moved) <= 2  # 'a' and at most one of the others
+    assert s.get("a").rate_hz == 50 and s.free_slots == 1000 - 900 - 50 - 20
+    assert s.plan_repack(rates={"a": 100}) is None  # 900 + 100 + 20 slots do not fit
+    with pytest.raises(ScheduleError):
+        s.plan_repack(rates={"ghost": 1})
+    assert_consistent(s)
+
+
 def test_repack_reports_impossible_and_keeps_settled_tags():
     s = Schedule()
     s.allocate("half", 500)
