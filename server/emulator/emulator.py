@@ -308,34 +308,40 @@ class Emulator:
 
     def _advance(self) -> None:
         now = self.now()
+        batches: dict[int, list[bytes]] = {}
         for out in self.sim.run_until(now):
             if isinstance(out, ReceiverOutput):
-                self._report(out, now)
+                frame = self._report(out, now)
+                if frame is not None:
+                    batches.setdefault(out.report.receiver, []).append(frame)
             elif isinstance(out, BlinkTruth):
                 self.truth.publish(out)
             elif isinstance(out, UplinkOutput):
                 self._uplink(out, now)
             elif isinstance(out, TxDoneOutput):
                 pass  # TX_RESULT went out when the packet started
+        # One write per port and tick: the frames of a tick are due together anyway.
+        for rx, frames in batches.items():
+            dropped = len(frames) - self.receivers[rx].write_frames(frames)
+            self.counters.reports_dropped += dropped
 
-    def _report(self, out: ReceiverOutput, now: float) -> None:
+    def _report(self, out: ReceiverOutput, now: float) -> bytes | None:
+        """The MIN frame receiver ``out.report.receiver`` sends, or None if it is silent or gone."""
         r = out.report
         late = now - out.t
         if late > 2 * TICK_S:
             self.counters.late_reports += 1
             self.counters.max_late_s = max(self.counters.max_late_s, late)
-        port = self.receivers[r.receiver]
-        if now < self._silent_until[r.receiver] or not port.is_open:
+        if now < self._silent_until[r.receiver] or not self.receivers[r.receiver].is_open:
             self.counters.reports_dropped += 1
-            return
+            return None
         rep = full_report(r) if self.options.reports == "full" else compact_report(r)
         frame = encode_frame(REPORT_MIN_ID, rep.encode())
         p = self._flip_prob[r.receiver]
         if p > 0:
             frame = self._flip(frame, p)
         self.counters.reports += 1
-        if not port.write_frame(frame):
-            self.counters.reports_dropped += 1
+        return frame
 
     def _flip(self, frame: bytes, p: float) -> bytes:
         arr = np.frombuffer(frame, dtype=np.uint8).copy()

@@ -103,26 +103,31 @@ class PtyPort:
 
     def write_frame(self, data: bytes) -> bool:
         """Queue one whole frame; False (and counted) if the port is closed or the reader is too slow."""
+        return self.write_frames([data]) == 1
+
+    def write_frames(self, frames: list[bytes]) -> int:
+        """Queue whole frames with one write; returns how many were taken (the rest are counted dropped)."""
         if self.master is None:
-            self.counters.frames_dropped += 1
-            return False
+            self.counters.frames_dropped += len(frames)
+            return 0
+        data = b"".join(frames)
         if len(self._out) + len(data) > OUT_BUFFER_MAX_B:
             # Nobody has read for seconds (no reader, or a stuck one): discard what is queued, in the
             # kernel too, so that whoever opens the device next gets fresh reports, not stale ones,
             # as with a USB CDC device whose host port is closed.
-            self.counters.frames_dropped += 1
+            self.counters.frames_dropped += len(frames)
             self.counters.flushes += 1
             self._out.clear()
             try:
                 termios.tcflush(self.slave, termios.TCIFLUSH)
             except termios.error:
                 pass
-            return False
+            return 0
         self._out += data
-        self.counters.frames_written += 1
+        self.counters.frames_written += len(frames)
         if not self._writing:
             self._flush()
-        return True
+        return len(frames)
 
     def _flush(self) -> None:
         if self.master is None:
