@@ -28,8 +28,9 @@ FP_SIZE = 19
  ST_N, ST_RESAMPLED, ST_BINS, ST_COST) = range(16)
 ST_SIZE = 16
 
-TEMPER_STEPS = 10
-"""Bisection steps on log(beta): resolution (1/beta_min)**(2**-10), about 1 % for beta_min = 1e-4."""
+TEMPER_STEPS = 7
+"""Bisection steps on log(beta): resolution (1/beta_min)**(2**-7), 7 % for beta_min = 1e-4 (the
+exponent only has to keep enough particles alive; each step costs n exponentials)."""
 
 
 @njit(cache=True, nogil=True)
@@ -41,6 +42,7 @@ def _seed(px, py, vx, vy, mo, logw, n, rs, x0, x1, y0, y1, sigma_v, z, u):
     """
     _fill_uniform(rs, u, 2 * n)
     _fill_normal(rs, z, 2 * n)
+    lw = -math.log(n)
     for k in range(n):
         px[k] = x0 + u[2 * k] * (x1 - x0)
         py[k] = y0 + u[2 * k + 1] * (y1 - y0)
@@ -48,7 +50,7 @@ def _seed(px, py, vx, vy, mo, logw, n, rs, x0, x1, y0, y1, sigma_v, z, u):
         mo[k] = m
         vx[k] = m * sigma_v * z[2 * k]
         vy[k] = m * sigma_v * z[2 * k + 1]
-        logw[k] = -math.log(n)
+        logw[k] = lw
 
 
 @njit(cache=True, nogil=True, fastmath=True)
@@ -118,21 +120,27 @@ LOG_FLOOR = -1e300
 """Start of running maxima of log-weights (fastmath kernels assume no infinities)."""
 
 
+TEMPER_SAMPLE = 1024
+"""The tempering search estimates the ESS share from at most ~1024 particles (a regular stride):
+plenty for a fraction, and the first blink's 4500 particles cost a quarter of the exponentials."""
+
+
 @njit(cache=True, nogil=True, fastmath=True)
-def _ess(logw, ll, n, beta, w):
-    """Effective sample size of weights exp(logw + beta ll) over n particles; w (>= n,) scratch."""
+def _ess(logw, ll, n, beta, w, stride):
+    """ESS of weights exp(logw + beta ll), estimated from every stride-th of n particles and
+    scaled to n; w (>= n,) scratch."""
     m = LOG_FLOOR
-    for k in range(n):
+    for k in range(0, n, stride):
         a = logw[k] + beta * ll[k]
         w[k] = a
         m = max(m, a)
     s = 0.0
     s2 = 0.0
-    for k in range(n):
+    for k in range(0, n, stride):
         e = math.exp(w[k] - m)
         s += e
         s2 += e * e
-    return s * s / s2
+    return s * s / s2 * n / ((n + stride - 1) // stride)
 
 
 @njit(cache=True, nogil=True)
@@ -140,13 +148,14 @@ def _temper(logw, ll, n, fp, w):
     """Largest beta in [beta_min, 1) whose ESS stays above temper_frac * n (the caller has found
     that beta = 1 does not)."""
     target = fp[FP_TEMPER_FRAC] * n
+    stride = max(1, n // TEMPER_SAMPLE)
     lo = math.log(fp[FP_BETA_MIN])
     hi = 0.0
-    if _ess(logw, ll, n, math.exp(lo), w) < target:
+    if _ess(logw, ll, n, math.exp(lo), w, stride) < target:
         return math.exp(lo)
     for _ in range(TEMPER_STEPS):
         mid = 0.5 * (lo + hi)
-        if _ess(logw, ll, n, math.exp(mid), w) >= target:
+        if _ess(logw, ll, n, math.exp(mid), w, stride) >= target:
             lo = mid
         else:
             hi = mid
@@ -294,6 +303,7 @@ def _resample(px, py, vx, vy, mo, logw, n, w, u1, u2, fp, idx, tmp, table, st):
     n_new = int(math.ceil(_kld_count(k, fp[FP_KLD_EPS], fp[FP_KLD_Z])))
     n_new = min(max(n_new, int(fp[FP_N_MIN])), int(fp[FP_N_MAX]))
     # the resampled set has equal weights and random order, so a regular stride resizes it
+    lw = -math.log(n_new)
     for i in range(n_new):
         j = min(int((i + u2) * n / n_new), n - 1)
         px[i] = tmp[0, j]
@@ -301,7 +311,7 @@ def _resample(px, py, vx, vy, mo, logw, n, w, u1, u2, fp, idx, tmp, table, st):
         vx[i] = tmp[2, j]
         vy[i] = tmp[3, j]
         mo[i] = tmp[4, j]
-        logw[i] = -math.log(n_new)
+        logw[i] = lw
     st[ST_N] = n_new
     st[ST_BINS] = k
     st[ST_RESAMPLED] = 1.0

@@ -44,10 +44,10 @@ def loglik(px: np.ndarray, py: np.ndarray, tag_z: float, ants: np.ndarray, kwave
     return out
 
 
-def _ess(logw: np.ndarray, ll: np.ndarray, beta: float) -> float:
-    a = logw + beta * ll
+def _ess(logw: np.ndarray, ll: np.ndarray, beta: float, stride: int = 1) -> float:
+    a = (logw + beta * ll)[::stride]
     e = np.exp(a - a.max())
-    return float(e.sum() ** 2 / (e * e).sum())
+    return float(e.sum() ** 2 / (e * e).sum()) * len(ll) / len(a)
 
 
 def _temper(logw: np.ndarray, ll: np.ndarray, fp: np.ndarray) -> float:
@@ -55,13 +55,14 @@ def _temper(logw: np.ndarray, ll: np.ndarray, fp: np.ndarray) -> float:
     target = fp[pf.FP_TEMPER_FRAC] * n
     if _ess(logw, ll, 1.0) >= target:
         return 1.0
+    stride = max(1, n // pf.TEMPER_SAMPLE)
     lo = math.log(fp[pf.FP_BETA_MIN])
     hi = 0.0
-    if _ess(logw, ll, math.exp(lo)) < target:
+    if _ess(logw, ll, math.exp(lo), stride) < target:
         return math.exp(lo)
     for _ in range(pf.TEMPER_STEPS):
         mid = 0.5 * (lo + hi)
-        if _ess(logw, ll, math.exp(mid)) >= target:
+        if _ess(logw, ll, math.exp(mid), stride) >= target:
             lo = mid
         else:
             hi = mid

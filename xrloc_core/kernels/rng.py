@@ -44,7 +44,7 @@ def _fill_uniform(s, out, n):
         s0 ^= s3
         s2 ^= t
         s3 = _rotl(s3, 45)
-        out[i] = np.float64(r >> np.uint64(11)) * INV_2_53
+        out[i] = np.float64(np.int64(r >> np.uint64(11))) * INV_2_53  # int64 -> float is one instruction
     s[0], s[1], s[2], s[3] = s0, s1, s2, s3
 
 
