@@ -38,7 +38,8 @@ Drift budget (FACTS.md, paper section 5): ``drift_s(5, 100) = 500 us`` for one 5
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, field
 from typing import Iterable, Iterator
 
 import numpy as np
@@ -546,7 +547,8 @@ class _Watch:
     window: list[float] | None = None
     last_seq: int | None = None
     last_t: float | None = None
-    losses: list[tuple[float, int, int]] | None = None  # (t, received, lost)
+    losses: deque[tuple[float, int]] = field(default_factory=deque)  # (t, lost before it)
+    lost_in_window: int = 0
     last_residual_s: float = 0.0
 
 
@@ -601,7 +603,7 @@ class SlotMonitor:
 
     def expect(self, key: str, slot: int, period_slots: int) -> None:
         """From now on ``key`` should blink in ``slot`` every ``period_slots`` (a new assignment)."""
-        self._tags[key] = _Watch(int(slot), int(period_slots), off=[], window=[], losses=[])
+        self._tags[key] = _Watch(int(slot), int(period_slots), off=[], window=[])
 
     def forget(self, key: str) -> None:
         self._tags.pop(key, None)
@@ -653,7 +655,7 @@ class SlotMonitor:
         seq &= 0xFF
         if w.last_seq is None or w.last_t is None:
             w.last_seq, w.last_t = seq, t_s
-            w.losses.append((t_s, 1, 0))
+            w.losses.append((t_s, 0))
             return []
         dt = t_s - w.last_t
         if dt <= 0:
@@ -667,15 +669,16 @@ class SlotMonitor:
         else:
             lost = max(elapsed - 1, 0)
         w.last_seq, w.last_t = seq, t_s
-        w.losses.append((t_s, 1, lost))
+        w.losses.append((t_s, lost))
+        w.lost_in_window += lost
         horizon = t_s - self.loss_window_s
         while w.losses and w.losses[0][0] < horizon:
-            w.losses.pop(0)
-        got = sum(e[1] for e in w.losses)
-        missing = sum(e[2] for e in w.losses)
-        frac = missing / (got + missing)
+            w.lost_in_window -= w.losses.popleft()[1]
+        missing = w.lost_in_window
+        frac = missing / (len(w.losses) + missing)
         if missing >= self.loss_min and frac > self.loss_threshold:
-            w.losses = []
+            w.losses.clear()
+            w.lost_in_window = 0
             return [SlotEvent(key, "loss", w.last_residual_s, loss_fraction=frac)]
         return []
 
