@@ -227,40 +227,39 @@ class TagFilter:
             return None
         if dt > p.gap_grow_after_s:
             self._grow_for_gap(dt)
-        self._step(dt)
+        st = self._step(dt)
         self._since_seed += 1
-        self._cost = float(self._st[pf.ST_COST])
-        sig = self._sigma_max()
-        if sig < p.track_sigma_m:
-            self._costs.append(self._cost)
-        else:
-            self._costs.clear()
+        self._cost = st[pf.ST_COST]
+        sig = self._sigma_max(st)
         costs = self._costs
+        if sig < p.track_sigma_m:
+            costs.append(self._cost)
+            self._loose = 0
+        else:
+            costs.clear()
+            self._loose += 1
         diverged = len(costs) == costs.maxlen and sorted(costs)[len(costs) // 2] > p.divergence_cost
         k = p.divergence_fast_blinks
         if not diverged and len(costs) >= k:
-            recent = sorted(list(costs)[-k:])
+            recent = sorted(costs[i] for i in range(-k, 0))
             diverged = recent[k // 2] > p.divergence_fast_cost
-        self._loose = 0 if sig < p.track_sigma_m else self._loose + 1
         stuck = self._loose > p.converge_max_blinks
         if diverged or stuck:
             self._seed_cloud(keep=diverged)
             self._lost = True
             self.reseeds += 1
-            self._step(0.0)
+            st = self._step(0.0)
             self._since_seed = 1
             self._loose = 0
-            sig = self._sigma_max()
+            sig = self._sigma_max(st)
         if sig < p.track_sigma_m and self._since_seed >= p.track_after_blinks:
             self.state = "tracking"
             self._lost = False
         else:
             self.state = "lost" if self._lost else "converging"
-        st = self._st
-        return Fix(self.tag or m.tag, m.seq, t, float(st[pf.ST_X]), float(st[pf.ST_Y]),
-                   self.setup.room.tag_z, float(st[pf.ST_VX]), float(st[pf.ST_VY]),
-                   ((float(st[pf.ST_CXX]), float(st[pf.ST_CXY])),
-                    (float(st[pf.ST_CXY]), float(st[pf.ST_CYY]))), self.state)
+        return Fix(self.tag or m.tag, m.seq, t, st[pf.ST_X], st[pf.ST_Y], self.setup.room.tag_z,
+                   st[pf.ST_VX], st[pf.ST_VY], ((st[pf.ST_CXX], st[pf.ST_CXY]),
+                                                (st[pf.ST_CXY], st[pf.ST_CYY])), self.state)
 
     def particles(self) -> tuple[np.ndarray, np.ndarray]:
         """Copies of the cloud: states (n, 4) [x, y, vx, vy] and normalised weights (n,)."""
@@ -338,8 +337,8 @@ class TagFilter:
         self._since_seed = 0
         self.state = "converging"
 
-    def _sigma_max(self) -> float:
-        st = self._st
+    def _sigma_max(self, st: list[float]) -> float:
+        """Largest position sigma (m) of the moments ``st`` (the kernel's results as a list)."""
         a, b, c = st[pf.ST_CXX], st[pf.ST_CXY], st[pf.ST_CYY]
         lam = 0.5 * (a + c) + math.sqrt(max(0.25 * (a - c) ** 2 + b * b, 0.0))
         return math.sqrt(max(lam, 0.0))
@@ -356,9 +355,9 @@ class TagFilter:
     def _grow_for_gap(self, dt: float) -> None:
         """Before a long prediction, duplicate particles so the spread-out cloud stays dense enough."""
         p = self.params
-        st = self._st
+        st = self._st.tolist()
         sv2 = max(st[pf.ST_CVXX], st[pf.ST_CVYY])
-        spread2 = self._sigma_max() ** 2 + sv2 * dt * dt + (p.sigma_accel_m_s2 * dt * dt / 2) ** 2
+        spread2 = self._sigma_max(st) ** 2 + sv2 * dt * dt + (p.sigma_accel_m_s2 * dt * dt / 2) ** 2
         need = int(p.gap_grow_density_per_m2 * math.pi * 9.0 * spread2)
         n = self.n_particles
         need = min(max(need, n), self._n_max)
@@ -376,7 +375,8 @@ class TagFilter:
         self._logw[:need] = -math.log(need)
         self.n_particles = need
 
-    def _step(self, dt: float) -> None:
+    def _step(self, dt: float) -> list[float]:
+        """One kernel step; returns the results ``st`` as Python floats."""
         self._fit_capacity()
         ma = self._ma
         sc = _scratch(ma.n, self._cap)
@@ -385,6 +385,7 @@ class TagFilter:
                         ma.gamma, ma.delta_m, self._rho, self._ph, self._vt, self._vp, self._lp, sc.ll,
                         sc.w, sc.work, sc.idx, sc.tmp, sc.table, sc.z, sc.u, self._st)
         self.n_particles = int(n)
+        return self._st.tolist()
 
 
 class _Scratch:
