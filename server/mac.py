@@ -23,8 +23,9 @@ Tags unheard for ``silence_timeout_s`` time out: their slots and short id are fr
 controller makes on its own (joins, re-slots, tags moved to make room); :meth:`add_tag` and
 :meth:`set_rate` return theirs to the caller. Callbacks that raise are logged and counted.
 
-Rules of the air: every downlink goes through one sender task and the gateway client's air-time
-book, so nothing is sent on top of anything else and the controller never blocks the event loop.
+Rules of the air: assignments, re-slots and leaves go through one sender task, syncs through the
+sync task, and all of them through the gateway client's air-time book, so nothing is sent on top of
+anything else; no method blocks the event loop.
 """
 
 from __future__ import annotations
@@ -341,8 +342,9 @@ class MacController:
                     raise ScheduleError(f"tag {a.eui} restored twice")
                 if a.short_id in self._by_short or not SHORT_ID_MIN <= a.short_id <= SHORT_ID_MAX:
                     raise ScheduleError(f"short id {a.short_id} is taken or out of range")
+                eui_int(a.eui)
                 alloc = self.schedule.place(a.eui, a.slot, a.period_slots)
-            except ScheduleError as exc:
+            except (ScheduleError, ValueError) as exc:
                 log.warning("MAC: not restoring %s: %s", a.eui, exc)
                 continue
             tag = _Tag(a.eui, a.short_id, alloc, a.epoch, state="active", last_heard=now)
@@ -356,6 +358,10 @@ class MacController:
         the superframe). Already known: same as :meth:`set_rate`. Raises :class:`CapacityError`."""
         if eui in self._tags:
             return self.set_rate(eui, rate_hz)
+        try:
+            eui_int(eui)
+        except ValueError as exc:
+            raise ScheduleError(str(exc)) from None
         tag = self._allocate(eui, rate_hz)
         return tag.assignment()
 

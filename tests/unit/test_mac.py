@@ -480,3 +480,15 @@ async def test_set_rate_moves_others_when_only_a_repack_fits():
         assert sum(len(x) for x in slots) == len(set().union(*slots)) == 970
     finally:
         await m.stop()
+
+
+def test_bad_tag_ids_and_rates_are_clear_errors_that_change_nothing():
+    from xrloc_core.schedule import ScheduleError
+
+    m = MacController(FakeGateway(), MacConfig(**FAST))
+    for bad_eui, rate in [("not-an-eui", 10.0), ("70b3d5", 10.0), (eui(1), 0.0), (eui(1), 5000.0)]:
+        with pytest.raises(ScheduleError):
+            m.add_tag(bad_eui, rate)
+    assert m.status()["tags"] == {} and m.status()["used_slots"] == 0
+    m.restore([TagAssignment("zz", 1, 0, 10, 100.0, 0)])  # a corrupt record is skipped
+    assert m.status()["tags"] == {}
