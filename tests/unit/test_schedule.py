@@ -444,3 +444,18 @@ def test_monitor_ignores_rare_losses_and_unknown_tags():
     assert mon.observe("stranger", 1, 1.0) == []
     mon.forget("a")
     assert not mon.watching("a") and mon.observe("a", 1, 99.0) == []
+
+
+@pytest.mark.parametrize("ppm", [-20.0, 15.0])
+def test_monitor_catches_a_slow_drift_when_it_crosses_the_tolerance(ppm):
+    """One tag's clock discipline failed: it drifts ``ppm`` against the others (and the receivers)."""
+    mon = SlotMonitor()
+    tags = {f"t{i}": (2 * i, 10) for i in range(5)}
+    for key, (slot, period) in tags.items():
+        mon.expect(key, slot, period)
+    events = run_tags(mon, tags, 20.0, rx_ppm=3.0, shift=lambda key, t: ppm * 1e-6 * (t - 3.21) if key == "t3" else 0.0)
+    drift = [e for e in events if e.kind == "drift"]
+    assert drift and {e.key for e in drift} == {"t3"}
+    first = drift[0]
+    # It fires as the offset passes 0.25 ms (at 20 ppm: 12.5 s), not long before or after.
+    assert 0.25e-3 <= abs(first.residual_s) < 0.27e-3 and np.sign(first.residual_s) == np.sign(ppm)
