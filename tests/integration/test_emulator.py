@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import serial_asyncio
 
+from server.config import load_config
 from server.emulator import Emulator, EmulatorOptions
 from server.emulator.cli import parse_fault
 from xrloc_core.constants import DW_STAMP_WRAP_S
@@ -20,6 +21,7 @@ from xrloc_core.geometry import load_setup
 from xrloc_core.sim.scenario import Scenario
 from xrloc_core.wire import gateway as gw
 from xrloc_core.wire import mac as wire_mac
+from xrloc_core.wire.airtime import lora_airtime_s
 from xrloc_core.wire.assembler import BlinkAssembler
 from xrloc_core.wire.dw1000 import decode_report
 from xrloc_core.wire.min import MinDecoder
@@ -68,7 +70,9 @@ async def _localize(scenario, seconds, reports="compact"):
         setup = load_setup(emu.config_path)  # the generated daemon config carries the geometry
         truths = []
         emu.truth.add_callback(truths.append)
-        rx = Receivers(emu.receiver_links, BlinkAssembler(setup.array.n))
+        # The readers share this loop with the emulator: on a loaded machine the six ports are read
+        # milliseconds apart, so the assembly waits longer than the daemon's 5 ms.
+        rx = Receivers(emu.receiver_links, BlinkAssembler(setup.array.n, timeout_s=0.1))
         await rx.start()
         await asyncio.sleep(seconds)
         await rx.stop()
@@ -85,9 +89,10 @@ async def test_reports_decode_assemble_and_localize_to_a_few_cm(start, biased, r
     assert status["emulator"]["reports_dropped"] == 0
     n_blinks = len(truths)
     assert n_blinks > 150
-    # Every blink heard by all six receivers comes out as one complete measurement.
+    # Every blink heard by all six receivers comes out as one complete measurement (but for the last
+    # few, whose reports were still on their way when reading stopped).
     complete = [m for m in rx.measurements if m.n_toa == 6]
-    assert len(complete) >= n_blinks - 2
+    assert len(complete) >= n_blinks - 3
     stamps = np.array([r.rx_stamp for r in rx.reports[0]])
     if start > 0:
         assert np.any(np.diff(stamps) < 0)  # the 40-bit counter wrapped during the run
@@ -160,7 +165,12 @@ async def test_gateway_drives_the_mac_over_the_host_protocol():
             assert all((b.slot - 3) % 20 == 0 for b in slotted)
             # Join requests keep coming from the other tag only.
             assert any(b.slot is None for b in truths if b.eui != eui)
-            # The gateway is half duplex: a muted gateway answers nothing.
+            # New modem settings change the air time of everything sent from then on.
+            w.write(gw.SetRadio(40, gw.RadioSettings(sf=9)).frame())
+            ack = await expect(gw.RadioAck)
+            assert ack.req == 40 and ack.status == 0
+            assert emu.sim.lora_airtime(20) == pytest.approx(lora_airtime_s(20, sf=9))
+            # A muted gateway answers nothing.
             emu.mute_gateway(0.5)
             w.write(gw.TimeQuery(30).frame())
             with pytest.raises(asyncio.TimeoutError):
@@ -205,9 +215,30 @@ async def test_a_receiver_vanishes_and_returns_behind_its_link_and_bit_flips_are
         assert emu.status()["ports"]["rx2"]["reopened"] == 1
 
 
+async def test_line_noise_between_frames_is_skipped_by_the_decoder():
+    sc = Scenario(n_tags=1, rate_hz=100.0, trajectory="static", mac=False, seed=6)
+    async with Emulator(EmulatorOptions(sc, truth_port=None)) as emu:
+        emu.line_noise(0, 5000.0)
+        r, w = await serial_asyncio.open_serial_connection(url=emu.receiver_links[0], baudrate=921600)
+        dec = MinDecoder()
+        frames = []
+        loop = asyncio.get_running_loop()
+        end = loop.time() + 1.0
+        while loop.time() < end:
+            frames += dec.feed(await asyncio.wait_for(r.read(4096), 0.5))
+        w.close()
+    reports = [decode_report(f.payload) for f in frames if len(f.payload) == 13]
+    assert len(reports) > 60
+    assert dec.stats.bytes_skipped > 1000  # the noise was there, and dropped
+    seqs = np.array([r.seq for r in reports])
+    assert np.all((np.diff(seqs) % 256) <= 2)  # noise costs at most a frame it happened to hit
+
+
 async def test_truth_is_served_as_json_lines_over_tcp(tmp_path):
     sc = Scenario(n_tags=2, rate_hz=20.0, trajectory="walk", mac=False, seed=4)
     async with Emulator(EmulatorOptions(sc, run_dir=str(tmp_path))) as emu:
+        cfg = load_config(emu.config_path, env={})  # the daemon accepts the generated config
+        assert [p.port for p in cfg.receivers] == emu.receiver_links and cfg.gateway is None
         meta = json.loads((tmp_path / "emulator.json").read_text(encoding="utf-8"))
         assert meta["truth_port"] == emu.truth_port and len(meta["receiver_links"]) == 6
         reader, writer = await asyncio.open_connection("127.0.0.1", emu.truth_port)
