@@ -301,10 +301,10 @@ class GatewayClient:
             raise GatewayUnavailable(f"gateway {self.port} is not ready ({self._supervisor.stats.state})")
         air = self.airtime_s(len(packet))
         if at_us is None:
-            now = self.gateway_time_us()
-            if now is not None and not self.air.free_at(now * 1e-6):
+            # Wait until nothing booked is on the air or still to come: "now" must not run into a
+            # timed transmission booked a little ahead (a sync).
+            while (now := self.gateway_time_us()) is not None and not self.air.free_at(now * 1e-6):
                 await asyncio.sleep(self.air.busy_until_s + self.air.gap_s - now * 1e-6)
-            now = self.gateway_time_us()
             if now is not None:
                 self.air.book(now * 1e-6, air)
             req = self._new_req()

@@ -129,12 +129,15 @@ async def test_transmissions_are_matched_counted_and_never_overlap(gateway, clie
     res = await client.transmit(b"\x01hello")
     assert res.status == TxStatus.SENT and client.counters.tx == 1
     at = gateway.now_us() + 100_000
-    first, second = await asyncio.gather(client.transmit(b"A" * 12, at_us=at), client.transmit(b"B" * 12, at_us=at))
-    assert first.status == second.status == TxStatus.SENT
+    first, second, third = await asyncio.gather(client.transmit(b"A" * 12, at_us=at),
+                                                client.transmit(b"B" * 12, at_us=at),
+                                                client.transmit(b"C" * 12))
+    assert first.status == second.status == third.status == TxStatus.SENT
     air_us = client.airtime_s(12) * 1e6
     assert first.t_us == at and second.t_us >= at + air_us  # half duplex: booked one after the other
-    assert client.counters.tx == 3 and client.counters.air_s == pytest.approx(
-        client.airtime_s(6) + 2 * client.airtime_s(12))
+    assert third.t_us >= second.t_us + air_us  # "now" waited for what was booked ahead
+    assert client.counters.tx == 4 and client.counters.air_s == pytest.approx(
+        client.airtime_s(6) + 3 * client.airtime_s(12))
     ahead = client.earliest_start_us(at, 12)
     assert ahead >= second.t_us + air_us
 
