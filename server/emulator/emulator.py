@@ -142,6 +142,7 @@ class Emulator:
         self.gateway = PtyPort("gateway", self.run_dir, data_received=self._host_bytes)
         self._decoder = MinDecoder()
         self._silent_until = [0.0] * n
+        self._batch: dict[int, list[bytes]] = {i: [] for i in range(n)}
         self._noise_bps = [0.0] * n
         self._flip_prob = [0.0] * n
         self._gateway_muted_until = 0.0
@@ -308,12 +309,9 @@ class Emulator:
 
     def _advance(self) -> None:
         now = self.now()
-        batches: dict[int, list[bytes]] = {}
         for out in self.sim.run_until(now):
             if isinstance(out, ReceiverOutput):
-                frame = self._report(out, now)
-                if frame is not None:
-                    batches.setdefault(out.report.receiver, []).append(frame)
+                self._report(out, now)
             elif isinstance(out, BlinkTruth):
                 self.truth.publish(out)
             elif isinstance(out, UplinkOutput):
@@ -321,12 +319,13 @@ class Emulator:
             elif isinstance(out, TxDoneOutput):
                 pass  # TX_RESULT went out when the packet started
         # One write per port and tick: the frames of a tick are due together anyway.
-        for rx, frames in batches.items():
-            dropped = len(frames) - self.receivers[rx].write_frames(frames)
-            self.counters.reports_dropped += dropped
+        for rx, frames in self._batch.items():
+            if frames:
+                self.counters.reports_dropped += len(frames) - self.receivers[rx].write_frames(frames)
+                frames.clear()
 
-    def _report(self, out: ReceiverOutput, now: float) -> bytes | None:
-        """The MIN frame receiver ``out.report.receiver`` sends, or None if it is silent or gone."""
+    def _report(self, out: ReceiverOutput, now: float) -> None:
+        """Queue the MIN frame of one report for this tick's write (unless the receiver is silent or gone)."""
         r = out.report
         late = now - out.t
         if late > 2 * TICK_S:
@@ -334,14 +333,14 @@ class Emulator:
             self.counters.max_late_s = max(self.counters.max_late_s, late)
         if now < self._silent_until[r.receiver] or not self.receivers[r.receiver].is_open:
             self.counters.reports_dropped += 1
-            return None
+            return
         rep = full_report(r) if self.options.reports == "full" else compact_report(r)
         frame = encode_frame(REPORT_MIN_ID, rep.encode())
         p = self._flip_prob[r.receiver]
         if p > 0:
             frame = self._flip(frame, p)
         self.counters.reports += 1
-        return frame
+        self._batch[r.receiver].append(frame)
 
     def _flip(self, frame: bytes, p: float) -> bytes:
         arr = np.frombuffer(frame, dtype=np.uint8).copy()
