@@ -190,3 +190,22 @@ async def test_a_tag_forced_out_of_its_slot_is_reslotted():
         assert r.mac.assignment(victim_eui).slot == victim["slot"]
     finally:
         await teardown(r)
+
+
+async def test_a_mute_gateway_costs_syncs_not_the_schedule():
+    r = await rig(2, 11, sync_period_s=1.0)
+    try:
+        assert await wait_for(lambda: len(r.active()) == 2, 15.0), r.mac.status()["tags"]
+        before = r.mac.status()
+        r.emu.mute_gateway(2.5)  # it ignores the host: requests time out
+        assert await wait_for(lambda: r.mac.status()["counters"]["sync_failures"] >= 1, 5.0)
+        assert r.gateway.counters.timeouts >= 1
+        syncs = r.mac.status()["syncs"]
+        assert await wait_for(lambda: r.mac.status()["syncs"] >= syncs + 2, 8.0)  # back to normal
+        after = r.mac.status()
+        assert after["tags_active"] == 2 and after["reslots"] == before["reslots"]
+        assert {e: (t["slot"], t["short_id"]) for e, t in after["tags"].items()} == \
+               {e: (t["slot"], t["short_id"]) for e, t in before["tags"].items()}
+        assert r.gateway.status()["port"]["losses"] == 0
+    finally:
+        await teardown(r)
