@@ -758,7 +758,7 @@ class CalibrationService:
         d.bias = cal.bias            # filters made from now on
         d.pipeline.set_bias(cal.bias)  # filters running now, from their next blink on
         self.running_source, self.running_version = "store", version
-        log.warning("calibration version %d is active (predicted error %.1f cm)", version,
+        log.info("calibration version %d is active (predicted error %.1f cm)", version,
                     cal.predicted_position_error_m * 100)
         self.announce("applied", f"calibration version {version} active: predicted error "
                       f"{cal.predicted_position_error_m * 100:.1f} cm", version=version)

@@ -7,6 +7,7 @@ HTTP, as an operator's client would.
 """
 
 import asyncio
+import dataclasses
 import math
 
 import httpx
@@ -56,8 +57,8 @@ def config(rx, state, **kw):
 
 
 @pytest.fixture
-def bias():
-    return random_bias(6, np.random.default_rng(11))
+def bias(request):
+    return random_bias(6, np.random.default_rng(getattr(request, "param", 11)))
 
 
 @pytest.fixture
@@ -130,6 +131,7 @@ def offline_calibration(bias, setup=SETUP, seed=5):
     return solve_calibration(setup, samples)
 
 
+@pytest.mark.parametrize("bias", [11, 4], indirect=True)
 async def test_capture_solve_apply_rollback_and_restart(daemon, feeder, bias, pty_receivers, tmp_path):
     d = daemon
     old = offline_calibration(random_bias(6, np.random.default_rng(99)))  # a calibration of other hardware
@@ -334,7 +336,7 @@ async def test_writes_need_the_token(daemon):
         assert (await c.get("/v1/calibration/sessions")).json() == []
 
 
-@pytest.mark.parametrize("method, path, body, status, words", [
+MALFORMED = [
     ("POST", "/v1/calibration/sessions", b'{"name": ', 422, "not valid JSON"),
     ("POST", "/v1/calibration/sessions", {"blinks": 5}, 422, "blinks"),
     ("POST", "/v1/calibration/sessions", {"colour": "red"}, 422, "colour"),
@@ -354,17 +356,74 @@ async def test_writes_need_the_token(daemon):
     ("PUT", "/v1/calibration/active", {"version": "latest"}, 422, "version"),
     ("PUT", "/v1/calibration/active", {"version": 12}, 404, "no calibration version 12"),
     ("GET", "/v1/calibration/versions/12", None, 404, "no calibration version 12"),
-])
-async def test_malformed_requests_get_4xx_that_say_why(daemon, method, path, body, status, words):
+]
+"""(method, path or a path below a new session, body, status, words the message must contain)."""
+
+
+async def test_malformed_requests_get_4xx_that_say_why(daemon):
     async with client(daemon) as c:
-        if not path.startswith("/v1"):
-            sid = (await c.post("/v1/calibration/sessions")).json()["id"]
-            path = f"/v1/calibration/sessions/{sid}{path}"
-        kw = {}
-        if isinstance(body, bytes):
-            kw = {"content": body, "headers": {**AUTH, "content-type": "application/json"}}
-        elif body is not None:
-            kw = {"json": body}
-        r = await c.request(method, path, **kw)
-        assert r.status_code == status, r.text
-        assert words in r.json()["message"] and r.json()["error"], r.json()
+        sid = (await c.post("/v1/calibration/sessions")).json()["id"]
+        for method, path, body, status, words in MALFORMED:
+            url = path if path.startswith("/v1") else f"/v1/calibration/sessions/{sid}{path}"
+            kw = {}
+            if isinstance(body, bytes):
+                kw = {"content": body, "headers": {**AUTH, "content-type": "application/json"}}
+            elif body is not None:
+                kw = {"json": body}
+            r = await c.request(method, url, **kw)
+            case = f"{method} {url} {body!r}: {r.text}"
+            assert r.status_code == status, case
+            assert words in r.json()["message"] and r.json()["error"], case
+        # nothing of that changed the session
+        s = (await c.get(f"/v1/calibration/sessions/{sid}")).json()
+        assert s["points"] == [] and s["state"] == "open" and s["error"] is not None  # the refused solve
+
+
+async def test_realistic_demo_calibrates_itself_through_the_api(tmp_path):
+    """``xrloc demo --realistic`` end to end: biased emulator on ptys, MAC, REST, stream banner."""
+    import json
+
+    import websockets
+
+    from server.calibration_demo import Walkthrough, realistic_room
+    from server.config import load_config
+    from server.emulator import Emulator, EmulatorOptions
+    from xrloc_core.sim.scenario import Scenario
+
+    sc = Scenario(n_tags=2, rate_hz=100.0, trajectory="walk", seed=2)
+    room, held = realistic_room(sc, carry_speed_m_s=3.0)
+    room = dataclasses.replace(room, join_interval_s=0.5)  # tags join within a second
+    emu = Emulator(EmulatorOptions(scenario=sc, run_dir=str(tmp_path / "run"), truth_port=None, server_port=0,
+                                   state_dir=str(tmp_path / "state")), room=room)
+    await emu.start()
+    banners: list[dict] = []
+
+    async def viewer(url):
+        async with websockets.connect(url) as ws:
+            while True:
+                doc = json.loads(await ws.recv())
+                banners.extend(m for m in (doc if isinstance(doc, list) else [doc]) if m["type"] == "calibration")
+
+    try:
+        d = Daemon(load_config(emu.config_path, env={}), seed=2)
+        await d.start()
+        watch = d.tasks.spawn("test-viewer", viewer(d.url.replace("http", "ws") + "v1/stream"))
+        try:
+            lines: list[str] = []
+            w = Walkthrough(d, emu, held, out=lines.append, measure_s=1.5, blinks=60, settle_s=0.2,
+                            reconverge_s=1.5)
+            await asyncio.wait_for(w.calibrate(), 60.0)
+            await asyncio.sleep(0.1)
+        finally:
+            watch.cancel()
+            await d.stop()
+    finally:
+        await emu.stop()
+    assert w.before["fixes"] > 50 and w.after["fixes"] > 50
+    assert w.before["median_m"] > 0.10, w.before  # 0.3 to 1.6 m over seeds: PDoA is useless uncalibrated
+    assert w.after["median_m"] < 0.03 and w.after["p90_m"] < 0.10, w.after
+    assert any(line.startswith("calibration demo: accuracy after calibration") for line in lines), lines
+    states = [b["state"] for b in banners if b.get("topic") != "demo"]
+    for s in ("session", "capturing", "captured", "solving", "solved", "applied"):
+        assert s in states, states
+    assert any("accuracy after" in b["text"] for b in banners if b.get("topic") == "demo")
