@@ -78,7 +78,7 @@ def test_predict_kernel_equals_numpy():
     rng = np.random.default_rng(3)
     n = 500
     fp = TagFilter(SETUP, seed=0)._fp.copy()
-    px, py = rng.uniform(0.0, 3.0, (2, n))
+    px, py = rng.uniform(-0.2, 3.2, (2, n))  # roughening may push particles past the walls
     vx, vy = rng.normal(0, 1.5, (2, n))
     mo = (rng.random(n) < 0.6).astype(float)
     vx *= mo
@@ -95,6 +95,8 @@ def test_predict_kernel_equals_numpy():
     assert np.all((a[0] >= fp[pf.FP_XMIN]) & (a[0] <= fp[pf.FP_XMAX]))
     still = b[4] == 0
     np.testing.assert_array_equal(a[2][still], 0.0)
+    inside = (px > fp[pf.FP_XMIN]) & (px < fp[pf.FP_XMAX]) & (py > fp[pf.FP_YMIN]) & (py < fp[pf.FP_YMAX])
+    np.testing.assert_array_equal(a[0][still & (mo == 0) & inside], px[still & (mo == 0) & inside])
 
 
 def test_systematic_resampling_offspring_and_roundoff_clamp():

@@ -73,52 +73,37 @@ def _predict(px, py, vx, vy, mo, n, dt, za, um, fp):
     y0 = fp[FP_YMIN]
     y1 = fp[FP_YMAX]
     h = 0.5 * dt * dt
+    # branch-free (0/1 arithmetic and selects): random regimes would defeat branch prediction
     for k in range(n):
         r = um[k]
-        if mo[k] > 0.0:
-            if r < ps:
-                mo[k] = 0.0
-                vx[k] = 0.0
-                vy[k] = 0.0
-                continue
-            s = sm if r < ps + pm else sa
-        elif r < pg:
-            mo[k] = 1.0
-            s = sm
-        else:
-            continue
+        m = mo[k]
+        stop = m * (1.0 if r < ps else 0.0)
+        start = (1.0 - m) * (1.0 if r < pg else 0.0)
+        act = m - stop + start                                  # moves during this step
+        man = (m - stop) * (1.0 if r < ps + pm else 0.0) + start
+        s = sa + man * (sm - sa)
         ax = s * za[2 * k]
         ay = s * za[2 * k + 1]
-        x = px[k] + vx[k] * dt + h * ax          # x' = x + v dt + a dt^2 / 2
-        y = py[k] + vy[k] * dt + h * ay
-        u = vx[k] + ax * dt                      # v' = v + a dt
-        v = vy[k] + ay * dt
+        x = px[k] + act * (vx[k] * dt + h * ax)                 # x' = x + v dt + a dt^2 / 2
+        y = py[k] + act * (vy[k] * dt + h * ay)
+        u = act * (vx[k] + ax * dt)                             # v' = v + a dt (0 when standing)
+        v = act * (vy[k] + ay * dt)
         sp = math.sqrt(u * u + v * v)
-        if sp > vmax:
-            u *= vmax / sp
-            v *= vmax / sp
+        c = vmax / sp if sp > vmax else 1.0
+        u *= c
+        v *= c
         # walls stop the tag: clamp the position and drop the velocity into the wall
-        if x < x0:
-            x = x0
-            u = max(u, 0.0)
-        elif x > x1:
-            x = x1
-            u = min(u, 0.0)
-        if y < y0:
-            y = y0
-            v = max(v, 0.0)
-        elif y > y1:
-            y = y1
-            v = min(v, 0.0)
-        px[k] = x
-        py[k] = y
+        u = max(u, 0.0) if x < x0 else (min(u, 0.0) if x > x1 else u)
+        v = max(v, 0.0) if y < y0 else (min(v, 0.0) if y > y1 else v)
+        px[k] = min(max(x, x0), x1)
+        py[k] = min(max(y, y0), y1)
         vx[k] = u
         vy[k] = v
+        mo[k] = act
 
 
 LOG_FLOOR = -1e300
 """Start of running maxima of log-weights (fastmath kernels assume no infinities)."""
-
 
 TEMPER_SAMPLE = 1024
 """The tempering search estimates the ESS share from at most ~1024 particles (a regular stride):

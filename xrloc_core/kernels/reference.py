@@ -78,25 +78,21 @@ def _predict(px, py, vx, vy, mo, dt, za, um, fp) -> None:
     act = (moving & ~stop) | start
     ax = sigma * za[0::2]
     ay = sigma * za[1::2]
-    x = px + vx * dt + 0.5 * dt * dt * ax
-    y = py + vy * dt + 0.5 * dt * dt * ay
-    u = vx + ax * dt
-    v = vy + ay * dt
+    x = np.where(act, px + vx * dt + 0.5 * dt * dt * ax, px)
+    y = np.where(act, py + vy * dt + 0.5 * dt * dt * ay, py)
+    u = np.where(act, vx + ax * dt, 0.0)
+    v = np.where(act, vy + ay * dt, 0.0)
     sp = np.hypot(u, v)
     scale = np.where(sp > fp[pf.FP_V_MAX], fp[pf.FP_V_MAX] / np.maximum(sp, 1e-300), 1.0)
     u = u * scale
     v = v * scale
     lo_x, hi_x = x < fp[pf.FP_XMIN], x > fp[pf.FP_XMAX]
     lo_y, hi_y = y < fp[pf.FP_YMIN], y > fp[pf.FP_YMAX]
-    u = np.where(lo_x, np.maximum(u, 0.0), np.where(hi_x, np.minimum(u, 0.0), u))
-    v = np.where(lo_y, np.maximum(v, 0.0), np.where(hi_y, np.minimum(v, 0.0), v))
-    x = np.clip(x, fp[pf.FP_XMIN], fp[pf.FP_XMAX])
-    y = np.clip(y, fp[pf.FP_YMIN], fp[pf.FP_YMAX])
-    px[:] = np.where(act, x, px)
-    py[:] = np.where(act, y, py)
-    vx[:] = np.where(act, u, np.where(stop, 0.0, vx))
-    vy[:] = np.where(act, v, np.where(stop, 0.0, vy))
-    mo[:] = np.where(stop, 0.0, np.where(start, 1.0, mo))
+    vx[:] = np.where(lo_x, np.maximum(u, 0.0), np.where(hi_x, np.minimum(u, 0.0), u))
+    vy[:] = np.where(lo_y, np.maximum(v, 0.0), np.where(hi_y, np.minimum(v, 0.0), v))
+    px[:] = np.clip(x, fp[pf.FP_XMIN], fp[pf.FP_XMAX])
+    py[:] = np.clip(y, fp[pf.FP_YMIN], fp[pf.FP_YMAX])
+    mo[:] = act
 
 
 def step(px: np.ndarray, py: np.ndarray, vx: np.ndarray, vy: np.ndarray, mo: np.ndarray,
