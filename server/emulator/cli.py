@@ -63,8 +63,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--rate", type=float, default=100.0, help="blink rate per tag, Hz (default 100)")
     g.add_argument("--trajectory", choices=("static", "walk", "figure8"), default="walk")
     g.add_argument("--script", metavar="FILE", help="waypoints per tag (JSONL or CSV tag,t,x,y); overrides --tags")
-    g.add_argument("--bias", action=argparse.BooleanOptionalAction, default=True,
-                   help="hardware phase/TOA biases as on real receivers (default on)")
+    g.add_argument("--bias", action=argparse.BooleanOptionalAction, default=False,
+                   help="hardware phase/TOA biases as on real receivers (default off: the daemon then "
+                        "needs no calibration)")
     g.add_argument("--noise-scale", type=float, default=1.0, help="multiply the paper's noise (default 1)")
     g.add_argument("--nlos", type=float, default=0.0, metavar="P", help="NLOS probability per receiver and blink")
     g.add_argument("--miss", type=float, default=0.0, metavar="P", help="missed-blink probability per receiver")
