@@ -4,8 +4,8 @@
   looking hardware bias), ``TagFilter.update`` timed per call after the filter has converged;
 - initial update latency: the first blink of a fresh filter (uniform cloud, 4500 particles);
 - numpy reference p50: :mod:`xrloc_core.kernels.reference` (same algorithm and draws, plain numpy)
-  on the same converged states and blinks, interleaved with the numba updates so that both see the
-  same machine load; the speed-up is reference / full ``TagFilter.update`` from those pairs;
+  on the same converged states and blinks, in alternating blocks with the numba updates so that
+  both see the same machine load; the speed-up is reference / full ``TagFilter.update``;
 - updates per second over many tags in a thread pool on all cores (the kernels release the GIL);
 - memory per converged tag (tracemalloc).
 
@@ -85,24 +85,28 @@ def bench_core(updates: int = 3000, tags: int = 64, tag_seconds: float = 4.0, th
     h = TagFilter(setup, bias, seed=3)
     for m in meas[:warm]:
         h.update(m)
-    # interleaved with the numba update of the same blink, so both see the same machine load
+    # in blocks of 50 blinks: numba updates (state saved before each), then the numpy twin on the
+    # saved states, so both see the same machine load without evicting each other's caches
     ref = []
     pair = []
     ma = h._ma
-    for m in meas[warm:warm + min(500, updates)]:
-        n = h.n_particles
-        snap = [a[:n].copy() for a in (h._px, h._py, h._vx, h._vy, h._mo, h._logw)]
-        big = [np.concatenate([a, np.zeros(h._cap - n)]) for a in snap]
-        rs = h._rs.copy()
-        dt = m.t - h._t_last
-        t0 = clock()
-        h.update(m)
-        pair.append((clock() - t0) / 1e3)
-        st = np.zeros(pf.ST_SIZE)
-        t0 = clock()
-        reference.step(*big, n, dt, rs, h._fp, ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta,
-                       ma.gamma, ma.delta_m, h._rho, h._ph, h._vt, h._vp, h._lp, st)
-        ref.append((clock() - t0) / 1e3)
+    todo = meas[warm:warm + min(1000, updates)]
+    for b0 in range(0, len(todo), 50):
+        saved = []
+        for m in todo[b0:b0 + 50]:
+            n = h.n_particles
+            big = [a.copy() for a in (h._px, h._py, h._vx, h._vy, h._mo, h._logw)]
+            saved.append((big, n, h._rs.copy(), m.t - h._t_last, h._rho.copy(), h._ph.copy(),
+                          h._vt.copy(), h._vp.copy()))
+            t0 = clock()
+            h.update(m)
+            pair.append((clock() - t0) / 1e3)
+        for big, n, rs, dt, rho, ph, vt, vp in saved:
+            st = np.zeros(pf.ST_SIZE)
+            t0 = clock()
+            reference.step(*big, n, dt, rs, h._fp, ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta,
+                           ma.gamma, ma.delta_m, rho, ph, vt, vp, h._lp, st)
+            ref.append((clock() - t0) / 1e3)
     # throughput: many tags, each task one tag's blinks in order, over a thread pool
     n_threads = threads or os.cpu_count() or 1
     tag_meas = []
@@ -143,7 +147,7 @@ def bench_core(updates: int = 3000, tags: int = 64, tag_seconds: float = 4.0, th
         "particles_converged_median": float(np.median(ns)),
         "update_us_p50": p50, "update_us_p99": _pct(lat, 99),
         "init_particles": n_init, "init_update_us_p50": _pct(init, 50),
-        "numpy_reference_update_us_p50": ref50, "update_us_p50_interleaved": _pct(pair, 50),
+        "numpy_reference_update_us_p50": ref50, "update_us_p50_paired": _pct(pair, 50),
         "speedup_vs_numpy_x": ref50 / _pct(pair, 50),
         "threads": n_threads, "tags": tags, "updates_per_s": total / wall,
         "memory_per_tag_kb": cur / len(mem_filters) / 1024,
@@ -160,14 +164,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from xrloc_core.errors import ConfigError
+    from xrloc_core.errors import XrlocError
 
     try:
         w, d = (float(v) for v in args.room.lower().split("x"))
+        if not (w > 0 and d > 0):
+            raise ValueError
     except ValueError:
-        raise ConfigError(None, "--room", f"expected WxD in metres such as 3x3, got {args.room!r}") from None
+        raise XrlocError(f"--room: expected WxD in metres such as 3x3, got {args.room!r}") from None
     if args.updates < 10 or args.tags < 1:
-        raise ConfigError(None, "--updates", "need at least 10 updates and 1 tag")
+        raise XrlocError("--updates must be at least 10 and --tags at least 1")
     r = bench_core(args.updates, args.tags, threads=args.threads, room=(w, d), biased=not args.no_bias)
     print(f"xrloc bench core: {w:g} x {d:g} m room, {'calibrated bias' if r['biased'] else 'no bias'}, "
           f"{r['updates']} converged updates (median {r['particles_converged_median']:.0f} particles)")
@@ -175,8 +181,8 @@ def run(args: argparse.Namespace) -> int:
           "   (one tag, one core)")
     print(f"  initial update        p50 {r['init_update_us_p50']:8.1f} us   ({r['init_particles']} particles)")
     print(f"  numpy reference       p50 {r['numpy_reference_update_us_p50']:8.1f} us   "
-          f"-> numba {r['speedup_vs_numpy_x']:.1f}x faster (interleaved, numba p50 "
-          f"{r['update_us_p50_interleaved']:.1f} us)")
+          f"-> numba {r['speedup_vs_numpy_x']:.1f}x faster (same blocks, numba p50 "
+          f"{r['update_us_p50_paired']:.1f} us)")
     print(f"  throughput            {r['updates_per_s']:10,.0f} updates/s   ({r['tags']} tags, "
           f"{r['threads']} threads)")
     print(f"  memory per tag        {r['memory_per_tag_kb']:8.1f} kB (converged)")
