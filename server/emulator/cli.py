@@ -127,6 +127,10 @@ def run(args: argparse.Namespace) -> int:
         options = EmulatorOptions(scenario, run_dir=args.dir, reports=args.reports,
                                   truth_port=None if args.truth_port < 0 else args.truth_port,
                                   server_port=args.server_port)
+        n = scenario.setup.array.n
+        for f in faults:
+            if f.rx is not None and not 0 <= f.rx < n:
+                raise ValueError(f"fault {f.kind}:{f.rx}: receivers are numbered 0..{n - 1}")
     except ValueError as exc:
         raise ConfigError(None, None, str(exc)) from None
 
