@@ -1,7 +1,8 @@
 """``xrloc bench core``: the localization core on this machine, all figures from one run.
 
 - converged update latency p50 / p99: one tag walking (paper setup, 3 x 3 m, 100 Hz, calibrated-
-  looking hardware bias), ``TagFilter.update`` timed per call after the filter has converged;
+  looking hardware bias), ``TagFilter.update`` timed per call after the filter has converged, by
+  the wall clock and by the thread's CPU clock (which leaves out preemption by other processes);
 - initial update latency: the first blink of a fresh filter (uniform cloud, 4500 particles);
 - numpy reference p50: :mod:`xrloc_core.kernels.reference` (same algorithm and draws, plain numpy)
   on the same converged states and blinks, in alternating blocks with the numba updates so that
@@ -63,12 +64,16 @@ def bench_core(updates: int = 3000, tags: int = 64, tag_seconds: float = 4.0, th
     for m in meas[:warm]:
         f.update(m)
     lat = []
+    cpu = []
     ns = []
     clock = time.perf_counter_ns
+    tclock = time.thread_time_ns
     for m in meas[warm:]:
+        c0 = tclock()
         t0 = clock()
         f.update(m)
         lat.append((clock() - t0) / 1e3)
+        cpu.append((tclock() - c0) / 1e3)
         ns.append(f.n_particles)
 
     # initial update (uniform cloud)
@@ -146,6 +151,7 @@ def bench_core(updates: int = 3000, tags: int = 64, tag_seconds: float = 4.0, th
         "room_m": list(room), "biased": biased, "updates": len(lat),
         "particles_converged_median": float(np.median(ns)),
         "update_us_p50": p50, "update_us_p99": _pct(lat, 99),
+        "update_cpu_us_p50": _pct(cpu, 50), "update_cpu_us_p99": _pct(cpu, 99),
         "init_particles": n_init, "init_update_us_p50": _pct(init, 50),
         "numpy_reference_update_us_p50": ref50, "update_us_p50_paired": _pct(pair, 50),
         "speedup_vs_numpy_x": ref50 / _pct(pair, 50),
@@ -178,7 +184,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"xrloc bench core: {w:g} x {d:g} m room, {'calibrated bias' if r['biased'] else 'no bias'}, "
           f"{r['updates']} converged updates (median {r['particles_converged_median']:.0f} particles)")
     print(f"  update latency        p50 {r['update_us_p50']:8.1f} us   p99 {r['update_us_p99']:8.1f} us"
-          "   (one tag, one core)")
+          "   (one tag, one core, wall clock)")
+    print(f"  update CPU time       p50 {r['update_cpu_us_p50']:8.1f} us   p99 {r['update_cpu_us_p99']:8.1f} us"
+          "   (thread CPU clock: without preemption by other processes)")
     print(f"  initial update        p50 {r['init_update_us_p50']:8.1f} us   ({r['init_particles']} particles)")
     print(f"  numpy reference       p50 {r['numpy_reference_update_us_p50']:8.1f} us   "
           f"-> numba {r['speedup_vs_numpy_x']:.1f}x faster (same blocks, numba p50 "
