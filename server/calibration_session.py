@@ -413,6 +413,8 @@ class CalibrationService:
         self.db: SessionStore | None = None
         self._executor: ThreadPoolExecutor | None = None
         self._ready = asyncio.Lock()
+        # one change at a time: two clients applying at once must not store two versions
+        self._changing = asyncio.Lock()
         self._captures: dict[str, _Capture] = {}   # by tag: one place per tag at a time
         self._wake = asyncio.Event()
         self._banner: dict[str, Any] | None = None
@@ -512,7 +514,7 @@ class CalibrationService:
         for c in list(self._captures.values()):
             if not c.pending:
                 continue
-            batch, c.pending = c.pending, []
+            batch, c.pending = c.pending[:max(0, c.required - c.committed)], []  # required may have been lowered
             try:
                 n = await self._db(self.db.add_blinks, c.session_id, c.point, batch)
             except Exception as exc:
@@ -596,9 +598,10 @@ class CalibrationService:
 
     async def delete_session(self, sid: int) -> None:
         await self.ready()
-        await self._session(sid)
-        self._stop_captures(sid)
-        await self._db(self.db.delete_session, sid)
+        async with self._changing:
+            await self._session(sid)
+            self._stop_captures(sid)
+            await self._db(self.db.delete_session, sid)
 
     def _stop_captures(self, sid: int, point: str | None = None) -> None:
         for tag, c in list(self._captures.items()):
@@ -618,9 +621,14 @@ class CalibrationService:
     async def capture_point(self, sid: int, name: str, position: list[float], tag: str,
                             blinks: int | None) -> dict[str, Any]:
         """Start (or resume) capturing ``blinks`` blinks of ``tag`` at the surveyed point ``name``."""
+        await self.ready()
+        async with self._changing:
+            return await self._capture_point(sid, name, position, tag, blinks)
+
+    async def _capture_point(self, sid: int, name: str, position: list[float], tag: str,
+                             blinks: int | None) -> dict[str, Any]:
         from xrloc_core.calibration import ROOM_MARGIN_M
 
-        await self.ready()
         s = await self._session(sid)
         self._check_open(s)
         if not POINT_NAME_RE.match(name):
@@ -658,9 +666,13 @@ class CalibrationService:
         if old is not None and old.captured > required:
             raise SessionError(409, "conflict", f"point {name!r} has {old.captured} blinks already, more than "
                                                 f"the {required} asked for")
-        await self._db(self.db.upsert_point, sid, name, tuple(pos), tag, required)
+        unchanged = old is not None and old.tag == tag and old.required == required
+        if not (unchanged and old.captured >= required):  # posting a complete point again changes nothing
+            await self._db(self.db.upsert_point, sid, name, tuple(pos), tag, required)
         captured = 0 if old is None else old.captured
-        if captured < required and tag not in self._captures:
+        if busy is not None:
+            busy.required = required
+        elif captured < required:
             self._captures[tag] = _Capture(sid, name, tag, required, captured, started_s=time.time())
             self.announce("capturing", f"point {name}: capturing {required} blinks of {tag}", session=sid,
                           point=name, captured=captured, required=required)
@@ -669,11 +681,12 @@ class CalibrationService:
 
     async def delete_point(self, sid: int, name: str) -> None:
         await self.ready()
-        s = await self._session(sid)
-        self._check_open(s)
-        self._stop_captures(sid, name)
-        if not await self._db(self.db.delete_point, sid, name):
-            raise SessionError(404, "not_found", f"session {sid} has no point {name!r}")
+        async with self._changing:
+            s = await self._session(sid)
+            self._check_open(s)
+            self._stop_captures(sid, name)
+            if not await self._db(self.db.delete_point, sid, name):
+                raise SessionError(404, "not_found", f"session {sid} has no point {name!r}")
 
     # -- solve and apply ---------------------------------------------------------------------------
 
@@ -681,10 +694,14 @@ class CalibrationService:
                     survey_sigma_m: float | None = None) -> dict[str, Any]:
         """Fit the bias from the session's points; a :class:`CalibrationError` is kept as the session's
         error and raised (the API answers 422 with its message)."""
+        await self.ready()
+        async with self._changing:
+            return await self._solve(sid, reference, survey_sigma_m)
+
+    async def _solve(self, sid: int, reference: int | None, survey_sigma_m: float | None) -> dict[str, Any]:
         from xrloc_core.calibration import (SURVEY_SIGMA_M, PointSamples, calibration_to_toml,
                                             solve_calibration)
 
-        await self.ready()
         s = await self._session(sid)
         self._check_open(s)
         busy = [c.point for c in self._captures.values() if c.session_id == sid]
@@ -716,9 +733,13 @@ class CalibrationService:
 
     async def apply(self, sid: int) -> dict[str, Any]:
         """Store the session's result as a new calibration version and make it active now."""
+        await self.ready()
+        async with self._changing:
+            return await self._apply(sid)
+
+    async def _apply(self, sid: int) -> dict[str, Any]:
         from xrloc_core.calibration import calibration_from_toml
 
-        await self.ready()
         s = await self._session(sid)
         if s.state == "applied":
             raise SessionError(409, "conflict", f"session {sid} is already applied as version {s.calibration_id}; "
@@ -738,9 +759,13 @@ class CalibrationService:
 
     async def activate(self, version: int) -> dict[str, Any]:
         """Make stored calibration ``version`` active (rollback); refused if it does not fit this array."""
+        await self.ready()
+        async with self._changing:
+            return await self._activate(version)
+
+    async def _activate(self, version: int) -> dict[str, Any]:
         from xrloc_core.calibration import calibration_from_toml
 
-        await self.ready()
         rec = await self._main_db(self.daemon.store.calibration, version)
         if rec is None:
             raise SessionError(404, "not_found", f"no calibration version {version}; GET /v1/calibration lists them")
@@ -779,6 +804,7 @@ class CalibrationService:
                      f"config to keep the stored active version") if cfg_file and self.running_source == "store"
                     else None,
             "versions": versions,
+            "capture_errors": self.capture_errors,
         }
 
     async def version(self, version: int) -> dict[str, Any]:

@@ -427,3 +427,26 @@ async def test_realistic_demo_calibrates_itself_through_the_api(tmp_path):
     for s in ("session", "capturing", "captured", "solving", "solved", "applied"):
         assert s in states, states
     assert any("accuracy after" in b["text"] for b in banners if b.get("topic") == "demo")
+
+
+def test_held_path_carries_the_tag_holds_it_and_lets_it_walk_on():
+    from server.calibration_demo import HeldPath
+    from xrloc_core.sim.trajectory import scripted
+
+    base = scripted([0.0, 100.0], [[0.5, 0.5], [2.5, 2.5]])
+    held = HeldPath(base, speed_m_s=1.0)
+    assert np.allclose(held.position(10.0), base.position(10.0))
+    start = held.position(10.0)[0]
+    arrive = held.hold((1.5, 2.0), 10.0)
+    assert arrive == pytest.approx(10.0 + np.hypot(*(np.array([1.5, 2.0]) - start)))
+    assert held.holding
+    assert np.allclose(held.position([arrive, arrive + 50.0]), [[1.5, 2.0], [1.5, 2.0]])
+    assert np.allclose(held.velocity(arrive + 1.0), 0.0)
+    assert np.linalg.norm(held.velocity(10.5)[0]) == pytest.approx(1.0)
+    back = held.release(arrive + 5.0)
+    assert not held.holding and back > arrive + 5.0
+    assert np.allclose(held.position(back + 1.0), base.position(back + 1.0))
+    # the walk back is continuous (simulation time only runs forward): it starts at the point and
+    # meets the path where the path is on arrival
+    assert np.allclose(held.position(arrive + 5.0), [[1.5, 2.0]])
+    assert np.linalg.norm(held.position(back - 1e-6)[0] - base.position(back)[0]) < 1e-4
