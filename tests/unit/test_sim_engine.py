@@ -94,21 +94,37 @@ def test_noise_matches_the_paper_model():
 
 
 def test_nlos_shows_in_the_power_registers_and_delays_the_stamp():
-    cfg = RoomConfig(SETUP, (tr_spec((1.5, 2.0), rate=200.0),),
-                     channel=ChannelModel(impair=Impairments(nlos_prob=0.5)))
+    cfg = RoomConfig(SETUP, (tr_spec((1.5, 2.0), rate=100.0),),
+                     channel=ChannelModel(impair=Impairments(nlos_prob=0.3)), rx_ppm=0.0)
     sim = RoomSimulation(cfg, seed=4)
-    gaps = []
-    for o in sim.run_until(2.0):
+    want = expected_toa(np.array([[1.5, 2.0, 0.0]]), ANTS)[0]
+    gaps, los_res, nlos_res = [], [], []
+    chunk = {}
+    for o in sim.run_until(2.4):  # fewer than 256 blinks: seq identifies a blink
         if isinstance(o, ReceiverOutput):
-            r = o.report
+            chunk.setdefault(o.report.seq, []).append(o.report)
+    for reps in chunk.values():
+        gap = np.empty(len(reps))
+        res = np.empty(len(reps))
+        for k, r in enumerate(reps):
             n = r.rxpacc
             rx = 10 * math.log10(r.cir_pwr * 2 ** 17 / n ** 2)
             fp = 10 * math.log10((r.fp_ampl1 ** 2 + r.fp_ampl2 ** 2 + r.fp_ampl3 ** 2) / n ** 2)
-            gaps.append(rx - fp)
+            gap[k] = rx - fp
+            res[k] = r.rx_stamp * DW_TICK_S - want[r.receiver]
+        gaps += list(gap)
+        los = gap < 6
+        if len(reps) == 6 and los.sum() >= 3:
+            res -= np.mean(res[los])  # the common transmit time, from the line-of-sight receivers
+            los_res += list(res[los])
+            nlos_res += list(res[~los])
     gaps = np.array(gaps)
-    # FACTS heuristic: < 6 dB line of sight, > 10 dB likely NLOS; about half of each here.
-    assert 0.35 < np.mean(gaps > 10) < 0.65
+    # FACTS heuristic: < 6 dB line of sight, > 10 dB likely NLOS.
+    assert 0.2 < np.mean(gaps > 10) < 0.4
     assert np.all((gaps < 6) | (gaps > 10))
+    # Blocked receivers report late: the mean excess path is 0.3 m (1 ns); the others are unbiased.
+    assert np.mean(nlos_res) > 0.6e-9
+    assert abs(np.mean(los_res)) < 30e-12
 
 
 def test_multipath_biases_a_static_tag_consistently():
