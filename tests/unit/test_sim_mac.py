@@ -190,3 +190,20 @@ def test_a_released_tag_rejoins_and_gets_its_slot_back():
     assert any(b.slot is None for b in after)          # unscheduled while released
     assert sim.counters.uplinks_sent > sent            # asked to join again
     assert after[-1].slot is not None and after[-1].address == 1
+
+
+@pytest.mark.parametrize("capture_db", [None, 6.0])
+def test_two_tags_in_one_slot_collide_unless_one_captures_the_receivers(capture_db):
+    near = TagSpec("near", 0x51, tr.static((1.5, 0.5), 100.0), 100.0)
+    far = TagSpec("far", 0x52, tr.static((1.4, 2.8), 100.0), 100.0)
+    sim = RoomSimulation(RoomConfig(SETUP, (near, far), mac=True, reports=False, capture_db=capture_db), seed=2)
+    sim.run_until(0.5)
+    for spec in (near, far):  # a broken controller: both get slot 3 of every 10
+        sim.gateway_transmit(SlotAssign(spec.eui, 3, 10))
+    sim.gateway_transmit(TimeSync())
+    truths = [b for b in _run(sim, 4.0) if b.t > 1.0]
+    assert all(b.slot is not None and b.collided for b in truths)
+    per = _per_tag(truths)
+    assert per["far"].mean() == 0.0
+    # 15 dB apart: with a 6 dB capture margin the near tag keeps every receiver; without, it is lost too.
+    assert per["near"].mean() == (1.0 if capture_db else 0.0)
