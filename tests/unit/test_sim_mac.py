@@ -207,3 +207,4 @@ def test_two_tags_in_one_slot_collide_unless_one_captures_the_receivers(capture_
     assert per["far"].mean() == 0.0
     # 15 dB apart: with a 6 dB capture margin the near tag keeps every receiver; without, it is lost too.
     assert per["near"].mean() == (1.0 if capture_db else 0.0)
+    assert all(b.received.all() == bool(capture_db) for b in truths if b.tag == "near")
