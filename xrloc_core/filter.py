@@ -34,8 +34,10 @@ class FilterParams:
 
     init_density_per_m2: float = 500.0
     """Paper, section 6: particles per m^2 spread uniformly over the room for the first blink."""
-    init_speed_sigma_m_s: float = 0.5
-    """Spread of the initial velocities: a tag may already be moving at its first blink."""
+    init_speed_sigma_m_s: float = 0.0
+    """Spread of the initial velocities. Zero: the manoeuvre component picks up a tag that is
+    already moving within a few blinks, while random initial velocities make the weakly observed
+    range drift during convergence."""
     n_min: int = 192
     """Floor of the adaptive count: enough to represent a range-elongated cloud and its tails."""
     n_max: int = 0
@@ -57,8 +59,9 @@ class FilterParams:
     """Particles may sit this far outside the room box (a tag on the wall, survey errors)."""
     ess_threshold: float = 0.5
     """Resample when ESS < 0.5 N (the usual rule)."""
-    temper_ess: float = 0.1
-    """Temper the likelihood so that ESS stays >= 0.1 N when the cloud is coarser than it."""
+    temper_ess: float = 0.05
+    """Temper the likelihood so that ESS stays >= 0.05 N when the cloud is coarser than it: the
+    cloud's area can shrink ~20x per blink, from the room to a few cm^2 in 3-4 blinks."""
     temper_beta_min: float = 1e-4
     """Smallest tempering exponent (the first blink over a 500/m^2 cloud needs ~1e-3)."""
     kld_bin_m: float = 0.02
