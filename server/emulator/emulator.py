@@ -384,6 +384,8 @@ class Emulator:
                 msg = gw.decode_frame(frame)
             except FrameError as exc:
                 self.counters.host_bad_frames += 1
+                level = logging.WARNING if self.counters.host_bad_frames == 1 else logging.DEBUG
+                log.log(level, "gateway: bad host message (%s); answered with ERROR", exc)
                 self._send(gw.GatewayError(gw.REQ_NONE, gw.ErrorCode.BAD_LENGTH, str(exc)))
                 continue
             self._advance()  # the engine's "now" must be the request's arrival
@@ -409,8 +411,10 @@ class Emulator:
         self.counters.tx_requests += 1
         try:
             air_msg = downlink_message(msg.packet, self.sim.tags)
-        except FrameError:
+        except FrameError as exc:
             self.counters.host_bad_packets += 1
+            level = logging.WARNING if self.counters.host_bad_packets == 1 else logging.DEBUG
+            log.log(level, "gateway: transmitting a packet the tags cannot decode (%s)", exc)
             air_msg = bytes(msg.packet)  # still a LoRa packet on the air; the tags drop it
         at = None
         if isinstance(msg, gw.TxAt):
