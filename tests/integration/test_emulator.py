@@ -24,7 +24,7 @@ from xrloc_core.wire import mac as wire_mac
 from xrloc_core.wire.airtime import lora_airtime_s
 from xrloc_core.wire.assembler import BlinkAssembler
 from xrloc_core.wire.dw1000 import decode_report
-from xrloc_core.wire.min import MinDecoder
+from xrloc_core.wire.min import MinDecoder, encode_frame
 
 
 class Receivers:
@@ -170,6 +170,14 @@ async def test_gateway_drives_the_mac_over_the_host_protocol():
             ack = await expect(gw.RadioAck)
             assert ack.req == 40 and ack.status == 0
             assert emu.sim.lora_airtime(20) == pytest.approx(lora_airtime_s(20, sf=9))
+            # Bad host input is answered and counted, never fatal: an unknown message, a packet that
+            # is no MAC message (it still goes on air).
+            w.write(encode_frame(0x3E, b"junk"))
+            err = await expect(gw.GatewayError)
+            assert err.code == gw.ErrorCode.BAD_LENGTH
+            w.write(gw.TxNow(41, b"not a mac packet").frame())
+            assert (await expect(gw.TxResult)).status == gw.TxStatus.SENT
+            assert emu.status()["emulator"]["host_bad_packets"] == 1
             # A muted gateway answers nothing.
             emu.mute_gateway(0.5)
             w.write(gw.TimeQuery(30).frame())
