@@ -163,7 +163,12 @@ class TagFilter:
         self._ph = np.zeros(r)
         self._vt = np.zeros(r)
         self._vp = np.zeros(r)
-        self._costs: deque[float] = deque(maxlen=self.params.divergence_blinks)
+        # misfit windows as 0/1 flags (above the threshold) with running sums: the median of a
+        # window exceeds the threshold exactly when more than half of its flags are set
+        self._slow: deque[int] = deque(maxlen=self.params.divergence_blinks)
+        self._fast: deque[int] = deque(maxlen=self.params.divergence_fast_blinks)
+        self._n_slow = 0
+        self._n_fast = 0
         self._st = np.zeros(pf.ST_SIZE)
         self.reset()
 
@@ -175,7 +180,7 @@ class TagFilter:
         self.n_particles = 0
         self.state = "converging"
         self._t_last: float | None = None
-        self._costs.clear()
+        self._clear_windows()
         self._since_seed = 0
         self._loose = 0
         self._lost = False
@@ -234,18 +239,15 @@ class TagFilter:
         self._since_seed += 1
         self._cost = st[pf.ST_COST]
         sig = self._sigma_max(st)
-        costs = self._costs
         if sig < p.track_sigma_m:
-            costs.append(self._cost)
+            self._push(self._cost)
             self._loose = 0
         else:
-            costs.clear()
+            self._clear_windows()
             self._loose += 1
-        diverged = len(costs) == costs.maxlen and sorted(costs)[len(costs) // 2] > p.divergence_cost
-        k = p.divergence_fast_blinks
-        if not diverged and len(costs) >= k:
-            recent = sorted(costs[i] for i in range(-k, 0))
-            diverged = recent[k // 2] > p.divergence_fast_cost
+        slow, fast = self._slow, self._fast
+        diverged = ((len(slow) == slow.maxlen and 2 * self._n_slow > slow.maxlen)
+                    or (len(fast) == fast.maxlen and 2 * self._n_fast > fast.maxlen))
         stuck = self._loose > p.converge_max_blinks
         if diverged or stuck:
             self._seed_cloud(keep=diverged)
@@ -336,9 +338,28 @@ class TagFilter:
             self._logw[:mt] = lw + math.log(0.5)
             self._logw[mt:n] = math.log(0.5 / (n - mt))
         self.n_particles = n
-        self._costs.clear()
+        self._clear_windows()
         self._since_seed = 0
         self.state = "converging"
+
+    def _push(self, cost: float) -> None:
+        slow, fast = self._slow, self._fast
+        if len(slow) == slow.maxlen:
+            self._n_slow -= slow[0]
+        if len(fast) == fast.maxlen:
+            self._n_fast -= fast[0]
+        a = 1 if cost > self.params.divergence_cost else 0
+        b = 1 if cost > self.params.divergence_fast_cost else 0
+        slow.append(a)
+        fast.append(b)
+        self._n_slow += a
+        self._n_fast += b
+
+    def _clear_windows(self) -> None:
+        self._slow.clear()
+        self._fast.clear()
+        self._n_slow = 0
+        self._n_fast = 0
 
     def _sigma_max(self, st: list[float]) -> float:
         """Largest position sigma (m) of the moments ``st`` (the kernel's results as a list)."""
