@@ -85,7 +85,7 @@ class FakeGateway:
         self.on_packet(Rx(JoinRequest(eui, rate_hz, 3000).encode()))
 
 
-FAST = dict(sync_period_s=0.5, silence_timeout_s=0.3, assign_retry_s=0.05, assign_attempts=5,
+FAST = dict(sync_period_s=0.5, silence_timeout_s=2.0, assign_retry_s=0.05, assign_attempts=5,
             join_sync_delays_s=(0.02, 0.2), min_sync_gap_s=0.01, reslot_holdoff_s=0.0, tick_s=0.01,
             sync_lead_s=0.01)
 
@@ -126,15 +126,28 @@ class Blinks:
         return [a for e in list(self.mac.status()["tags"]) if (a := self.mac.assignment(e)) is not None]
 
 
-@pytest.fixture
-async def mac():
+def make_mac(**overrides) -> MacController:
     gw = FakeGateway()
     events = {"assigned": [], "removed": []}
     allowed = {"deny": set()}
-    m = MacController(gw, MacConfig(**FAST), on_assignment=events["assigned"].append,
+    m = MacController(gw, MacConfig(**{**FAST, **overrides}), on_assignment=events["assigned"].append,
                       on_removed=events["removed"].append, allow_join=lambda e: e not in allowed["deny"])
     m.events = events
     m.deny = allowed["deny"]
+    return m
+
+
+@pytest.fixture
+async def mac():
+    m = make_mac()
+    await m.start()
+    yield m
+    await m.stop()
+
+
+@pytest.fixture
+async def quick_timeout_mac():
+    m = make_mac(silence_timeout_s=0.5)
     await m.start()
     yield m
     await m.stop()
@@ -285,10 +298,11 @@ async def test_the_drifting_tag_not_its_victim_is_corrected_on_collisions(mac):
     assert mac.assignment(victim.eui).slot == victim.slot  # the victim keeps its slot
 
 
-async def test_a_silent_tag_times_out(mac):
+async def test_a_silent_tag_times_out(quick_timeout_mac):
+    mac = quick_timeout_mac
     b = await joined(mac, 2)
     quiet, loud = b.assignments()
-    deadline = time.monotonic() + 0.6
+    deadline = time.monotonic() + 1.2
     while time.monotonic() < deadline:
         mac.observe_blink(loud.short_id, 0, 1e6 + time.monotonic())
         await asyncio.sleep(0.02)
