@@ -56,7 +56,7 @@ TRUTH_MAX_AGE_S = 1.0
 POLL_S = 0.25
 """Progress polling of the REST API during a capture."""
 BANNER_REPEAT_S = 2.0
-"""The demo's banner line is re-sent this often for viewers that connect late."""
+"""Once done, the demo's summary is re-sent this often, for viewers that connect later."""
 REQUEST_TIMEOUT_S = 30.0
 """Solving takes a fraction of a second; a request hanging longer means the daemon is stuck."""
 
@@ -263,12 +263,16 @@ class Walkthrough:
 
     def say(self, text: str) -> None:
         """Print a step and show it in the viewer's calibration banner."""
-        from .stream import plain_message
-
         self.out(f"calibration demo: {text}")
         self._banner = text
-        self.daemon.hub.publish("calibration", "demo", plain_message(
-            {"type": "calibration", "topic": "demo", "state": "demo", "text": text}))
+        self._show()
+
+    def _show(self) -> None:
+        from .stream import plain_message
+
+        if self._banner and len(self.daemon.hub):
+            self.daemon.hub.publish("calibration", "demo", plain_message(
+                {"type": "calibration", "topic": "demo", "state": "demo", "text": self._banner}))
 
     def _tags(self) -> dict[str, Any]:
         return self.daemon.pipeline.tags
@@ -293,16 +297,9 @@ class Walkthrough:
         finally:
             if self.held.holding:
                 self.held.release(self.emu.now())
-        while True:  # keep the last line on the viewers that connect later
+        while True:  # keep the summary on the viewers that connect later
             await asyncio.sleep(BANNER_REPEAT_S)
-            self.say_quietly()
-
-    def say_quietly(self) -> None:
-        from .stream import plain_message
-
-        if self._banner and len(self.daemon.hub):
-            self.daemon.hub.publish("calibration", "demo", plain_message(
-                {"type": "calibration", "topic": "demo", "state": "demo", "text": self._banner}))
+            self._show()
 
     async def calibrate(self) -> None:
         """Measure, calibrate at the three points through the REST API, measure again.

@@ -10,7 +10,7 @@ hands the bias to every running filter (``Pipeline.set_bias``) and to the filter
 
 Sessions and captured blinks live in their own SQLite file beside the daemon's state database
 (``state_dir/calibration.sqlite3``): captures are bulk data (a three-point session at 200 blinks is
-about 60 kB, and abandoned sessions pile up) that the small state database need not carry or back up.
+about 80 kB, and abandoned sessions pile up) that the small state database need not carry or back up.
 The same rules hold as for the state store: WAL, ``synchronous=FULL``, numbered migrations in
 ``PRAGMA user_version``, an integrity check on open, and a single writer thread. Tables::
 
@@ -58,8 +58,6 @@ BUSY_TIMEOUT_S = 5.0
 FLUSH_PERIOD_S = 0.2
 """Captured blinks are committed in batches this often: 20 blinks at 100 Hz per fsync, and the
 progress an operator sees lags the tag by no more than this."""
-BANNER_REPEAT_S = 2.0
-"""The calibration banner is re-sent this often, so that a viewer that connects late shows it."""
 DEFAULT_BLINKS = 200
 """Blinks per point: the circular mean of a 3.5 deg per-receiver noise to 0.35 deg; 2 to 4 s at
 50 to 100 Hz."""
@@ -417,7 +415,6 @@ class CalibrationService:
         self._changing = asyncio.Lock()
         self._captures: dict[str, _Capture] = {}   # by tag: one place per tag at a time
         self._wake = asyncio.Event()
-        self._banner: dict[str, Any] | None = None
         self.running_version: int | None = None
         self.running_source: str | None = None
         self.capture_errors = 0
@@ -481,7 +478,6 @@ class CalibrationService:
             self._wake.set()
 
     async def _flush_loop(self) -> None:
-        last_banner = 0.0
         try:
             while True:
                 try:
@@ -490,10 +486,6 @@ class CalibrationService:
                     pass
                 self._wake.clear()
                 await self._flush()
-                now = time.monotonic()
-                if self._banner is not None and now - last_banner >= BANNER_REPEAT_S:
-                    self._publish_banner()
-                    last_banner = now
         finally:
             try:
                 await self._flush()
@@ -534,15 +526,13 @@ class CalibrationService:
     # -- the viewer banner -------------------------------------------------------------------------
 
     def announce(self, state: str, text: str, **extra: Any) -> None:
-        """Show ``text`` on every viewer (a ``calibration`` stream message) and keep it for late ones."""
-        self._banner = {"type": "calibration", "state": state, "text": text, **extra}
-        self._publish_banner()
-
-    def _publish_banner(self) -> None:
+        """Show ``text`` on every viewer: a ``calibration`` stream message. During a capture one
+        follows every flush, so a viewer that connects then catches up within 0.2 s."""
         from .stream import plain_message
 
-        if self._banner is not None and len(self.daemon.hub):
-            self.daemon.hub.publish("calibration", "", plain_message(self._banner))
+        if len(self.daemon.hub):
+            self.daemon.hub.publish("calibration", "", plain_message(
+                {"type": "calibration", "state": state, "text": text, **extra}))
 
     # -- views -------------------------------------------------------------------------------------
 

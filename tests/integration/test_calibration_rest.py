@@ -450,3 +450,23 @@ def test_held_path_carries_the_tag_holds_it_and_lets_it_walk_on():
     # meets the path where the path is on arrival
     assert np.allclose(held.position(arrive + 5.0), [[1.5, 2.0]])
     assert np.linalg.norm(held.position(back - 1e-6)[0] - base.position(back)[0]) < 1e-4
+
+
+@pytest.mark.browser
+async def test_the_viewer_shows_the_workflow(daemon, tmp_path):
+    from tests.integration.test_viewer import CHROMIUM, Browser
+
+    if CHROMIUM is None:
+        pytest.fail("headless Chromium is needed (make test installs Debian's chromium)")
+    b = Browser(str(tmp_path / "chromium-profile"))
+    try:
+        await b.open(daemon.url)
+        await b.wait_for("document.body.dataset.ws === 'open'")
+        assert await b.evaluate("document.getElementById('banner').hidden")  # nothing to show yet
+        async with client(daemon) as c:
+            sid = (await c.post("/v1/calibration/sessions")).json()["id"]
+        text = await b.wait_for("!document.getElementById('banner').hidden && "
+                                "document.getElementById('banner').textContent", timeout_s=5)
+        assert text == f"calibration session {sid} started"
+    finally:
+        await b.close()
