@@ -93,6 +93,9 @@ class FilterParams:
     """Re-seed a filter whose cloud has stayed wider than track_sigma_m for this many blinks."""
     gap_reseed_s: float = 5.0
     """After this long without a blink the old cloud says nothing: re-seed."""
+    late_tolerance_s: float = 1.0
+    """A blink up to 1 s older than the last is fused without prediction; an older time means the
+    time base was reset (daemon restart, recording spliced): start over."""
     gap_grow_after_s: float = 0.1
     """Gaps longer than ten blinks at 100 Hz spread the cloud enough to grow it first."""
     gap_grow_density_per_m2: float = 2000.0
@@ -223,12 +226,13 @@ class TagFilter:
             dt = 0.0
         else:
             dt = t - self._t_last
-            if dt > p.gap_reseed_s:
-                self._seed_cloud()
+            if dt > p.gap_reseed_s or dt < -p.late_tolerance_s:
+                self._seed_cloud()  # long silence, or the tag's time base was reset
+                self._t_last = t
                 dt = 0.0
             elif dt < 0.0:
                 dt = 0.0  # a late blink is fused as if simultaneous; time never runs backwards
-            if dt > 0.0 or self._t_last < t:
+            else:
                 self._t_last = t
         if not usable:
             self._predict_only(dt)

@@ -219,6 +219,18 @@ def test_late_and_repeated_timestamps():
     assert err(fixes[-1], truth[-1]) < 0.05
 
 
+def test_time_base_reset_starts_over():
+    meas, truth = track(14, 1.0)
+    f = TagFilter(SETUP, seed=9)
+    run(f, meas[:60])
+    # the same blinks again with times from zero: a reset clock, not sixty late blinks
+    again = [Measurement(m.tag, m.seq, m.t - 5.0, m.toa, m.phase) for m in meas[60:]]
+    first = f.update(again[0])
+    assert first.state == "converging" and f._t_last == again[0].t
+    fixes = run(f, again[1:])
+    assert fixes[-1].state == "tracking" and err(fixes[-1], truth[-1]) < 0.05
+
+
 def test_long_gap_reseeds_and_reconverges():
     meas, truth = track(10, 1.0, path=static((1.2, 1.6), 100.0))
     f = TagFilter(SETUP, seed=5)
