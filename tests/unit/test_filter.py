@@ -126,6 +126,59 @@ def test_kld_count_and_bins_hand_computed():
     assert pf._occupied_bins(px, py, 6, 0.02, np.zeros(64, dtype=np.int64)) == 4
 
 
+def test_misfit_equals_naive_leave_one_out():
+    from tests.naive import naive_loglik
+    from xrloc_core.likelihood import model_arrays, pack_lp, pack_measurement
+    from xrloc_core.likelihood import LikelihoodParams
+
+    rng = np.random.default_rng(15)
+    truth = np.array([1.6, 1.9])
+    toa, ph = simulate_blinks(SETUP, truth[None], rng)
+    toa, ph = toa[0], ph[0]
+    toa[4] += 1.5 / 299_792_458.0  # one NLOS receiver
+    ph[4] += 2.0
+    ma = model_arrays(SETUP)
+    rho, phv, vt, vp, _, _ = pack_measurement(toa, ph, 6)
+    lp = pack_lp(SETUP, LikelihoodParams())
+    for p in (truth, truth + [0.01, 0.03], truth + [0.3, -0.2]):
+        got = pf._misfit(p[0], p[1], ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta, ma.gamma, ma.delta_m,
+                         rho, phv, vt, vp, lp)
+        full = -2 * naive_loglik(SETUP, toa, ph, p[None])[0] / 10
+        loo = []
+        for i in range(6):
+            t, q = toa.copy(), ph.copy()
+            t[i] = q[i] = np.nan
+            loo.append(-2 * naive_loglik(SETUP, t, q, p[None])[0] / 8)
+        assert got == pytest.approx(min(full, *loo), rel=1e-5, abs=1e-6)
+    # at the truth the NLOS receiver is the one left out, and the rest fits
+    at_truth = pf._misfit(truth[0], truth[1], ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta, ma.gamma,
+                          ma.delta_m, rho, phv, vt, vp, lp)
+    assert at_truth < 3.0
+
+
+def test_roughening_keeps_mean_and_covariance():
+    rng = np.random.default_rng(16)
+    n = 20_000
+    fp = TagFilter(SETUP, seed=0)._fp.copy()
+    pos = rng.multivariate_normal([1.5, 2.0], [[1e-4, 5e-5], [5e-5, 4e-4]], n)
+    vx, vy = rng.normal(0.3, 0.2, (2, n))
+    mo = (rng.random(n) < 0.5).astype(float)
+    vx *= mo
+    vy *= mo
+    st = np.zeros(pf.ST_SIZE)
+    c = np.cov(pos.T, bias=True)
+    st[[pf.ST_X, pf.ST_Y, pf.ST_CXX, pf.ST_CXY, pf.ST_CYY]] = [*pos.mean(0), c[0, 0], c[0, 1], c[1, 1]]
+    st[[pf.ST_VX, pf.ST_VY, pf.ST_CVXX, pf.ST_CVYY]] = [vx.mean(), vy.mean(), vx.var(), vy.var()]
+    fp[pf.FP_ROUGH] = 3.0  # a large bandwidth makes a wrong shrinkage visible
+    u = rng.random(8 * n)
+    px, py = pos[:, 0].copy(), pos[:, 1].copy()
+    pf._roughen(px, py, vx, vy, mo, n, u, st, fp)
+    np.testing.assert_allclose([px.mean(), py.mean()], pos.mean(0), atol=3e-4)
+    np.testing.assert_allclose(np.cov(np.vstack([px, py]), bias=True), c, rtol=0.05, atol=2e-6)
+    assert np.all(vx[mo == 0] == 0) and np.all(vy[mo == 0] == 0)
+    assert not np.allclose(px, pos[:, 0])
+
+
 def test_rng_is_reproducible_and_sane():
     a, b = seed_state(11), seed_state(11)
     x, y = np.empty(100_000), np.empty(100_000)
