@@ -25,7 +25,7 @@ from fastapi import APIRouter, Body, Path
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from xrloc_core.calibration import MIN_BLINKS
-from xrloc_core.errors import CalibrationError
+from xrloc_core.errors import CalibrationError, XrlocError
 
 from .api import ApiError
 from .calibration_session import DEFAULT_BLINKS, MAX_BLINKS, CalibrationService, SessionError
@@ -95,6 +95,8 @@ def calibration_router(daemon: "Daemon", auth: Any) -> APIRouter:
             raise ApiError(exc.status, exc.code, exc.message) from None
         except CalibrationError as exc:
             raise ApiError(422, "calibration_refused", str(exc)) from None
+        except XrlocError as exc:  # the sessions database cannot be opened or written
+            raise ApiError(503, "unavailable", str(exc)) from None
 
     @router.get("")
     async def overview() -> dict[str, Any]:

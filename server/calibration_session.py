@@ -701,7 +701,8 @@ class CalibrationService:
         n = self.setup.array.n
         samples = []
         for p in s.points:
-            got = await self._db(self.db.blinks, sid, p.name)
+            # a row of another length was not written by this array's pipeline: leave it out
+            got = [b for b in await self._db(self.db.blinks, sid, p.name) if b.toa.shape == b.phase.shape == (n,)]
             toa = np.array([b.toa for b in got]).reshape(len(got), n)
             phase = np.array([b.phase for b in got]).reshape(len(got), n)
             samples.append(PointSamples(p.name, np.array(p.position), toa, phase))

@@ -470,3 +470,19 @@ async def test_the_viewer_shows_the_workflow(daemon, tmp_path):
         assert text == f"calibration session {sid} started"
     finally:
         await b.close()
+
+
+async def test_an_unusable_sessions_database_is_a_503_and_the_daemon_keeps_serving(pty_receivers, tmp_path):
+    state = tmp_path / "state"
+    state.mkdir()
+    (state / "calibration.sqlite3").write_bytes(b"not a database" * 100)
+    d = Daemon(config(pty_receivers, state))
+    await d.start()
+    try:
+        async with client(d) as c:
+            r = await c.post("/v1/calibration/sessions")
+            assert r.status_code == 503 and "move it aside" in r.json()["message"]
+            assert (await c.get("/v1/status")).status_code == 200
+    finally:
+        await d.stop()
+    assert (state / "calibration.sqlite3").read_bytes().startswith(b"not a database")  # left for inspection
