@@ -136,6 +136,23 @@ def evaluate(scenario: str, room_size: tuple[float, float] = (3.0, 3.0),
     return report(scenario, room_size, *run_scenario(scenario, room_size, list(seeds), **kwargs))
 
 
+def convergence_rate(room_size: tuple[float, float] = (3.0, 3.0), starts: int = 200,
+                     blinks: int = 5, params: FilterParams | None = None) -> float:
+    """Share of fresh filters on a static tag (random place, own seed) within 5 cm at ``blinks``."""
+    setup = paper_setup(room_size)
+    hits = 0
+    for seed in range(starts):
+        rng = np.random.default_rng([seed, 11])
+        path = scenario_path("static", setup, rng, 1.0)
+        meas, truth = simulate_track(setup, path, rng, duration_s=(blinks - 1) / 100.0)
+        f = TagFilter(setup, params=params, seed=seed)
+        fix = None
+        for m in meas[:blinks]:
+            fix = f.update(m)
+        hits += fix is not None and math.hypot(fix.x - truth[0][0], fix.y - truth[0][1]) < CONVERGED_M
+    return hits / starts
+
+
 def evaluate_all(rooms: Sequence[tuple[float, float]] = ((3.0, 3.0), (4.0, 3.0)),
                  scenarios: Sequence[str] = SCENARIOS, seeds: Iterable[int] = range(4),
                  **kwargs) -> list[AccuracyReport]:
@@ -152,6 +169,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=8, help="runs per room and scenario (default 8)")
     ap.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds per run (default 10)")
     ap.add_argument("--scenario", action="append", choices=SCENARIOS, help="default: all")
+    ap.add_argument("--starts", type=int, default=0, metavar="N",
+                    help="also report the share of N static starts within 5 cm by blink 5")
     args = ap.parse_args(argv)
     scenarios = args.scenario or list(SCENARIOS)
     groups: dict[str, list[tuple[np.ndarray, np.ndarray, int]]] = {"moving": [], "static": []}
@@ -166,6 +185,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             c = np.concatenate([r[1] for r in runs])
             print("overall " + report(label, (0.0, 0.0), e, c, sum(r[2] for r in runs)).summary()
                   .replace(" 0x0 m", " both rooms"))
+    for room in ((3.0, 3.0), (4.0, 3.0)) if args.starts > 0 else ():
+        rate = convergence_rate(room, args.starts)
+        print(f"static starts {room[0]:g}x{room[1]:g} m: {rate * 100:.1f} % of {args.starts} within "
+              f"5 cm by blink 5")
     return 0
 
 

@@ -120,21 +120,28 @@ def bench_core(updates: int = 3000, tags: int = 64, tag_seconds: float = 4.0, th
         mk, _ = simulate_track(setup, walk(setup.room, r, tag_seconds + 1), r, duration_s=tag_seconds,
                                bias=bias, tag=f"t{k}")
         tag_meas.append(mk)
-    filters = [TagFilter(setup, bias, seed=100 + k) for k in range(tags)]
-    for fk, mk in zip(filters, tag_meas):  # converge first: throughput of tracked tags
-        for m in mk[:50]:
-            fk.update(m)
+    half = len(tag_meas[0]) // 2
 
-    def work(k: int) -> int:
-        fk = filters[k]
-        for m in tag_meas[k][50:]:
-            fk.update(m)
-        return len(tag_meas[k]) - 50
+    def throughput(workers: int, blinks: slice) -> float:
+        filters = [TagFilter(setup, bias, seed=100 + k) for k in range(tags)]
+        for fk, mk in zip(filters, tag_meas):  # converge first: throughput of tracked tags
+            for m in mk[:50]:
+                fk.update(m)
 
-    t0 = time.perf_counter()
-    with ThreadPoolExecutor(n_threads) as pool:
-        total = sum(pool.map(work, range(tags)))
-    wall = time.perf_counter() - t0
+        def work(k: int) -> int:
+            fk = filters[k]
+            todo = tag_meas[k][50:][blinks]
+            for m in todo:
+                fk.update(m)
+            return len(todo)
+
+        t0 = time.perf_counter()
+        with ThreadPoolExecutor(workers) as pool:
+            total = sum(pool.map(work, range(tags)))
+        return total / (time.perf_counter() - t0)
+
+    rate_1 = throughput(1, slice(0, half))
+    rate_all = throughput(n_threads, slice(0, None))
 
     # memory of converged tags
     tracemalloc.start()
@@ -155,7 +162,7 @@ def bench_core(updates: int = 3000, tags: int = 64, tag_seconds: float = 4.0, th
         "init_particles": n_init, "init_update_us_p50": _pct(init, 50),
         "numpy_reference_update_us_p50": ref50, "update_us_p50_paired": _pct(pair, 50),
         "speedup_vs_numpy_x": ref50 / _pct(pair, 50),
-        "threads": n_threads, "tags": tags, "updates_per_s": total / wall,
+        "threads": n_threads, "tags": tags, "updates_per_s": rate_all, "updates_per_s_1_thread": rate_1,
         "memory_per_tag_kb": cur / len(mem_filters) / 1024,
     }
 
@@ -192,7 +199,7 @@ def run(args: argparse.Namespace) -> int:
           f"-> numba {r['speedup_vs_numpy_x']:.1f}x faster (same blocks, numba p50 "
           f"{r['update_us_p50_paired']:.1f} us)")
     print(f"  throughput            {r['updates_per_s']:10,.0f} updates/s   ({r['tags']} tags, "
-          f"{r['threads']} threads)")
+          f"{r['threads']} threads; one thread: {r['updates_per_s_1_thread']:,.0f})")
     print(f"  memory per tag        {r['memory_per_tag_kb']:8.1f} kB (converged)")
     if args.json:
         print(json.dumps(r, separators=(",", ":")))

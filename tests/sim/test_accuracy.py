@@ -4,16 +4,12 @@ simulation (docs/filter.md), so a failure here is a real regression, not noise."
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
-from xrloc_core.accuracy import evaluate, scenario_path
-from xrloc_core.filter import TagFilter
-from xrloc_core.geometry import paper_setup
+from xrloc_core.accuracy import convergence_rate, evaluate
 from xrloc_core.model import HardwareBias
-from xrloc_core.sim.blinks import Impairments, simulate_track
+from xrloc_core.sim.blinks import Impairments
 
 ROOMS = [(3.0, 3.0), (4.0, 3.0)]
 SEEDS = range(3)
@@ -39,17 +35,7 @@ def test_static_tag(room):
 
 @pytest.mark.parametrize("room", ROOMS)
 def test_static_starts_converge_within_five_blinks(room):
-    setup = paper_setup(room)
-    hits = 0
-    starts = 24
-    for seed in range(starts):
-        rng = np.random.default_rng([seed, 7])
-        path = scenario_path("static", setup, rng, 1.0)
-        meas, truth = simulate_track(setup, path, rng, duration_s=0.05)
-        f = TagFilter(setup, seed=seed)
-        fix = [f.update(m) for m in meas[:5]][-1]
-        hits += math.hypot(fix.x - truth[4][0], fix.y - truth[4][1]) < 0.05
-    assert hits / starts >= 0.9  # target 95 %; 22 of 24 starts
+    assert convergence_rate(room, starts=30) >= 0.9  # target 95 %: at most 3 of 30 starts late
 
 
 @pytest.mark.parametrize("impair", [Impairments(nlos_prob=0.05), Impairments(miss_prob=0.2),
