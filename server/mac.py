@@ -347,8 +347,9 @@ class MacController:
             except (ScheduleError, ValueError) as exc:
                 log.warning("MAC: not restoring %s: %s", a.eui, exc)
                 continue
-            tag = _Tag(a.eui, a.short_id, alloc, a.epoch, state="active", last_heard=now)
-            # Tags that were running before the restart keep blinking in their slots.
+            # Tags that were running before the restart keep blinking in their slots. Whether this one
+            # had joined or was only reserved the record does not say: it times out only once heard.
+            tag = _Tag(a.eui, a.short_id, alloc, a.epoch, state="active")
             tag.watch_after = now
             self._tags[a.eui] = tag
             self._by_short[a.short_id] = a.eui

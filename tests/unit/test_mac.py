@@ -369,6 +369,11 @@ async def test_restore_keeps_assignments_and_skips_clashes():
     assert m.assignment(eui(1)) == saved[0] and m.eui_for(6) == eui(2) and m.assignment(eui(3)) is None
     assert assigned == []
     assert m.add_tag(eui(4), 100.0).slot not in (3, 5)
+    m._tick(time.monotonic() + 10 * FAST["silence_timeout_s"])  # never heard since: kept
+    assert m.assignment(eui(1)) == saved[0]
+    m.observe_blink(5, 0, 1.0)  # heard once, then silent: times out
+    m._tick(time.monotonic() + 10 * FAST["silence_timeout_s"])
+    assert m.assignment(eui(1)) is None and m.assignment(eui(2)) == saved[1]
 
 
 @pytest.mark.parametrize("key, value", [("sync_period_s", 0), ("sync_period_s", -1.0), ("join", "closed"),
