@@ -515,6 +515,9 @@ spills into the neighbour slot (a disciplined tag moves < 0.1 ms between syncs, 
 RECENTRE_PERIOD_S = 0.5
 """How often the common receiver-versus-superframe offset is re-estimated: the receivers' and the
 gateway's crystals differ by up to 10 ppm, 5 us per half second, far below the tolerance."""
+LOSS_WINDOW_BLINKS = 50
+"""The loss window spans at least this many blink periods: 20 % of 50 is 10 missing blinks, as many as a
+100 Hz tag misses in a tenth of its 2 s window; a 1 Hz tag needs 50 s for the same evidence."""
 STALE_AFTER_S = 20.0
 """With no blink for this long the offset may have drifted 200 us (10 ppm): estimate it afresh."""
 
@@ -568,8 +571,9 @@ class SlotMonitor:
     be a stale one sent before the tag had its slot. Then ``confirm_blinks`` consecutive blinks within
     ``tolerance_s`` confirm an assignment, and every ``drift_blinks`` consecutive ones outside it raise
     a ``"drift"`` event;
-    more than ``loss_threshold`` of the blinks missing over ``loss_window_s`` with at least
-    ``loss_min`` missing raise a ``"loss"`` event (then the window starts over).
+    more than ``loss_threshold`` of the blinks missing over ``loss_window_s`` (at least
+    :data:`LOSS_WINDOW_BLINKS` periods) with at least ``loss_min`` missing raise a ``"loss"`` event
+    (then the window starts over).
     """
 
     def __init__(self, slot_s: float = SLOT_S, *, tolerance_s: float = DRIFT_TOLERANCE_S,
@@ -671,7 +675,8 @@ class SlotMonitor:
         w.last_seq, w.last_t = seq, t_s
         w.losses.append((t_s, lost))
         w.lost_in_window += lost
-        horizon = t_s - self.loss_window_s
+        # Slow tags need a longer window to collect as many blinks as fast ones do.
+        horizon = t_s - max(self.loss_window_s, LOSS_WINDOW_BLINKS * period_s)
         while w.losses and w.losses[0][0] < horizon:
             w.lost_in_window -= w.losses.popleft()[1]
         missing = w.lost_in_window

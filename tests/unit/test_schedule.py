@@ -459,3 +459,12 @@ def test_monitor_catches_a_slow_drift_when_it_crosses_the_tolerance(ppm):
     first = drift[0]
     # It fires as the offset passes 0.25 ms (at 20 ppm: 12.5 s), not long before or after.
     assert 0.25e-3 <= abs(first.residual_s) < 0.27e-3 and np.sign(first.residual_s) == np.sign(ppm)
+
+
+def test_monitor_sees_losses_of_slow_tags_too():
+    mon = SlotMonitor(loss_window_s=2.0)
+    tags = {"slow": (7, 1000), "fast": (3, 10)}
+    for key, (slot, period) in tags.items():
+        mon.expect(key, slot, period)
+    events = run_tags(mon, tags, 80.0, drop=lambda key, k: key == "slow" and k > 20 and k % 3 == 0)
+    assert {e.key for e in events if e.kind == "loss"} == {"slow"}
