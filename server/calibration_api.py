@@ -9,6 +9,7 @@
     POST   /v1/calibration/sessions/{id}/solve            fit (422 with the solver's refusal)
     POST   /v1/calibration/sessions/{id}/apply            store as a new version and use it now
     GET    /v1/calibration                                running calibration and stored versions
+    POST   /v1/calibration/versions                       store a calibration file's text -> 201
     GET    /v1/calibration/versions/{version}             one version, with its TOML text
     PUT    /v1/calibration/active                         {"version": n}: roll back (or forward)
 
@@ -34,6 +35,8 @@ if TYPE_CHECKING:
     from .daemon import Daemon
 
 MAX_SESSION_NAME_LEN = 64
+MAX_CALIBRATION_TEXT = 1 << 20
+"""A calibration file is a few kB; a megabyte is a mistake (or an attack), not a calibration."""
 MAX_SURVEY_SIGMA_MM = 100.0
 """A point known no better than 10 cm cannot calibrate phase (10 cm is more than a wavelength)."""
 
@@ -76,6 +79,15 @@ class SolveOptions(BaseModel):
     survey_sigma_mm: float | None = Field(None, ge=0.0, le=MAX_SURVEY_SIGMA_MM)
 
 
+class VersionUpload(BaseModel):
+    """A calibration file's text as ``xrloc calibrate`` wrote it, a label, and whether to use it now."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    toml: str = Field(min_length=1, max_length=MAX_CALIBRATION_TEXT)
+    name: str = Field("", max_length=MAX_SESSION_NAME_LEN)
+    activate: bool = False
+
+
 class ActiveVersion(BaseModel):
     """Which stored calibration version to use."""
 
@@ -103,6 +115,12 @@ def calibration_router(daemon: "Daemon", auth: Any) -> APIRouter:
         """The running calibration (``source`` file, store or none; ``active`` version) and every
         stored version with its predicted accuracy and whether it fits this array."""
         return await call(service.overview())
+
+    @router.post("/versions", status_code=201, dependencies=[auth],
+                 responses={422: {"description": "not a calibration of this array (message says why)"}})
+    async def upload(body: VersionUpload) -> dict[str, Any]:
+        """Store a calibration file (``xrloc calibrate`` output) as a new version; ``activate`` uses it now."""
+        return await call(service.upload(body.toml, body.name, body.activate))
 
     @router.get("/versions/{version}")
     async def version(version: Annotated[int, Path(ge=1)]) -> dict[str, Any]:

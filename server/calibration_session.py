@@ -798,6 +798,20 @@ class CalibrationService:
             "capture_errors": self.capture_errors,
         }
 
+    async def upload(self, text: str, name: str, activate: bool) -> dict[str, Any]:
+        """Store a calibration file's text (``xrloc calibrate`` output) as a new version, after the
+        same validation as at start-up; optionally make it active now."""
+        from xrloc_core.calibration import calibration_from_toml
+
+        await self.ready()
+        async with self._changing:
+            cal = calibration_from_toml(text, self.setup.array, "uploaded calibration")
+            rec = await self._main_db(self.daemon.store.add_calibration, text, cal.fingerprint, name=name,
+                                      activate=activate)
+            if activate:
+                self._use(cal, rec.id)
+            return {**_version_view(rec, self.fingerprint), "toml": rec.toml}
+
     async def version(self, version: int) -> dict[str, Any]:
         await self.ready()
         rec = await self._main_db(self.daemon.store.calibration, version)

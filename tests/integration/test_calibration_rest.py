@@ -298,6 +298,17 @@ async def test_calibrations_of_another_array_are_refused(pty_receivers, tmp_path
             ov = (await c.get("/v1/calibration")).json()
             assert ov["active"] is None and ov["versions"][0]["array_matches"] is False
             sid = (await c.post("/v1/calibration/sessions")).json()["id"]
+            # a calibration file of the other array is refused on upload too; one of this array is taken
+            r = await c.post("/v1/calibration/versions", json={"toml": calibration_to_toml(cal), "activate": True})
+            assert r.status_code == 422 and "made for array" in r.json()["message"]
+            mine = offline_calibration(random_bias(6, np.random.default_rng(2)))
+            r = await c.post("/v1/calibration/versions", json={"toml": calibration_to_toml(mine), "name": "bench",
+                                                               "activate": True})
+            assert r.status_code == 201 and r.json()["name"] == "bench"
+            assert np.allclose(d.bias.alpha, mine.bias.alpha)
+            assert (await c.get("/v1/calibration")).json()["active"] == r.json()["version"]
+            r = await c.post("/v1/calibration/versions", json={"toml": "kind = 3"})
+            assert r.status_code == 422 and "not an xrloc calibration" in r.json()["message"]
     finally:
         await d.stop()
     # the module is rebuilt with another antenna spacing: the old session no longer fits it
@@ -324,6 +335,7 @@ async def test_writes_need_the_token(daemon):
     async with httpx.AsyncClient(base_url=daemon.url, timeout=5.0) as c:
         for method, path, body in [("POST", "/v1/calibration/sessions", {}),
                                    ("PUT", "/v1/calibration/active", {"version": 1}),
+                                   ("POST", "/v1/calibration/versions", {"toml": "kind = 1"}),
                                    ("POST", "/v1/calibration/sessions/1/points",
                                     {"name": "p1", "position": [1, 1], "tag": "addr-7"}),
                                    ("POST", "/v1/calibration/sessions/1/solve", None),
