@@ -432,7 +432,7 @@ async def test_realistic_demo_calibrates_itself_through_the_api(tmp_path):
     finally:
         await emu.stop()
     assert w.before["fixes"] > 50 and w.after["fixes"] > 50
-    assert w.before["median_m"] > 0.10, w.before  # 0.3 to 1.6 m over seeds: PDoA is useless uncalibrated
+    assert w.before["median_m"] > 0.10, w.before  # 0.35 to 1.3 m over seeds: PDoA is useless uncalibrated
     assert w.after["median_m"] < 0.03 and w.after["p90_m"] < 0.10, w.after
     assert any(line.startswith("calibration demo: accuracy after calibration") for line in lines), lines
     states = [b["state"] for b in banners if b.get("topic") != "demo"]
