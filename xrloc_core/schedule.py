@@ -514,7 +514,8 @@ DRIFT_TOLERANCE_S = 0.25e-3
 spills into the neighbour slot (a disciplined tag moves < 0.1 ms between syncs, so this is a fault)."""
 RECENTRE_PERIOD_S = 0.5
 """How often the common receiver-versus-superframe offset is re-estimated: the receivers' and the
-gateway's crystals differ by up to 10 ppm, 5 us per half second, far below the tolerance."""
+gateway's crystals differ by up to 10 ppm, 5 us per half second, far below the tolerance. With slow
+tags the window grows to their period, so that it holds a blink of every tag."""
 LOSS_WINDOW_BLINKS = 50
 """The loss window spans at least this many blink periods: 20 % of 50 is 10 missing blinks, as many as a
 100 Hz tag misses in a tenth of its 2 s window; a 1 Hz tag needs 50 s for the same evidence."""
@@ -597,6 +598,7 @@ class SlotMonitor:
         self._window_start = 0.0
         self._last_t = -math.inf
         self._settled = False
+        self._window_s = recentre_period_s
         self.blinks = 0
         self.recentres = 0
 
@@ -608,9 +610,16 @@ class SlotMonitor:
     def expect(self, key: str, slot: int, period_slots: int) -> None:
         """From now on ``key`` should blink in ``slot`` every ``period_slots`` (a new assignment)."""
         self._tags[key] = _Watch(int(slot), int(period_slots), off=[], window=[])
+        self._set_window()
 
     def forget(self, key: str) -> None:
         self._tags.pop(key, None)
+        self._set_window()
+
+    def _set_window(self) -> None:
+        # A window holds at least one blink of every tag, so the median sees them all.
+        longest = max((w.period_slots for w in self._tags.values()), default=1) * self.slot_s
+        self._window_s = max(self.recentre_period_s, longest * 1.01)
 
     def watching(self, key: str) -> bool:
         return key in self._tags
@@ -651,7 +660,7 @@ class SlotMonitor:
                 med = float(np.median(w.off))
                 w.off = []  # one event per run of drift_blinks: the caller rate-limits its answers
                 events.append(SlotEvent(key, "drift", med, wrong_slot=abs(med) > self.slot_s / 2))
-        if t_s - self._window_start >= self.recentre_period_s:
+        if t_s - self._window_start >= self._window_s:
             self._recentre(t_s)
         return events
 

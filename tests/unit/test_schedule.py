@@ -468,3 +468,21 @@ def test_monitor_sees_losses_of_slow_tags_too():
         mon.expect(key, slot, period)
     events = run_tags(mon, tags, 80.0, drop=lambda key, k: key == "slow" and k > 20 and k % 3 == 0)
     assert {e.key for e in events if e.kind == "loss"} == {"slow"}
+
+
+def test_monitor_with_slow_tags_keeps_the_common_offset_on_the_majority():
+    mon = SlotMonitor()
+    tags = {f"s{i}": (250 * i + 1, 1000) for i in range(4)}  # four 1 Hz tags, spread over the second
+    for key, (slot, period) in tags.items():
+        mon.expect(key, slot, period)
+    blinks = sorted((t, key, k) for key, (slot, period) in tags.items()
+                    for k, t in enumerate(blink_times(slot, period, 30, rx_ppm=-6.0)))
+    good, events = [], []
+    for t, key, k in blinks:
+        off = 0.4e-3 if key == "s2" and t > 15.0 else 0.0
+        events += mon.observe(key, k, t + off)
+        if key != "s2" and mon.settled:
+            good.append(abs(mon.residual_s(key)))
+    assert {e.key for e in events if e.kind == "drift"} == {"s2"}
+    # The punctual majority never looks off because of the one that is: every window holds all four.
+    assert max(good) < 30e-6
