@@ -159,8 +159,10 @@ class TagFilter:
         fp[pf.FP_P_START] = p.start_prob
         self._lp = pack_lp(setup, p.likelihood)
         self._ma = model_arrays(setup, bias)
-        r = self._ma.n
+        r = self._nr = self._ma.n
         self._cap = 0
+        self._args: tuple | None = None
+        self._args_scratch: _Scratch | None = None
         self._reserve(max(4 * p.n_min, 64))
         self._rho = np.zeros(r)
         self._ph = np.zeros(r)
@@ -180,6 +182,7 @@ class TagFilter:
     def reset(self) -> None:
         """Forget the tag: the next blink starts from the uniform cloud; the RNG restarts from the seed."""
         self._rs = seed_state(self._seed)
+        self._args = None
         self.n_particles = 0
         self.state = "converging"
         self._t_last: float | None = None
@@ -193,6 +196,7 @@ class TagFilter:
     def set_bias(self, bias: HardwareBias) -> None:
         """Use a new hardware bias from the next blink on (the cloud is kept)."""
         self._ma = model_arrays(self.setup, bias)
+        self._args = None
 
     @property
     def last_cost(self) -> float:
@@ -205,7 +209,7 @@ class TagFilter:
 
         Raises ValueError for arrays of the wrong size or infinite values (the filter is untouched).
         """
-        r = self._ma.n
+        r = self._nr
         toa = m.toa if m.toa.dtype == np.float64 else np.asarray(m.toa, dtype=np.float64)
         phase = m.phase if m.phase.dtype == np.float64 else np.asarray(m.phase, dtype=np.float64)
         if toa.shape != (r,) or phase.shape != (r,):
@@ -242,7 +246,7 @@ class TagFilter:
         st = self._step(dt)
         self._since_seed += 1
         self._cost = st[pf.ST_COST]
-        sig = self._sigma_max(st)
+        sig = st[pf.ST_SIGMA]
         if sig < p.track_sigma_m:
             self._push(self._cost)
             self._loose = 0
@@ -260,7 +264,7 @@ class TagFilter:
             st = self._step(0.0)
             self._since_seed = 1
             self._loose = 0
-            sig = self._sigma_max(st)
+            sig = st[pf.ST_SIGMA]
         if sig < p.track_sigma_m and self._since_seed >= p.track_after_blinks:
             self.state = "tracking"
             self._lost = False
@@ -309,12 +313,8 @@ class TagFilter:
         self._state = state
         self._px, self._py, self._vx, self._vy, self._mo, self._logw = state
         self._cap = cap
+        self._args = None
         self._fp[pf.FP_N_MAX] = cap
-
-    def _fit_capacity(self) -> None:
-        n = max(self.n_particles, self.params.n_min)
-        if self._cap < min(2 * n, self._n_max) or self._cap > 8 * n:
-            self._reserve(4 * n)
 
     def _seed_cloud(self, keep: bool = False) -> None:
         """Spread the initial cloud over the room. With ``keep`` the current particles stay in it
@@ -326,7 +326,7 @@ class TagFilter:
             m = self.n_particles
             old = (self._state[:, :m].copy(), m)
         self._reserve(n)
-        sc = _scratch(self._ma.n, self._cap)
+        sc = _scratch(self._nr, self._cap)
         room = self.setup.room
         pf._seed(self._px, self._py, self._vx, self._vy, self._mo, self._logw, n, self._rs, room.min[0],
                  room.max[0], room.min[1], room.max[1], self.params.init_speed_sigma_m_s, sc.z, sc.u)
@@ -365,17 +365,11 @@ class TagFilter:
         self._n_slow = 0
         self._n_fast = 0
 
-    def _sigma_max(self, st: list[float]) -> float:
-        """Largest position sigma (m) of the moments ``st`` (the kernel's results as a list)."""
-        a, b, c = st[pf.ST_CXX], st[pf.ST_CXY], st[pf.ST_CYY]
-        lam = 0.5 * (a + c) + math.sqrt(max(0.25 * (a - c) ** 2 + b * b, 0.0))
-        return math.sqrt(max(lam, 0.0))
-
     def _predict_only(self, dt: float) -> None:
         if dt <= 0.0:
             return
         n = self.n_particles
-        sc = _scratch(self._ma.n, self._cap)
+        sc = _scratch(self._nr, self._cap)
         _fill_normal(self._rs, sc.z, 2 * n)
         _fill_uniform(self._rs, sc.u, n)
         pf._predict(self._px, self._py, self._vx, self._vy, self._mo, n, dt, sc.z, sc.u, self._fp)
@@ -385,14 +379,14 @@ class TagFilter:
         p = self.params
         st = self._st.tolist()
         sv2 = max(st[pf.ST_CVXX], st[pf.ST_CVYY])
-        spread2 = self._sigma_max(st) ** 2 + sv2 * dt * dt + (p.sigma_accel_m_s2 * dt * dt / 2) ** 2
+        spread2 = st[pf.ST_SIGMA] ** 2 + sv2 * dt * dt + (p.sigma_accel_m_s2 * dt * dt / 2) ** 2
         need = int(p.gap_grow_density_per_m2 * math.pi * 9.0 * spread2)
         n = self.n_particles
         need = min(max(need, n), self._n_max)
         if need <= n:
             return
         self._reserve(need)
-        sc = _scratch(self._ma.n, self._cap)
+        sc = _scratch(self._nr, self._cap)
         w = np.exp(self._logw[:n] - np.max(self._logw[:n]))
         sc.w[:n] = w / w.sum()
         _fill_uniform(self._rs, sc.u, 1)
@@ -405,14 +399,21 @@ class TagFilter:
 
     def _step(self, dt: float) -> list[float]:
         """One kernel step; returns the results ``st`` as Python floats."""
-        self._fit_capacity()
-        ma = self._ma
-        sc = _scratch(ma.n, self._cap)
-        n = pf._pf_step(self._px, self._py, self._vx, self._vy, self._mo, self._logw, self.n_particles,
-                        dt, self._rs, self._fp, ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta,
-                        ma.gamma, ma.delta_m, self._rho, self._ph, self._vt, self._vp, self._lp, sc.ll,
-                        sc.w, sc.work, sc.idx, sc.tmp, sc.table, sc.z, sc.u, self._st)
-        self.n_particles = int(n)
+        n = self.n_particles
+        m = max(n, self.params.n_min)
+        if self._cap < min(2 * m, self._n_max) or self._cap > 8 * m:
+            self._reserve(4 * m)
+        sc = _scratch(self._nr, self._cap)
+        args = self._args
+        if args is None or self._args_scratch is not sc:
+            ma = self._ma
+            args = self._args = (
+                self._px, self._py, self._vx, self._vy, self._mo, self._logw, self._rs, self._fp,
+                ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta, ma.gamma, ma.delta_m, self._rho,
+                self._ph, self._vt, self._vp, self._lp, sc.ll, sc.w, sc.work, sc.idx, sc.tmp,
+                sc.table, sc.z, sc.u, self._st)
+            self._args_scratch = sc
+        self.n_particles = pf._pf_step(*args, n, dt)
         return self._st.tolist()
 
 

@@ -25,8 +25,8 @@ from .rng import _fill_normal, _fill_uniform
 FP_SIZE = 19
 
 (ST_X, ST_Y, ST_VX, ST_VY, ST_CXX, ST_CXY, ST_CYY, ST_CVXX, ST_CVYY, ST_ESS, ST_LL_BEST, ST_BETA,
- ST_N, ST_RESAMPLED, ST_BINS, ST_COST) = range(16)
-ST_SIZE = 16
+ ST_N, ST_RESAMPLED, ST_BINS, ST_COST, ST_SIGMA) = range(17)
+ST_SIZE = 17
 
 TEMPER_STEPS = 7
 """Bisection steps on log(beta): resolution (1/beta_min)**(2**-7), 7 % for beta_min = 1e-4 (the
@@ -214,6 +214,8 @@ def _normalise_and_moments(px, py, vx, vy, logw, ll, n, beta, w, st, fp):
     st[ST_ESS] = 1.0 / s2
     st[ST_LL_BEST] = best
     st[ST_BETA] = beta
+    # largest position sigma: square root of the covariance's larger eigenvalue
+    st[ST_SIGMA] = math.sqrt(max(0.5 * (cxx + cyy) + math.sqrt(0.25 * (cxx - cyy) ** 2 + cxy * cxy), 0.0))
     return True
 
 
@@ -396,13 +398,14 @@ def _misfit(x, y, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, v
 
 
 @njit(cache=True, nogil=True)
-def _pf_step(px, py, vx, vy, mo, logw, n, dt, rs, fp,
+def _pf_step(px, py, vx, vy, mo, logw, rs, fp,
              tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
-             ll, w, work, idx, tmp, table, z, u, st):
+             ll, w, work, idx, tmp, table, z, u, st, n, dt):
     """One blink: predict by dt (skipped when dt <= 0), weight with the tempered likelihood,
     moments into st, and when the ESS falls below ess_frac * n: resample, resize (KLD), roughen.
 
-    Returns the new particle count. rs (4,) uint64 generator state; draws, in this order: 2n
+    The per-blink scalars n (particles) and dt (s) come last, so a caller can keep the rest of
+    the arguments in one tuple. Returns the new particle count. rs (4,) uint64 generator state; draws, in this order: 2n
     normals and n uniforms (predict, only when dt > 0), 2 uniforms (resampler) and 8 n_new
     uniforms (roughening), only when resampling. z (>= 8 n_max) and u (>= n_max) are scratch.
     """

@@ -100,7 +100,8 @@ def step(px: np.ndarray, py: np.ndarray, vx: np.ndarray, vy: np.ndarray, mo: np.
          ants: np.ndarray, kwave: float, alpha: np.ndarray, beta: np.ndarray, gamma: np.ndarray,
          delta_m: np.ndarray, rho: np.ndarray, phase: np.ndarray, vt: np.ndarray, vp: np.ndarray,
          lp: np.ndarray, st: np.ndarray) -> int:
-    """numpy twin of :func:`.pf._pf_step` (arguments as there, minus the kernel's scratch arrays)."""
+    """numpy twin of :func:`.pf._pf_step`: the same quantities, without the kernel's scratch
+    arrays, and n, dt after the particle arrays."""
     st[pf.ST_RESAMPLED] = 0.0
     st[pf.ST_N] = n
     st[pf.ST_BINS] = 0.0
@@ -131,6 +132,8 @@ def step(px: np.ndarray, py: np.ndarray, vx: np.ndarray, vy: np.ndarray, mo: np.
     st[pf.ST_ESS] = 1.0 / (w @ w)
     st[pf.ST_LL_BEST] = ll.max()
     st[pf.ST_BETA] = b
+    st[pf.ST_SIGMA] = math.sqrt(max(np.linalg.eigvalsh(np.array([[st[pf.ST_CXX], st[pf.ST_CXY]],
+                                                                  [st[pf.ST_CXY], st[pf.ST_CYY]]]))[1], 0.0))
     kb = int(np.argmax(ll))
     st[pf.ST_COST] = pf._misfit(x[kb], y[kb], tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho,
                                 phase, vt, vp, lp)
