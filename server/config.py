@@ -20,7 +20,7 @@ The ``[array]``, ``[room]`` and ``[noise]`` tables are those of ``xrloc replay``
     pool_workers = 2
 
     [assembly]
-    timeout_s = 0.005              # a blink is complete when all receivers reported or this passed
+    timeout_s = 0.02               # a blink is complete when all receivers reported or this passed
 
     [mac]
     join = "open"                  # or "registered": only tags created through the API may join
@@ -50,9 +50,10 @@ DEFAULT_RECEIVER_BAUD = 921600
 """The EVB1000 firmware's USB CDC port; the rate is nominal on USB but a real UART bridge needs it."""
 DEFAULT_GATEWAY_BAUD = 115200
 """Typical USB-UART bridge rate of an SX1272 host board; the MAC traffic is a few hundred B/s."""
-DEFAULT_ASSEMBLY_TIMEOUT_S = 0.005
-"""All six reports of one blink arrive within ~1 ms over USB; 5 ms keeps a missing receiver cheap
-and still below the 10 ms blink period of a 100 Hz tag."""
+DEFAULT_ASSEMBLY_TIMEOUT_S = 0.02
+"""All six reports of one blink reach the host within ~2 ms over USB, but a busy host can leave a
+reader unscheduled for tens of ms. Only blinks that really miss a receiver wait this long (complete
+ones go out at once), so the wait is sized for a loaded host rather than for the wire."""
 MAX_POOL_WORKERS = 16
 """More filter threads than this only contend on a small machine; the GIL-free kernels scale to cores."""
 SECRET_KEYS = frozenset({"server.api_token"})

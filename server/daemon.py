@@ -36,6 +36,15 @@ TRUTH_PERIOD_S = 0.02
 """Truth is sampled at 50 Hz for the viewer: smoother than the eye needs, cheap beside 1000 fixes/s."""
 STATUS_PERIOD_S = 1.0
 """Status messages on the stream, for the viewer's panel."""
+ASSEMBLY_DEAD_AFTER = 1 << 30
+"""Never stop waiting for a receiver because it missed blinks of a tag. The assembler's shortcut
+(emit once the receivers still "alive" for the tag reported) turns one scheduling stall into a
+permanent loss: the straggler's next reports arrive after the early emission, count as late and
+never revive it. A receiver that really went away is excluded through its port supervisor
+(``receiver_lost``); a silent one costs a tag one assembly timeout per blink, nothing worse."""
+ASSEMBLY_YIELDS = 3
+"""Loop iterations between a blink's deadline and its expiry: one for the ports' readiness to be
+polled, one for their data_received, one for the pipeline's per-iteration assembly."""
 WEB_STOP_TIMEOUT_S = 3.0
 """uvicorn closes idle connections at once and tells WebSocket clients to go; this bounds a stuck one."""
 STARTUP_TIMEOUT_S = 10.0
@@ -200,7 +209,7 @@ class Daemon:
 
         self.pipeline = Pipeline(
             cfg.setup,
-            assembler=BlinkAssembler(cfg.setup.array.n, cfg.assembly_timeout_s),
+            assembler=BlinkAssembler(cfg.setup.array.n, cfg.assembly_timeout_s, dead_after=ASSEMBLY_DEAD_AFTER),
             decode_report=decode,
             filter_factory=self._make_filter,
             hub=self.hub,
@@ -307,6 +316,10 @@ class Daemon:
                 continue
             if deadline > now:
                 await asyncio.sleep((deadline - now) * 1e-9)
+            # Let the reports that are already waiting in the ports be read and assembled before
+            # calling anything a timeout: after a stall they arrive in the next loop iterations.
+            for _ in range(ASSEMBLY_YIELDS):
+                await asyncio.sleep(0)
             self.pipeline.expire()
 
     async def _truth_stream(self) -> None:

@@ -35,6 +35,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="how the emulated tags move (default walk)")
     parser.add_argument("--state-dir", help="keep the daemon's database here (default: a temporary folder)")
     parser.add_argument("--dispatch", choices=("inline", "pool"), help="where filter updates run")
+    parser.add_argument("--realistic", action="store_true",
+                        help="biased receivers and no calibration; then a calibration walkthrough through "
+                             "the REST API (docs/calibration.md)")
 
 
 def _check(args: argparse.Namespace) -> None:
@@ -72,8 +75,13 @@ async def demo(args: argparse.Namespace, on_ready=None) -> None:
     run_dir = tempfile.mkdtemp(prefix="xrloc-demo-")
     state_dir = args.state_dir or os.path.join(run_dir, "state")
     scenario = Scenario(n_tags=args.tags, rate_hz=args.rate, trajectory=args.trajectory, seed=args.seed)
+    room = held = None
+    if getattr(args, "realistic", False):
+        from .calibration_demo import realistic_room
+
+        room, held = realistic_room(scenario)
     emu = Emulator(EmulatorOptions(scenario=scenario, run_dir=run_dir, truth_port=None,
-                                   server_host=args.host, server_port=args.port, state_dir=state_dir))
+                                   server_host=args.host, server_port=args.port, state_dir=state_dir), room=room)
     truth = TruthCache()
     emu.truth.add_callback(truth.record)
     await emu.start()
@@ -88,6 +96,10 @@ async def demo(args: argparse.Namespace, on_ready=None) -> None:
             print(f"xrloc demo: {args.tags} emulated tags at {args.rate:g} Hz\n"
                   f"  viewer   {d.url}\n  API docs {d.url}docs\n  stream   {d.url.replace('http', 'ws')}v1/stream"
                   f"{token}\nCtrl-C to stop.", flush=True)
+            if held is not None:
+                from .calibration_demo import start_walkthrough
+
+                start_walkthrough(d, emu, held)
             if on_ready is not None:
                 on_ready(d, emu)
 

@@ -97,6 +97,9 @@ function handle(msg) {
     case "status":
       state.server = msg;
       break;
+    case "calibration":   // progress of a calibration session (docs/calibration.md)
+      if (msg.text) { $("banner").textContent = msg.text; $("banner").hidden = false; }
+      break;
   }
 }
 
