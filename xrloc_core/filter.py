@@ -1,12 +1,13 @@
 """The per-tag particle filter fusing TDoA and PDoA (design and tunables: docs/filter.md).
 
-One :class:`TagFilter` per tag. ``update(m)`` runs one blink: predict with a constant-velocity
-model whose acceleration noise is a calm / manoeuvre mixture, weight with the robust likelihood
-(tempered while the cloud is too coarse for it), resample systematically when the ESS drops, resize
-the cloud by KLD-sampling, roughen, and watch the fit of the best particle to detect a diverged
-filter and re-seed it. All heavy work runs in numba kernels with ``nogil=True``, so filters of
-different tags can run in a thread pool beside an asyncio loop; a filter itself is not thread-safe
-(one tag, one caller at a time). Every filter has its own ``numpy.random.Generator``.
+One :class:`TagFilter` per tag. ``update(m)`` runs one blink: predict with a jump-Markov motion
+model (constant velocity with a calm / manoeuvre mixture of acceleration noise, or standing
+still), weight with the robust likelihood (tempered while the cloud is too coarse for it), resample
+systematically when the ESS drops, resize the cloud by KLD-sampling, roughen, and watch the fit of
+the best particle to detect a diverged filter and re-seed it. All heavy work runs in numba kernels
+with ``nogil=True``, so filters of different tags can run in a thread pool beside an asyncio loop;
+a filter itself is not thread-safe (one tag, one caller at a time). Every filter owns its random
+generator state (xoshiro256**, seeded from ``seed``).
 """
 
 from __future__ import annotations
@@ -18,9 +19,9 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from .constants import C_M_S
 from .geometry import Setup
 from .kernels import pf
-from .constants import C_M_S
 from .kernels.likelihood import _pack
 from .kernels.rng import _fill_normal, _fill_uniform, seed_state
 from .likelihood import LikelihoodParams, model_arrays, pack_lp
