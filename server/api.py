@@ -240,6 +240,14 @@ def create_app(daemon: "Daemon") -> FastAPI:
                 t.cancel()
             await asyncio.gather(sender, receiver, return_exceptions=True)
 
+    try:
+        from .calibration_api import calibration_router
+    except ImportError as exc:
+        if exc.name != "server.calibration_api":
+            raise
+    else:
+        app.include_router(calibration_router(daemon, Auth))
+
     if os.path.isdir(STATIC_DIR):
         app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 

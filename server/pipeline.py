@@ -89,6 +89,9 @@ class Pipeline:
         self.tag_name = tag_name
         self.observe = observe
         self.tags: dict[str, TagLive] = {}
+        self.taps: list[Callable[[str, Measurement], None]] = []
+        """Called with (tag, measurement) for every named blink before it is localized (the
+        calibration capture listens here); a failing tap is counted and logged, never fatal."""
         self._pool = ThreadPoolExecutor(pool_workers, thread_name_prefix="xrloc-filter") \
             if dispatch == "pool" else None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -107,6 +110,7 @@ class Pipeline:
         self.c_no_fix = m.counter("xrloc_filter_no_fix_total")
         self.c_filter_errors = m.counter("xrloc_filter_errors_total")
         self.c_dropped = m.counter("xrloc_blinks_dropped_busy_total")
+        self.c_tap_errors = m.counter("xrloc_tap_errors_total")
         self.s_filter = m.summary("xrloc_filter_update_seconds")
         self.s_pipeline = m.summary("xrloc_read_to_publish_seconds")
         m.describe("xrloc_reports_total", "Receiver reports decoded, per receiver")
@@ -211,6 +215,12 @@ class Pipeline:
         if tag is None:
             self.c_unknown.inc()
             return
+        for tap in self.taps:
+            try:
+                tap(tag, m)
+            except Exception as exc:
+                self.c_tap_errors.inc()
+                self._warn("tap", "measurement tap %r failed: %s", tap, exc, exc_info=exc)
         live = self.tags.get(tag)
         if live is None:
             live = self.tags[tag] = TagLive(tag, self.filter_factory(tag))
