@@ -24,6 +24,9 @@ demo: $(STAMP)
 	$(BIN)/xrloc demo
 
 test: $(STAMP)
+	@command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1 || { \
+	  echo "headless Chromium missing (viewer tests): installing Debian's chromium"; \
+	  apt-get update -qq && apt-get install -y -qq chromium; }
 	$(BIN)/python -m pytest -q
 
 clean:
