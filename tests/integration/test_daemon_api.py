@@ -6,6 +6,10 @@ the full system on the emulator, with the MAC, is exercised in test_daemon_e2e.p
 
 import asyncio
 import json
+import signal
+import socket
+import subprocess
+import sys
 
 import httpx
 import numpy as np
@@ -14,7 +18,7 @@ import websockets
 
 from server.daemon import Daemon
 from tests.conftest import daemon_config
-from xrloc_core.geometry import paper_setup
+from xrloc_core.geometry import paper_setup, setup_to_toml
 from xrloc_core.sim.blinks import simulate_blinks
 
 TOKEN = "t0ken-for-tests"
@@ -221,3 +225,40 @@ async def test_garbage_and_bad_crc_are_counted_and_skipped(daemon, feeding, pty_
     assert st["receivers"][0]["state"] == "open"
     assert 'xrloc_port_min_crc_errors{port="rx0"}' in text
     assert "# TYPE xrloc_fixes_total counter" in text
+
+
+def test_serve_refuses_a_bad_config_naming_the_key(tmp_path):
+    bad = tmp_path / "xrloc.toml"
+    bad.write_text(setup_to_toml(SETUP) + "".join(f'[[receivers]]\nport = "/dev/x{i}"\n' for i in range(6))
+                   + '[server]\nport = "eighty"\n', encoding="utf-8")
+    r = subprocess.run([sys.executable, "-m", "server.cli", "serve", "--config", str(bad)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert f"{bad}: server.port: expected an integer" in r.stderr
+
+
+async def test_serve_runs_and_stops_cleanly_on_sigterm(pty_receivers, tmp_path):
+    cfg = tmp_path / "xrloc.toml"
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cfg.write_text(setup_to_toml(SETUP) + "".join(f'[[receivers]]\nport = "{p}"\n' for p in pty_receivers.paths)
+                   + f'[server]\nport = {port}\nstate_dir = "{tmp_path / "state"}"\n', encoding="utf-8")
+    proc = await asyncio.create_subprocess_exec(sys.executable, "-m", "server.cli", "serve", "--config", str(cfg),
+                                                stderr=asyncio.subprocess.PIPE)
+    try:
+        async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=2.0) as c:
+            for _ in range(300):
+                try:
+                    st = (await c.get("/v1/status")).json()
+                    break
+                except httpx.TransportError:
+                    await asyncio.sleep(0.1)
+            assert st["receivers_open"] == 6
+        proc.send_signal(signal.SIGTERM)
+        rc = await asyncio.wait_for(proc.wait(), 15)
+        assert rc == 0, (await proc.stderr.read()).decode()
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
