@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import gc
 import logging
 import math
 import os
@@ -121,6 +122,10 @@ class Daemon:
         if self.truth is not None:
             self.tasks.spawn("truth-stream", self._truth_stream())
         await self._start_web()
+        # Everything built so far (web stack, numba, tables) lives as long as the daemon: keep it out
+        # of the collector's full scans, which would otherwise stall the loop for tens of ms.
+        gc.collect()
+        gc.freeze()
 
     async def stop(self) -> None:
         """Stop in reverse order; safe to call twice or after a failed start."""

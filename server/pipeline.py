@@ -95,9 +95,7 @@ class Pipeline:
         self._pool = ThreadPoolExecutor(pool_workers, thread_name_prefix="xrloc-filter") \
             if dispatch == "pool" else None
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._batch: list[tuple[int, Any, int]] = []
-        self._flush_scheduled = False
-        self._batch_read_ns = 0
+        self._read_ns = 0  # read time of the report being assembled, 0 outside frame_received
         self._warn = LogOnce(log)
         # clock: perf_counter_ns for latencies, its offset to the Unix epoch for t_us
         self._epoch_offset_ns = time.time_ns() - time.perf_counter_ns()
@@ -135,12 +133,7 @@ class Pipeline:
     # -- ingest ------------------------------------------------------------------------------------
 
     def frame_received(self, rx: int, frame: Any, read_ns: int) -> None:
-        """A MIN frame from receiver ``rx`` (0-based, array order), read at ``read_ns``.
-
-        Reports are assembled once per event-loop iteration, after every port that was readable in
-        it has been read: a blink's six reports that waited in six kernel buffers together are then
-        assembled together, even if reading the first ports took a while.
-        """
+        """A MIN frame from receiver ``rx`` (0-based, array order), read at ``read_ns``."""
         try:
             report = self.decode_report(frame)
         except Exception as exc:
@@ -150,37 +143,20 @@ class Pipeline:
         if report is None:
             return
         self.c_reports[rx].inc()
-        if self._loop is None:  # not started (offline use): assemble at once
-            self._assemble([(rx, report, read_ns)])
-            return
-        self._batch.append((rx, report, read_ns))
-        if not self._flush_scheduled:
-            self._flush_scheduled = True
-            self._loop.call_soon(self._flush)
-
-    def _flush(self) -> None:
-        self._flush_scheduled = False
-        batch, self._batch = self._batch, []
-        self._assemble(batch)
-
-    def _assemble(self, batch: list[tuple[int, Any, int]]) -> None:
-        # The batch was read within one loop iteration: its first read time stands for all of it.
         # If the loop stalled past a blink's deadline, these bytes may well have been waiting in the
         # kernel since before it; they are assembled as of just before that deadline, so that data
-        # never loses a race against its own late reading. Only the timer declares timeouts.
-        now_s = batch[0][2] * 1e-9
+        # never loses a race against its own late reading. Only the timer declares timeouts, after
+        # letting the ports be read (Daemon._assembly_timer).
+        now_s = read_ns * 1e-9
         deadline = self.assembler.next_deadline()
         if deadline is not None and deadline <= now_s:
             now_s = deadline - 1e-9
-        # a blink completed here had its last report in this batch: the batch's last read bounds
-        # it (conservatively) for the latency figures
-        self._batch_read_ns = batch[-1][2]
+        self._read_ns = read_ns
         try:
-            for rx, report, _ in batch:
-                for m in self.assembler.add(rx, report, now_s):
-                    self._assembled(m)
+            for m in self.assembler.add(rx, report, now_s):
+                self._assembled(m)
         finally:
-            self._batch_read_ns = 0
+            self._read_ns = 0
 
     def expire(self, now_ns: int | None = None) -> None:
         """Flush blinks whose assembly timed out (called by the daemon's timer task, which first lets
@@ -200,7 +176,7 @@ class Pipeline:
     def _assembled(self, m: Measurement) -> None:
         # the assembler ran on our perf_counter clock: arrival_s is the last report's read time
         self.c_blinks.inc()
-        read_ns = self._batch_read_ns or int(m.extra["arrival_s"] * 1e9)
+        read_ns = self._read_ns or int(m.extra["arrival_s"] * 1e9)
         first_us = self.server_time_us(int(m.extra["first_arrival_s"] * 1e9))
         if self.observe is not None:
             try:

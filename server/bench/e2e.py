@@ -120,26 +120,35 @@ async def _raw_pty_us(n: int = 2000, rate_hz: float = 1000.0) -> tuple[float, fl
 
 
 class _Recorder:
-    """When the emulator wrote each report: (address, seq mod 256) -> perf_counter ns of every write.
+    """When the emulator wrote each report: (EUI, seq mod 256) -> perf_counter ns of every write.
 
-    The sequence byte wraps every 2.56 s at 100 Hz, so a fix is matched to the last write of its
-    (address, seq) before the fix arrived, which is its blink's last report.
+    Reports carry only the tag's one-byte address, which the MAC may reassign; the emulator's truth
+    record of each blink (published before its reports leave) names the EUI behind an address. The
+    sequence byte wraps every 2.56 s at 100 Hz, so a fix is matched to the last write of its
+    (EUI, seq) before the fix arrived, which is its blink's last report.
     """
 
     def __init__(self, emu: Any) -> None:
-        self.written: dict[tuple[int, int], list[int]] = {}
+        self.written: dict[tuple[str, int], list[int]] = {}
+        self._eui: dict[tuple[int, int], str] = {}
+        emu.truth.add_callback(self._truth)
         original = emu._report
 
         def report(out: Any, now: float) -> None:
             original(out, now)
-            key = (out.report.address, out.report.seq & 0xFF)
-            self.written.setdefault(key, []).append(time.perf_counter_ns())
+            r = out.report
+            eui = self._eui.get((r.address, r.seq & 0xFF))
+            if eui is not None:
+                self.written.setdefault((eui, r.seq & 0xFF), []).append(time.perf_counter_ns())
 
         emu._report = report
 
-    def last_write_before(self, address: int, seq: int, t_ns: int) -> int | None:
+    def _truth(self, t: Any) -> None:
+        self._eui[(t.address, t.seq & 0xFF)] = f"{t.eui:016x}"
+
+    def last_write_before(self, eui: str, seq: int, t_ns: int) -> int | None:
         best = None
-        for w in self.written.get((address, seq & 0xFF), ()):
+        for w in self.written.get((eui, seq & 0xFF), ()):
             if w <= t_ns:
                 best = w
             else:
@@ -152,7 +161,7 @@ class _Recorder:
 def _client_process(url: str, n_clients: int, seconds: float, conn: Any) -> None:
     """Runs in its own process, so that JSON parsing on the client side neither slows the emulator
     nor is slowed by it: ``n_clients`` WebSocket clients for ``seconds``; sends back, per client,
-    ``(receive perf ns, tag, seq)`` of every location message."""
+    ``(receive perf ns, tag, seq, server latency us)`` of every location message."""
     import websockets
 
     async def one(out: list) -> None:
@@ -168,7 +177,7 @@ def _client_process(url: str, n_clients: int, seconds: float, conn: Any) -> None
                 doc = json.loads(text)
                 for m in doc if isinstance(doc, list) else [doc]:
                     if m.get("type") == "location":
-                        out.append((now, m["tag"], m["seq"]))
+                        out.append((now, m["tag"], m["seq"], m["latency_us"]))
 
     async def main() -> list:
         outs: list[list] = [[] for _ in range(n_clients)]
@@ -212,8 +221,6 @@ async def _one(dispatch: str, args: argparse.Namespace) -> dict[str, Any]:
                         raise RuntimeError("daemon did not start")
                     await asyncio.sleep(0.2)
                 await asyncio.sleep(WARMUP_S)
-                tags = (await http.get("/v1/tags")).json()
-                short = {t["id"]: t["slot"]["short_id"] for t in tags if t["slot"]}
                 ctx = multiprocessing.get_context("spawn")
                 parent, child = ctx.Pipe(duplex=False)
                 clients = ctx.Process(target=_client_process, daemon=True,
@@ -239,25 +246,29 @@ async def _one(dispatch: str, args: argparse.Namespace) -> dict[str, Any]:
             proc.stderr.close()
             await emu.stop()
     lat: list[float] = []
+    outside: list[float] = []
     fixes = 0
     unmatched = 0
     for g in got:
-        for recv_ns, tag, seq in g:
+        for recv_ns, tag, seq, server_us in g:
             if not t0_ns <= recv_ns < t1_ns:
                 continue
             fixes += 1
-            w = rec.last_write_before(short.get(tag, -1), seq, recv_ns)
+            w = rec.last_write_before(tag, seq, recv_ns)
             if w is None:
                 unmatched += 1
                 continue
             lat.append((recv_ns - w) / 1e3)
+            outside.append((recv_ns - w) / 1e3 - server_us)
     p50, p99 = _quantiles(lat)
+    o50, o99 = _quantiles(outside)
     wall = w1 - w0
     return {
         "dispatch": dispatch, "e2e_latency_us_p50": round(p50, 1), "e2e_latency_us_p99": round(p99, 1),
         "cpu_pct": round(100.0 * (cpu1 - cpu0) / wall, 1), "rss_mb": round(rss, 1),
         "fixes_per_s": round(fixes / wall / max(args.clients, 1), 1),
         "matched": len(lat), "unmatched": unmatched,
+        "outside_daemon_us_p50": round(o50, 1), "outside_daemon_us_p99": round(o99, 1),
         "server_latency_us_p50": status["pipeline"]["read_to_publish_us_p50"],
         "server_latency_us_p99": status["pipeline"]["read_to_publish_us_p99"],
         "loop_lag_ms_p99": status["event_loop_lag_ms"]["p99"],
@@ -296,6 +307,7 @@ def run(args: argparse.Namespace) -> int:
     rows = [("", res["dispatch"] + " (reported)", alt["dispatch"] + " (baseline)")]
     for key, unit in (("e2e_latency_us_p50", "us"), ("e2e_latency_us_p99", "us"),
                       ("server_latency_us_p50", "us"), ("server_latency_us_p99", "us"),
+                      ("outside_daemon_us_p50", "us"), ("outside_daemon_us_p99", "us"),
                       ("loop_lag_ms_p99", "ms"), ("cpu_pct", "%"), ("rss_mb", "MB"), ("fixes_per_s", "/s"),
                       ("matched", ""), ("unmatched", "")):
         rows.append((f"{key} ({unit})" if unit else key, str(res["detail"][key]), str(alt[key])))
