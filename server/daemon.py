@@ -580,10 +580,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dispatch", choices=("inline", "pool"), help="override server.dispatch")
 
 
-async def run_until_signalled(daemon: Daemon, on_ready: Callable[[Daemon], None] | None = None) -> None:
-    """Start ``daemon``, wait for SIGINT/SIGTERM (or a crashed web server), stop it."""
+async def run_until_signalled(daemon: Daemon, on_ready: Callable[[Daemon], None] | None = None,
+                              stop: asyncio.Event | None = None) -> None:
+    """Start ``daemon``, wait for SIGINT/SIGTERM, ``stop`` (when given) or a crashed web server; stop it."""
     loop = asyncio.get_running_loop()
-    stop = asyncio.Event()
+    stop = asyncio.Event() if stop is None else stop
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     try:

@@ -65,7 +65,8 @@ class TruthCache:
         return list(self.latest.items())
 
 
-async def demo(args: argparse.Namespace, on_ready=None) -> None:
+async def demo(args: argparse.Namespace, on_ready=None, stop: asyncio.Event | None = None) -> None:
+    """Run the demo until SIGINT/SIGTERM (or ``stop``); ``on_ready(daemon, emulator)`` once serving."""
     from xrloc_core.sim.scenario import Scenario
 
     from .config import TOKEN_ENV, load_config
@@ -103,7 +104,7 @@ async def demo(args: argparse.Namespace, on_ready=None) -> None:
             if on_ready is not None:
                 on_ready(d, emu)
 
-        await run_until_signalled(daemon, ready)
+        await run_until_signalled(daemon, ready, stop)
     finally:
         await emu.stop()
         if not args.state_dir:

@@ -114,3 +114,28 @@ async def test_viewer_draws_live_tags(pty_receivers, tmp_path, browser):
     finally:
         feeder.cancel()
         await d.stop()
+
+
+async def test_demo_viewer_shows_tags_and_truth(tmp_path, browser):
+    import argparse
+
+    from server import demo
+
+    args = argparse.Namespace(tags=3, rate=50.0, host="127.0.0.1", port=0, seed=4, trajectory="walk",
+                              state_dir=str(tmp_path / "state"), dispatch=None, realistic=False)
+    ready: asyncio.Future = asyncio.get_running_loop().create_future()
+    stop = asyncio.Event()
+    run = asyncio.create_task(demo.demo(args, on_ready=lambda d, emu: ready.set_result(d), stop=stop))
+    try:
+        d = await asyncio.wait_for(asyncio.shield(ready), 60)
+        await browser.open(d.url)
+        await browser.wait_for(f"{counter('stat-truth')} > 50", timeout_s=40)  # tags join over LoRa first
+        await browser.wait_for(f"{counter('stat-drawn')} === 3", timeout_s=30)
+        errs = await browser.wait_for(
+            "(() => { const e = [...document.querySelectorAll('#tags tbody tr td:last-child')]"
+            ".map(td => td.textContent).filter(t => t.endsWith(' cm')); return e.length === 3 ? e : null; })()",
+            timeout_s=20)
+        assert all(float(e.split()[0]) < 50 for e in errs), errs  # the panel compares fixes with the truth
+    finally:
+        stop.set()
+        await asyncio.wait_for(run, 30)
