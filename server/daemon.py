@@ -467,8 +467,8 @@ class Daemon:
 
         if eui not in self._tags:
             raise ApiError(404, "not_found", f"no tag {eui}")
-        if self.mac is not None and eui in self._assign:
-            self.mac.remove_tag(eui)
+        if self.mac is not None:
+            self.mac.remove_tag(eui)  # a no-op for a tag the MAC does not know
         await self._db(self.store.delete_tag, eui)
         self._tags.pop(eui, None)
         self._assign.pop(eui, None)
@@ -545,6 +545,10 @@ class Daemon:
         extra.append(("xrloc_tags_assigned", {}, len(self._assign)))
         if self.pipeline is not None:
             extra.append(("xrloc_filters", {}, len(self.pipeline.tags)))
+            for k, v in self.pipeline.assembler.stats.as_dict().items():
+                extra.append((f"xrloc_assembly_{k}", {}, v))
+        lag = self.lag.summary
+        extra.append(("xrloc_event_loop_lag_max_seconds", {}, 0.0 if lag.count == 0 else lag.max()))
         if self.mac is not None:
             for k, v in _safe(self.mac.status).items():
                 if isinstance(v, (int, float)) and not isinstance(v, bool):
