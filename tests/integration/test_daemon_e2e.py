@@ -213,3 +213,30 @@ async def test_registered_join_policy(tmp_path):
     finally:
         await d.stop()
         await emu.stop()
+
+
+async def test_rate_change_reslots_and_delete_frees_the_slot(tmp_path):
+    emu = await start_emulator(tmp_path, n_tags=2, rate_hz=50.0, trajectory="static", seed=10)
+    d = Daemon(load_config(emu.config_path, env={}), seed=3)
+    a, b = (f"{t.eui:016x}" for t in emu.room.tags)
+    try:
+        await d.start()
+        await wait_for(lambda: tracking(d, 2), TRACK_TIMEOUT_S, "2 tags joined and tracking")
+        async with httpx.AsyncClient(base_url=d.url) as c:
+            r = await c.patch(f"/v1/tags/{a}", json={"rate_hz": 25})
+            assert r.status_code == 200, r.text
+            assert r.json()["slot"]["period_slots"] == 40 and r.json()["rate_hz"] == 25
+            # the tag follows its new slot over the air: its fix rate halves
+            await asyncio.sleep(2.0)
+            n0 = d.pipeline.tags[a].fixes
+            await asyncio.sleep(2.0)
+            rate = (d.pipeline.tags[a].fixes - n0) / 2.0
+            assert 20 <= rate <= 30, rate
+            leaves = d.mac.status()["counters"]["leaves_sent"]
+            assert (await c.delete(f"/v1/tags/{b}")).status_code == 204
+            assert b not in d.mac.status()["tags"]  # its slots and short id are free at once
+            assert d.mac.status()["counters"]["leaves_sent"] == leaves + 1  # and it was told to leave
+            assert (await c.get(f"/v1/tags/{b}")).status_code == 404
+    finally:
+        await d.stop()
+        await emu.stop()
