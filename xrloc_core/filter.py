@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import math
 import threading
-from collections import deque
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -23,9 +22,10 @@ from .constants import C_M_S
 from .geometry import Setup
 from .kernels import pf
 from .kernels.likelihood import _pack
+from .kernels.pf import _pf_update
 from .kernels.rng import _fill_normal, _fill_uniform, seed_state
-from .likelihood import LikelihoodParams, model_arrays, pack_lp
-from .measurement import Fix, Measurement
+from .likelihood import LikelihoodParams, ModelArrays, model_arrays, pack_lp
+from .measurement import STATES, Fix, Measurement
 from .model import HardwareBias
 
 
@@ -138,44 +138,23 @@ class TagFilter:
         room = setup.room
         self._n_init = max(int(math.ceil(p.init_density_per_m2 * room.area_m2)), p.n_min)
         self._n_max = max(p.n_max or self._n_init, self._n_init, p.n_min)
-        self._fp = np.zeros(pf.FP_SIZE)
-        fp = self._fp
-        fp[pf.FP_SIGMA_A] = p.sigma_accel_m_s2
-        fp[pf.FP_SIGMA_A_MAN] = p.sigma_accel_manoeuvre_m_s2
-        fp[pf.FP_P_MAN] = p.manoeuvre_prob
-        fp[pf.FP_V_MAX] = p.v_max_m_s
-        fp[pf.FP_XMIN] = room.min[0] - p.room_margin_m
-        fp[pf.FP_XMAX] = room.max[0] + p.room_margin_m
-        fp[pf.FP_YMIN] = room.min[1] - p.room_margin_m
-        fp[pf.FP_YMAX] = room.max[1] + p.room_margin_m
-        fp[pf.FP_ESS_FRAC] = p.ess_threshold
-        fp[pf.FP_TEMPER_FRAC] = p.temper_ess
-        fp[pf.FP_KLD_BIN] = p.kld_bin_m
-        fp[pf.FP_KLD_EPS] = p.kld_epsilon
-        fp[pf.FP_KLD_Z] = p.kld_z
-        fp[pf.FP_N_MIN] = p.n_min
-        fp[pf.FP_ROUGH] = p.roughening
-        fp[pf.FP_BETA_MIN] = p.temper_beta_min
-        fp[pf.FP_P_STOP] = p.stop_prob
-        fp[pf.FP_P_START] = p.start_prob
+        self._tag_z = setup.room.tag_z
         self._lp = pack_lp(setup, p.likelihood)
         self._ma = model_arrays(setup, bias)
+        self._fp = _pack_fp(p, setup, self._ma, self._n_max)
         r = self._nr = self._ma.n
         self._cap = 0
         self._args: tuple | None = None
         self._args_scratch: _Scratch | None = None
+        self._uargs: tuple | None = None
+        self._uargs_scratch: _Scratch | None = None
+        # between blinks: the results st, the counters and the divergence windows in one array,
+        # so that the fused kernel keeps them without a Python attribute per blink
+        self._bk = np.zeros(pf.bk_size(self._fp))
+        self._st = self._bk[:pf.ST_SIZE]
         self._reserve(max(4 * p.n_min, 64))
-        self._rho = np.zeros(r)
-        self._ph = np.zeros(r)
-        self._vt = np.zeros(r)
-        self._vp = np.zeros(r)
-        # misfit windows as 0/1 flags (above the threshold) with running sums: the median of a
-        # window exceeds the threshold exactly when more than half of its flags are set
-        self._slow: deque[int] = deque(maxlen=self.params.divergence_blinks)
-        self._fast: deque[int] = deque(maxlen=self.params.divergence_fast_blinks)
-        self._n_slow = 0
-        self._n_fast = 0
-        self._st = np.zeros(pf.ST_SIZE)
+        self._blink = np.zeros((4, r))
+        self._rho, self._ph, self._vt, self._vp = self._blink
         self.reset()
 
     # -- public --------------------------------------------------------------------------------
@@ -183,10 +162,10 @@ class TagFilter:
     def reset(self) -> None:
         """Forget the tag: the next blink starts from the uniform cloud; the RNG restarts from the seed."""
         self._rs = seed_state(self._seed)
-        self._args = None
+        self._args = self._uargs = None
         self.n_particles = 0
         self.state = "converging"
-        self._t_last: float | None = None
+        self._t_last = None
         self._clear_windows()
         self._since_seed = 0
         self._loose = 0
@@ -197,83 +176,53 @@ class TagFilter:
     def set_bias(self, bias: HardwareBias) -> None:
         """Use a new hardware bias from the next blink on (the cloud is kept)."""
         self._ma = model_arrays(self.setup, bias)
-        self._args = None
+        self._args = self._uargs = None
 
     @property
     def last_cost(self) -> float:
         """The last blink's misfit: -2 log L per degree of freedom of the best particle, without
         its worst receiver (about 0.75 on the truth)."""
-        return self._cost
+        return float(self._bk[pf.BK_COST])
+
+    @property
+    def n_particles(self) -> int:
+        return int(self._bk[pf.BK_N])
+
+    @n_particles.setter
+    def n_particles(self, n: int) -> None:
+        self._bk[pf.BK_N] = n
+
+    @property
+    def state(self) -> str:
+        return STATES[int(self._bk[pf.BK_STATE])]
+
+    @state.setter
+    def state(self, s: str) -> None:
+        self._bk[pf.BK_STATE] = STATES.index(s)
 
     def update(self, m: Measurement) -> Fix | None:
         """Fuse one blink; None when fewer than ``min_receivers`` receivers saw it (predict only).
 
         Raises ValueError for arrays of the wrong size or infinite values (the filter is untouched).
         """
-        r = self._nr
-        toa = m.toa if m.toa.dtype == np.float64 else np.asarray(m.toa, dtype=np.float64)
-        phase = m.phase if m.phase.dtype == np.float64 else np.asarray(m.phase, dtype=np.float64)
-        if toa.shape != (r,) or phase.shape != (r,):
-            raise ValueError(f"toa and phase must have shape ({r},), got {toa.shape} and {phase.shape}")
-        t = float(m.t)
-        if not math.isfinite(t):
-            raise ValueError(f"measurement time must be finite, got {m.t!r}")
-        nt, npp = _pack(toa, phase, C_M_S, self._rho, self._ph, self._vt, self._vp)
-        if nt < 0:
-            raise ValueError("toa and phase must be finite or NaN (missed)")
-        p = self.params
-        usable = max(nt, npp) >= p.min_receivers
-        if self.n_particles == 0 or self._t_last is None:
-            if not usable:
-                return None
-            self._seed_cloud()
-            self._t_last = t
-            dt = 0.0
-        else:
-            dt = t - self._t_last
-            if dt > p.gap_reseed_s or dt < -p.late_tolerance_s:
-                self._seed_cloud()  # long silence, or the tag's time base was reset
-                self._t_last = t
-                dt = 0.0
-            elif dt < 0.0:
-                dt = 0.0  # a late blink is fused as if simultaneous; time never runs backwards
-            else:
-                self._t_last = t
-        if not usable:
-            self._predict_only(dt)
-            return None
-        if dt > p.gap_grow_after_s:
-            self._grow_for_gap(dt)
-        st = self._step(dt)
-        self._since_seed += 1
-        self._cost = st[pf.ST_COST]
-        sig = st[pf.ST_SIGMA]
-        if sig < p.track_sigma_m:
-            self._push(self._cost)
-            self._loose = 0
-        else:
-            self._clear_windows()
-            self._loose += 1
-        slow, fast = self._slow, self._fast
-        diverged = ((len(slow) == slow.maxlen and 2 * self._n_slow > slow.maxlen)
-                    or (len(fast) == fast.maxlen and 2 * self._n_fast > fast.maxlen))
-        stuck = self._loose > p.converge_max_blinks
-        if diverged or stuck:
-            self._seed_cloud(keep=diverged)
-            self._lost = True
-            self.reseeds += 1
-            st = self._step(0.0)
-            self._since_seed = 1
-            self._loose = 0
-            sig = st[pf.ST_SIGMA]
-        if sig < p.track_sigma_m and self._since_seed >= p.track_after_blinks:
-            self.state = "tracking"
-            self._lost = False
-        else:
-            self.state = "lost" if self._lost else "converging"
-        return Fix(self.tag or m.tag, m.seq, t, st[pf.ST_X], st[pf.ST_Y], self.setup.room.tag_z,
-                   st[pf.ST_VX], st[pf.ST_VY], ((st[pf.ST_CXX], st[pf.ST_CXY]),
-                                                (st[pf.ST_CXY], st[pf.ST_CYY])), self.state)
+        # a plain blink of a running filter is one kernel call; everything else (and any input
+        # the kernel's single signature does not take) goes through the general path
+        sc = getattr(_local, "scratch", None)
+        args = self._uargs
+        if args is None or self._uargs_scratch is not sc:
+            args = self._update_args(sc)
+        try:
+            t = float(m.t)
+            r = _pf_update(m.toa, m.phase, t, *args)
+        except TypeError:
+            return self._update_general(m)
+        code = r[0]
+        if code < 0:
+            return self._update_general(m)
+        if code >= pf.UPDATE_RESEED:
+            return self._reseed(m, t, code == pf.UPDATE_RESEED_KEEP)
+        return Fix(self.tag or m.tag, m.seq, t, r[1], r[2], self._tag_z, r[3], r[4],
+                   ((r[5], r[6]), (r[6], r[7])), STATES[code])
 
     def particles(self) -> tuple[np.ndarray, np.ndarray]:
         """Copies of the cloud: states (n, 4) [x, y, vx, vy] and normalised weights (n,)."""
@@ -297,7 +246,134 @@ class TagFilter:
         self._since_seed = 0
         self.state = "converging"
 
+    # -- bookkeeping kept in self._bk ----------------------------------------------------------
+
+    @property
+    def _t_last(self) -> float | None:
+        t = float(self._bk[pf.BK_T_LAST])
+        return None if math.isnan(t) else t
+
+    @_t_last.setter
+    def _t_last(self, t: float | None) -> None:
+        self._bk[pf.BK_T_LAST] = math.nan if t is None else t
+
+    @property
+    def _since_seed(self) -> int:
+        return int(self._bk[pf.BK_SINCE_SEED])
+
+    @_since_seed.setter
+    def _since_seed(self, k: int) -> None:
+        self._bk[pf.BK_SINCE_SEED] = k
+
+    @property
+    def _loose(self) -> int:
+        return int(self._bk[pf.BK_LOOSE])
+
+    @_loose.setter
+    def _loose(self, k: int) -> None:
+        self._bk[pf.BK_LOOSE] = k
+
+    @property
+    def _lost(self) -> bool:
+        return bool(self._bk[pf.BK_LOST])
+
+    @_lost.setter
+    def _lost(self, lost: bool) -> None:
+        self._bk[pf.BK_LOST] = 1.0 if lost else 0.0
+
+    @property
+    def _cost(self) -> float:
+        return float(self._bk[pf.BK_COST])
+
+    @_cost.setter
+    def _cost(self, c: float) -> None:
+        self._bk[pf.BK_COST] = c
+
     # -- internals -----------------------------------------------------------------------------
+
+    def _update_args(self, sc: _Scratch | None) -> tuple:
+        """The arguments of :func:`pf._pf_update` after (toa, phase, t), for scratch sc."""
+        if sc is None:
+            sc = _scratch(self._nr, self._cap)
+        ma = self._ma
+        self._uargs = (self._state, self._rs, self._fp, ma.ants, ma.alpha, ma.beta, ma.gamma,
+                       ma.delta_m, self._lp, self._blink, self._bk, sc.f, sc.i)
+        self._uargs_scratch = sc
+        return self._uargs
+
+    def _update_general(self, m: Measurement) -> Fix | None:
+        """:meth:`update` for every case: checks, first blink, gaps, predict-only, resizing."""
+        r = self._nr
+        toa = m.toa if m.toa.dtype == np.float64 else np.asarray(m.toa, dtype=np.float64)
+        phase = m.phase if m.phase.dtype == np.float64 else np.asarray(m.phase, dtype=np.float64)
+        if toa.shape != (r,) or phase.shape != (r,):
+            raise ValueError(f"toa and phase must have shape ({r},), got {toa.shape} and {phase.shape}")
+        t = float(m.t)
+        if not math.isfinite(t):
+            raise ValueError(f"measurement time must be finite, got {m.t!r}")
+        nt, npp = _pack(toa, phase, C_M_S, self._rho, self._ph, self._vt, self._vp)
+        if nt < 0:
+            raise ValueError("toa and phase must be finite or NaN (missed)")
+        p = self.params
+        usable = max(nt, npp) >= p.min_receivers
+        t_last = self._t_last
+        if self.n_particles == 0 or t_last is None:
+            if not usable:
+                return None
+            self._seed_cloud()
+            self._t_last = t
+            dt = 0.0
+        else:
+            dt = t - t_last
+            if dt > p.gap_reseed_s or dt < -p.late_tolerance_s:
+                self._seed_cloud()  # long silence, or the tag's time base was reset
+                self._t_last = t
+                dt = 0.0
+            elif dt < 0.0:
+                dt = 0.0  # a late blink is fused as if simultaneous; time never runs backwards
+            else:
+                self._t_last = t
+        if not usable:
+            self._predict_only(dt)
+            return None
+        if dt > p.gap_grow_after_s:
+            self._grow_for_gap(dt)
+        st = self._step(dt)
+        self._since_seed += 1
+        self._cost = st[pf.ST_COST]
+        sig = st[pf.ST_SIGMA]
+        if sig < p.track_sigma_m:
+            pf._push_windows(self._bk, self._fp, st[pf.ST_COST])
+            self._loose = 0
+        else:
+            self._clear_windows()
+            self._loose += 1
+        diverged = pf._diverged(self._bk, self._fp)
+        if diverged or self._loose > p.converge_max_blinks:
+            return self._reseed(m, t, diverged)
+        return self._fix(m, t, st, sig)
+
+    def _reseed(self, m: Measurement, t: float, keep: bool) -> Fix:
+        """The blink showed a diverged (``keep``: keep the old cloud beside the new) or stuck
+        filter: re-seed and fuse the same blink again."""
+        self._seed_cloud(keep=keep)
+        self._lost = True
+        self.reseeds += 1
+        st = self._step(0.0)
+        self._since_seed = 1
+        self._loose = 0
+        return self._fix(m, t, st, st[pf.ST_SIGMA])
+
+    def _fix(self, m: Measurement, t: float, st: list[float], sig: float) -> Fix:
+        p = self.params
+        if sig < p.track_sigma_m and self._since_seed >= p.track_after_blinks:
+            self.state = "tracking"
+            self._lost = False
+        else:
+            self.state = "lost" if self._lost else "converging"
+        return Fix(self.tag or m.tag, m.seq, t, st[pf.ST_X], st[pf.ST_Y], self._tag_z,
+                   st[pf.ST_VX], st[pf.ST_VY], ((st[pf.ST_CXX], st[pf.ST_CXY]),
+                                                (st[pf.ST_CXY], st[pf.ST_CYY])), self.state)
 
     def _reserve(self, cap: int) -> None:
         """Resize the state arrays to capacity ``cap`` (>= n_particles), keeping the particles.
@@ -314,7 +390,7 @@ class TagFilter:
         self._state = state
         self._px, self._py, self._vx, self._vy, self._mo, self._logw = state
         self._cap = cap
-        self._args = None
+        self._args = self._uargs = None
         self._fp[pf.FP_N_MAX] = cap
 
     def _seed_cloud(self, keep: bool = False) -> None:
@@ -347,24 +423,8 @@ class TagFilter:
         self._since_seed = 0
         self.state = "converging"
 
-    def _push(self, cost: float) -> None:
-        slow, fast = self._slow, self._fast
-        if len(slow) == slow.maxlen:
-            self._n_slow -= slow[0]
-        if len(fast) == fast.maxlen:
-            self._n_fast -= fast[0]
-        a = 1 if cost > self.params.divergence_cost else 0
-        b = 1 if cost > self.params.divergence_fast_cost else 0
-        slow.append(a)
-        fast.append(b)
-        self._n_slow += a
-        self._n_fast += b
-
     def _clear_windows(self) -> None:
-        self._slow.clear()
-        self._fast.clear()
-        self._n_slow = 0
-        self._n_fast = 0
+        pf._clear_windows(self._bk)
 
     def _predict_only(self, dt: float) -> None:
         if dt <= 0.0:
@@ -411,27 +471,64 @@ class TagFilter:
             args = self._args = (
                 self._px, self._py, self._vx, self._vy, self._mo, self._logw, self._rs, self._fp,
                 ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta, ma.gamma, ma.delta_m, self._rho,
-                self._ph, self._vt, self._vp, self._lp, sc.ll, sc.w, sc.work, sc.idx, sc.tmp,
-                sc.table, sc.z, sc.u, self._st)
+                self._ph, self._vt, self._vp, self._lp, sc.f, sc.i, self._st)
             self._args_scratch = sc
-        self.n_particles = pf._pf_step(*args, n, dt)
+        self._bk[pf.BK_N] = pf._pf_step(*args, n, dt)
         return self._st.tolist()
 
 
+def _pack_fp(p: FilterParams, setup: Setup, ma: ModelArrays, n_limit: int) -> np.ndarray:
+    """The kernels' tunables (pf.FP_SIZE,) from the parameters, the room and the model; FP_N_MAX
+    (the capacity) is set by the filter."""
+    room = setup.room
+    fp = np.zeros(pf.FP_SIZE)
+    fp[pf.FP_SIGMA_A] = p.sigma_accel_m_s2
+    fp[pf.FP_SIGMA_A_MAN] = p.sigma_accel_manoeuvre_m_s2
+    fp[pf.FP_P_MAN] = p.manoeuvre_prob
+    fp[pf.FP_V_MAX] = p.v_max_m_s
+    fp[pf.FP_XMIN] = room.min[0] - p.room_margin_m
+    fp[pf.FP_XMAX] = room.max[0] + p.room_margin_m
+    fp[pf.FP_YMIN] = room.min[1] - p.room_margin_m
+    fp[pf.FP_YMAX] = room.max[1] + p.room_margin_m
+    fp[pf.FP_ESS_FRAC] = p.ess_threshold
+    fp[pf.FP_TEMPER_FRAC] = p.temper_ess
+    fp[pf.FP_KLD_BIN] = p.kld_bin_m
+    fp[pf.FP_KLD_EPS] = p.kld_epsilon
+    fp[pf.FP_KLD_Z] = p.kld_z
+    fp[pf.FP_N_MIN] = p.n_min
+    fp[pf.FP_ROUGH] = p.roughening
+    fp[pf.FP_BETA_MIN] = p.temper_beta_min
+    fp[pf.FP_P_STOP] = p.stop_prob
+    fp[pf.FP_P_START] = p.start_prob
+    fp[pf.FP_MIN_RX] = p.min_receivers
+    fp[pf.FP_GAP_GROW] = p.gap_grow_after_s
+    fp[pf.FP_GAP_RESEED] = p.gap_reseed_s
+    fp[pf.FP_LATE_TOL] = p.late_tolerance_s
+    fp[pf.FP_N_LIMIT] = n_limit
+    fp[pf.FP_TRACK_SIGMA] = p.track_sigma_m
+    fp[pf.FP_TRACK_AFTER] = p.track_after_blinks
+    fp[pf.FP_DIV_COST] = p.divergence_cost
+    fp[pf.FP_DIV_BLINKS] = p.divergence_blinks
+    fp[pf.FP_DIV_FAST_COST] = p.divergence_fast_cost
+    fp[pf.FP_DIV_FAST_BLINKS] = p.divergence_fast_blinks
+    fp[pf.FP_CONVERGE_MAX] = p.converge_max_blinks
+    fp[pf.FP_KWAVE] = ma.kwave
+    fp[pf.FP_TAG_Z] = ma.tag_z
+    return fp
+
+
 class _Scratch:
-    """Work arrays of the kernels for ``cap`` particles and ``nr`` receivers."""
+    """Work arrays of the kernels for ``cap`` particles and ``nr`` receivers: two buffers f, i
+    (what the kernels take) and, for the Python side, their views by name (``pf._views``)."""
 
     def __init__(self, nr: int, cap: int) -> None:
         self.nr = nr
         self.cap = cap
-        self.ll = np.zeros(cap)
-        self.w = np.zeros(cap)
-        self.work = np.zeros((3, nr, cap))
-        self.idx = np.zeros(cap, dtype=np.int64)
-        self.tmp = np.zeros((5, cap))
-        self.table = np.zeros(4 * cap, dtype=np.int64)
-        self.z = np.zeros(8 * cap)
-        self.u = np.zeros(2 * cap + 2)
+        nf, ni = pf.scratch_sizes(nr, cap)
+        self.f = np.zeros(nf)
+        self.i = np.zeros(ni, dtype=np.int64)
+        (self.ll, self.w, self.tmp, self.z, self.u, self.ws, self.work, self.idx,
+         self.table) = pf._views(self.f, self.i, nr)
 
 
 _local = threading.local()

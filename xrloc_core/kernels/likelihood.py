@@ -59,13 +59,30 @@ def _sincos(x):
     return 2.0 * s * c, c * c - s * s  # double-angle formulas
 
 
+RESIDUALS_WS_SIZE = BIAS_TERMS + 4 * BIAS_BANDS
+"""Scratch of :func:`_residuals_ws`: the bias series' coefficients and its band tables."""
+
+
 @njit(cache=True, nogil=True, fastmath=True)
 def _residuals(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, work):
     """Fill work[0] with TOA residuals (m), work[1], work[2] with cos, sin of phase residuals.
 
     px, py (>= n,) metres; ants (R, 3); per-receiver arrays (R,); work (3, R, >= n).
     """
+    ws = np.empty(RESIDUALS_WS_SIZE)
+    _residuals_ws(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, work, ws)
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _residuals_ws(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, work, ws):
+    """:func:`_residuals` with caller-owned scratch ws (>= RESIDUALS_WS_SIZE,): a filter step
+    calls it twice per blink, and allocations cost as much as a receiver's arithmetic."""
     nr = ants.shape[0]
+    coef = ws[:BIAS_TERMS]
+    inv_c = ws[BIAS_TERMS:BIAS_TERMS + BIAS_BANDS]
+    bcg = ws[BIAS_TERMS + BIAS_BANDS:BIAS_TERMS + 2 * BIAS_BANDS]
+    dbcg = ws[BIAS_TERMS + 2 * BIAS_BANDS:BIAS_TERMS + 3 * BIAS_BANDS]
+    thr = ws[BIAS_TERMS + 3 * BIAS_BANDS:BIAS_TERMS + 4 * BIAS_BANDS]
     for i in range(nr):
         ax = ants[i, 0]
         ay = ants[i, 1]
@@ -89,7 +106,6 @@ def _residuals(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, 
                 cp[k] = c
                 sp[k] = s
         else:
-            coef = np.empty(BIAS_TERMS)
             coef[0] = 1.0
             for m in range(1, BIAS_TERMS):
                 coef[m] = coef[m - 1] * (gi - (m - 1)) / m
@@ -121,10 +137,6 @@ def _residuals(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, 
                 continue
             # otherwise d**gamma as c_b**gamma * (1 + u)**gamma, u = d / c_b - 1 in [-1/3, 1/3] for
             # the band b of d (centres c_b doubling): a vectorisable polynomial, not exp(gamma log d)
-            inv_c = np.empty(BIAS_BANDS)
-            bcg = np.empty(BIAS_BANDS)
-            dbcg = np.empty(BIAS_BANDS)
-            thr = np.empty(BIAS_BANDS)
             cb = BIAS_BAND0_M
             for m in range(BIAS_BANDS):
                 inv_c[m] = 1.0 / cb
@@ -230,5 +242,14 @@ def _loglik(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, pha
     rho (R,) metres and phase (R,) radians with any common offset (finite where vt / vp is 1.0);
     vt, vp (R,) 1.0 for a valid receiver else 0.0; lp (LP_SIZE,); work (3, R, >= n).
     """
-    _residuals(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, work)
+    ws = np.empty(RESIDUALS_WS_SIZE)
+    _loglik_ws(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
+               work, out, ws)
+
+
+@njit(cache=True, nogil=True)
+def _loglik_ws(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
+               work, out, ws):
+    """:func:`_loglik` with caller-owned scratch ws (>= RESIDUALS_WS_SIZE,)."""
+    _residuals_ws(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, work, ws)
     _pair_sum(n, vt, vp, lp, work, out)

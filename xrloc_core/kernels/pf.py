@@ -14,19 +14,66 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 
-from .likelihood import _loglik, _residuals
-from .rng import _fill_normal, _fill_uniform
+from ..constants import C_M_S
+from .likelihood import RESIDUALS_WS_SIZE, _loglik_ws, _pack, _residuals_ws
+from .rng import _fill_normal, _fill_normal_into, _fill_uniform
 
 (FP_SIGMA_A, FP_SIGMA_A_MAN, FP_P_MAN, FP_V_MAX, FP_XMIN, FP_XMAX, FP_YMIN, FP_YMAX, FP_ESS_FRAC,
  FP_TEMPER_FRAC, FP_KLD_BIN, FP_KLD_EPS, FP_KLD_Z, FP_N_MIN, FP_N_MAX, FP_ROUGH, FP_BETA_MIN,
- FP_P_STOP, FP_P_START) = range(19)
-FP_SIZE = 19
+ FP_P_STOP, FP_P_START,
+ # the blink-level decisions of :func:`_pf_update` (FilterParams of the same names)
+ FP_MIN_RX, FP_GAP_GROW, FP_GAP_RESEED, FP_LATE_TOL, FP_N_LIMIT, FP_TRACK_SIGMA, FP_TRACK_AFTER,
+ FP_DIV_COST, FP_DIV_BLINKS, FP_DIV_FAST_COST, FP_DIV_FAST_BLINKS, FP_CONVERGE_MAX,
+ # the model's scalars (ModelArrays.kwave, tag_z)
+ FP_KWAVE, FP_TAG_Z) = range(33)
+FP_SIZE = 33
 
 (ST_X, ST_Y, ST_VX, ST_VY, ST_CXX, ST_CXY, ST_CYY, ST_CVXX, ST_CVYY, ST_ESS, ST_LL_BEST, ST_BETA,
  ST_N, ST_RESAMPLED, ST_BINS, ST_COST, ST_SIGMA) = range(17)
 ST_SIZE = 17
+
+# Bookkeeping of a filter between blinks, after the results st in one array ``bk`` (float64):
+# last blink time (NaN before the first), particle count, blinks since the (re-)seed, blinks with
+# a loose cloud, lost flag, last misfit, state (index into measurement.STATES), and the two
+# divergence windows as rings of 0/1 flags with running sums, lengths and oldest positions.
+(BK_T_LAST, BK_N, BK_SINCE_SEED, BK_LOOSE, BK_LOST, BK_COST, BK_STATE, BK_N_SLOW, BK_N_FAST,
+ BK_LEN_SLOW, BK_LEN_FAST, BK_HEAD_SLOW, BK_HEAD_FAST) = range(ST_SIZE, ST_SIZE + 13)
+BK_RING = ST_SIZE + 13
+"""Slow window's flags at BK_RING .. + divergence_blinks, the fast window's after them."""
+
+STATE_CONVERGING, STATE_TRACKING, STATE_LOST = 0, 1, 2
+"""Indices of measurement.STATES."""
+UPDATE_SLOW = -1
+"""_pf_update changed nothing: the caller runs the general path (first blink, gap, predict-only,
+resize, bad input)."""
+UPDATE_RESEED, UPDATE_RESEED_KEEP = 3, 4
+"""_pf_update fused the blink and found the filter stuck (re-seed) or diverged (re-seed keeping
+the old cloud): the caller re-seeds."""
+
+
+def bk_size(fp: np.ndarray) -> int:
+    """Length of the bookkeeping array for the tunables fp."""
+    return BK_RING + int(fp[FP_DIV_BLINKS]) + int(fp[FP_DIV_FAST_BLINKS])
+
+
+def scratch_sizes(nr: int, cap: int) -> tuple[int, int]:
+    """Lengths of the float64 and int64 scratch buffers of :func:`_pf_step` (see :func:`_views`)."""
+    return 17 * cap + 2 + RESIDUALS_WS_SIZE + 3 * nr * cap, 5 * cap
+
+
+@njit(cache=True, nogil=True)
+def _views(fs, fi, nr):
+    """The kernels' work arrays as views of two scratch buffers for cap = len(fi) // 5 particles:
+    ll (cap,), w (cap,), tmp (5, cap), z (8 cap,), u (2 cap + 2,), ws (RESIDUALS_WS_SIZE,),
+    work (3, nr, cap) from fs; idx (cap,), table (4 cap,) from fi."""
+    c = fi.shape[0] // 5
+    o = 17 * c + 2
+    return (fs[:c], fs[c:2 * c], fs[2 * c:7 * c].reshape((5, c)), fs[7 * c:15 * c], fs[15 * c:o],
+            fs[o:o + RESIDUALS_WS_SIZE],
+            fs[o + RESIDUALS_WS_SIZE:o + RESIDUALS_WS_SIZE + 3 * nr * c].reshape((3, nr, c)),
+            fi[:c], fi[c:5 * c])
 
 TEMPER_STEPS = 7
 """Bisection steps on log(beta): resolution (1/beta_min)**(2**-7), 7 % for beta_min = 1e-4 (the
@@ -354,14 +401,25 @@ def _misfit(x, y, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, v
     at the cap) does not raise it, a wrong peak (every receiver somewhat off) does.
     """
     nr = ants.shape[0]
-    px = np.empty(1)
-    py = np.empty(1)
+    return _misfit_ws(x, y, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
+                      np.empty((3, nr, 1)), np.empty((4, max(nr, 1))), np.empty(RESIDUALS_WS_SIZE))
+
+
+@njit(cache=True, nogil=True)
+def _misfit_ws(x, y, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
+               work, tmp, ws):
+    """:func:`_misfit` with caller-owned scratch: work (3, R, >= 1), tmp (>= 4, >= R), ws."""
+    nr = ants.shape[0]
+    px = tmp[0]
+    py = tmp[1]
     px[0] = x
     py[0] = y
-    work = np.empty((3, nr, 1))
-    _residuals(px, py, 1, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, work)
-    st_ = np.zeros(nr)
-    sp_ = np.zeros(nr)
+    _residuals_ws(px, py, 1, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, work, ws)
+    st_ = tmp[2]
+    sp_ = tmp[3]
+    for i in range(nr):
+        st_[i] = 0.0
+        sp_[i] = 0.0
     nt = 0.0
     npp = 0.0
     for i in range(nr):
@@ -400,35 +458,164 @@ def _misfit(x, y, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, v
 @njit(cache=True, nogil=True)
 def _pf_step(px, py, vx, vy, mo, logw, rs, fp,
              tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
-             ll, w, work, idx, tmp, table, z, u, st, n, dt):
+             fs, fi, st, n, dt):
     """One blink: predict by dt (skipped when dt <= 0), weight with the tempered likelihood,
     moments into st, and when the ESS falls below ess_frac * n: resample, resize (KLD), roughen.
 
     The per-blink scalars n (particles) and dt (s) come last, so a caller can keep the rest of
-    the arguments in one tuple. Returns the new particle count. rs (4,) uint64 generator state; draws, in this order: 2n
-    normals and n uniforms (predict, only when dt > 0), 2 uniforms (resampler) and 8 n_new
-    uniforms (roughening), only when resampling. z (>= 8 n_max) and u (>= n_max) are scratch.
+    the arguments in one tuple. Returns the new particle count. rs (4,) uint64 generator state;
+    draws, in this order: 2n normals and n uniforms (predict, only when dt > 0), 2 uniforms
+    (resampler) and 8 n_new uniforms (roughening), only when resampling. fs, fi: scratch
+    buffers (:func:`scratch_sizes`) for at least n_max particles.
     """
+    ll, w, tmp, z, u, ws, work, idx, table = _views(fs, fi, ants.shape[0])
     st[ST_RESAMPLED] = 0.0
     st[ST_N] = n
     st[ST_BINS] = 0.0
     if dt > 0.0:
-        _fill_normal(rs, z, 2 * n)
+        _fill_normal_into(rs, z, 2 * n)
         _fill_uniform(rs, u, n)
         _predict(px, py, vx, vy, mo, n, dt, z, u, fp)
-    _loglik(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
-            work, ll)
+    _loglik_ws(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
+               work, ll, ws)
     if not _normalise_and_moments(px, py, vx, vy, logw, ll, n, 1.0, w, st, fp):
         _normalise_and_moments(px, py, vx, vy, logw, ll, n, _temper(logw, ll, n, fp, w), w, st, fp)
     kb = 0
     for k in range(1, n):
         if ll[k] > ll[kb]:
             kb = k
-    st[ST_COST] = _misfit(px[kb], py[kb], tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase,
-                          vt, vp, lp)
+    # tmp is free until the resampler: the misfit's scratch
+    st[ST_COST] = _misfit_ws(px[kb], py[kb], tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho,
+                             phase, vt, vp, lp, work, tmp, ws)
     if st[ST_ESS] < fp[FP_ESS_FRAC] * n:
         _fill_uniform(rs, u, 2)
         n = _resample(px, py, vx, vy, mo, logw, n, w, u[0], u[1], fp, idx, tmp, table, st)
         _fill_uniform(rs, z, 8 * n)
         _roughen(px, py, vx, vy, mo, n, z, st, fp)
     return n
+
+
+@njit(cache=True, nogil=True)
+def _clear_windows(bk):
+    """Empty both divergence windows."""
+    bk[BK_N_SLOW] = 0.0
+    bk[BK_N_FAST] = 0.0
+    bk[BK_LEN_SLOW] = 0.0
+    bk[BK_LEN_FAST] = 0.0
+    bk[BK_HEAD_SLOW] = 0.0
+    bk[BK_HEAD_FAST] = 0.0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _push_ring(bk, base, size, i_n, i_len, i_head, flag):
+    """Append flag (0/1) to the ring bk[base:base + size], dropping the oldest when it is full."""
+    ln = int(bk[i_len])
+    head = int(bk[i_head])
+    if ln == size:
+        bk[i_n] -= bk[base + head]
+        bk[base + head] = flag
+        bk[i_head] = (head + 1) % size
+    else:
+        bk[base + (head + ln) % size] = flag
+        bk[i_len] = ln + 1
+    bk[i_n] += flag
+
+
+@njit(cache=True, nogil=True)
+def _push_windows(bk, fp, cost):
+    """Record a tight blink's misfit: one flag per window, set when cost exceeds its threshold.
+
+    The median of a window exceeds its threshold exactly when more than half its flags are set."""
+    ks = int(fp[FP_DIV_BLINKS])
+    kf = int(fp[FP_DIV_FAST_BLINKS])
+    _push_ring(bk, BK_RING, ks, BK_N_SLOW, BK_LEN_SLOW, BK_HEAD_SLOW,
+               1.0 if cost > fp[FP_DIV_COST] else 0.0)
+    _push_ring(bk, BK_RING + ks, kf, BK_N_FAST, BK_LEN_FAST, BK_HEAD_FAST,
+               1.0 if cost > fp[FP_DIV_FAST_COST] else 0.0)
+
+
+@njit(cache=True, nogil=True)
+def _diverged(bk, fp):
+    """A full window whose median misfit is above its threshold."""
+    ks = fp[FP_DIV_BLINKS]
+    kf = fp[FP_DIV_FAST_BLINKS]
+    return ((bk[BK_LEN_SLOW] == ks and 2.0 * bk[BK_N_SLOW] > ks)
+            or (bk[BK_LEN_FAST] == kf and 2.0 * bk[BK_N_FAST] > kf))
+
+
+_F8 = types.float64
+_C1 = types.Array(_F8, 1, "C")
+_C2 = types.Array(_F8, 2, "C")
+UPDATE_SIGNATURE = types.Tuple((types.int64,) + (_F8,) * 7)(
+    _C1, _C1, _F8, _C2, types.Array(types.uint64, 1, "C"), _C1, _C2, _C1, _C1, _C1, _C1, _C1, _C2,
+    _C1, _C1, types.Array(types.int64, 1, "C"))
+"""The one compiled form of :func:`_pf_update`: other argument types raise TypeError instead of
+compiling a second specialisation (the caller converts and retries through the general path)."""
+
+
+@njit(UPDATE_SIGNATURE, cache=True, nogil=True)
+def _pf_update(toa, phase, t, state, rs, fp, ants, alpha, beta, gamma, delta_m, lp, blink, bk, fs,
+               fi):
+    """One converged blink, start to finish: check and pack it, step the cloud, keep the
+    divergence windows and decide the state.
+
+    toa (R,) s and phase (R,) rad (NaN = missed), t (s); state (6, cap) rows px, py, vx, vy, mo,
+    logw; blink (4, R) receives rho, phase, vt, vp; bk the bookkeeping (BK_*, st in its first
+    ST_SIZE entries); fs, fi scratch for >= cap particles. Returns (code, x, y, vx, vy, cxx,
+    cxy, cyy): code a STATE_* with the fix's mean (m, m/s) and covariance (m**2); UPDATE_RESEED
+    or UPDATE_RESEED_KEEP when the caller must re-seed; UPDATE_SLOW, with nothing changed, for
+    everything that is not a plain blink of a running filter: bad input, the first blink, a gap
+    longer than gap_grow_after_s, too few receivers, a capacity to adjust.
+    """
+    slow = (UPDATE_SLOW, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    nr = ants.shape[0]
+    cap = state.shape[1]
+    n = int(bk[BK_N])
+    t_last = bk[BK_T_LAST]
+    if toa.shape[0] != nr or phase.shape[0] != nr or not math.isfinite(t) or n == 0 \
+            or not math.isfinite(t_last) or fi.shape[0] < 5 * cap:
+        return slow
+    dt = t - t_last
+    if dt > fp[FP_GAP_GROW] or dt > fp[FP_GAP_RESEED] or dt < -fp[FP_LATE_TOL]:
+        return slow
+    m = max(n, int(fp[FP_N_MIN]))
+    if cap < min(2 * m, int(fp[FP_N_LIMIT])) or cap > 8 * m:
+        return slow
+    rho = blink[0]
+    ph = blink[1]
+    vt = blink[2]
+    vp = blink[3]
+    nt, npp = _pack(toa, phase, C_M_S, rho, ph, vt, vp)  # writes nothing for an infinite value
+    if nt < 0 or max(nt, npp) < fp[FP_MIN_RX]:
+        return slow
+    if dt < 0.0:
+        dt = 0.0  # a late blink is fused as if simultaneous; time never runs backwards
+    else:
+        bk[BK_T_LAST] = t
+    st = bk[:ST_SIZE]
+    n = _pf_step(state[0], state[1], state[2], state[3], state[4], state[5], rs, fp, fp[FP_TAG_Z],
+                 ants, fp[FP_KWAVE], alpha, beta, gamma, delta_m, rho, ph, vt, vp, lp, fs, fi, st,
+                 n, dt)
+    bk[BK_N] = n
+    bk[BK_SINCE_SEED] += 1.0
+    cost = st[ST_COST]
+    bk[BK_COST] = cost
+    sig = st[ST_SIGMA]
+    track = fp[FP_TRACK_SIGMA]
+    if sig < track:
+        _push_windows(bk, fp, cost)
+        bk[BK_LOOSE] = 0.0
+    else:
+        _clear_windows(bk)
+        bk[BK_LOOSE] += 1.0
+    if _diverged(bk, fp):
+        return (UPDATE_RESEED_KEEP, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    if bk[BK_LOOSE] > fp[FP_CONVERGE_MAX]:
+        return (UPDATE_RESEED, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    if sig < track and bk[BK_SINCE_SEED] >= fp[FP_TRACK_AFTER]:
+        code = STATE_TRACKING
+        bk[BK_LOST] = 0.0
+    else:
+        code = STATE_LOST if bk[BK_LOST] != 0.0 else STATE_CONVERGING
+    bk[BK_STATE] = code
+    return (code, st[ST_X], st[ST_Y], st[ST_VX], st[ST_VY], st[ST_CXX], st[ST_CXY], st[ST_CYY])

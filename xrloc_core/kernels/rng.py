@@ -56,11 +56,19 @@ def _fill_normal(s, out, n):
     """
     m = (n + 1) // 2
     u = np.empty(2 * m)
-    _fill_uniform(s, u, 2 * m)
-    for i in range(m):
-        r = math.sqrt(-2.0 * math.log(1.0 - u[2 * i]))  # 1 - u in (0, 1]: log is finite
-        sn, cs = _sincos(TWO_PI * u[2 * i + 1])
-        u[2 * i] = r * cs
-        u[2 * i + 1] = r * sn
+    _fill_normal_into(s, u, n)
     for i in range(n):
         out[i] = u[i]
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _fill_normal_into(s, out, n):
+    """:func:`_fill_normal` without a temporary: out (>= 2 * ceil(n / 2),) holds the uniforms
+    and is transformed in place (the same numbers: the odd last normal is computed and left)."""
+    m = (n + 1) // 2
+    _fill_uniform(s, out, 2 * m)
+    for i in range(m):
+        r = math.sqrt(-2.0 * math.log(1.0 - out[2 * i]))  # 1 - u in (0, 1]: log is finite
+        sn, cs = _sincos(TWO_PI * out[2 * i + 1])
+        out[2 * i] = r * cs
+        out[2 * i + 1] = r * sn
