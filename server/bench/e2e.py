@@ -33,6 +33,8 @@ WARMUP_S = 8.0
 """Joining (LoRa round trips), the first syncs and filter convergence take a few seconds."""
 START_TIMEOUT_S = 60.0
 """A cold numba cache compiles the filter kernels at daemon start: tens of seconds on a slow machine."""
+BLINK_SPREAD_NS = 100_000_000
+"""Reports of one blink are written within a few ms; the same (EUI, seq) again is 2.56 s later."""
 SETTLE_S = 1.0
 """Clients connect and the first burst of queued fixes drains before the measured window opens."""
 WRAP_GUARD_NS = 1_000_000_000
@@ -146,6 +148,17 @@ class _Recorder:
     def _truth(self, t: Any) -> None:
         self._eui[(t.address, t.seq & 0xFF)] = f"{t.eui:016x}"
 
+    def first_write(self, eui: str, seq: int, last_ns: int) -> int | None:
+        """The first report write of the blink whose last write was ``last_ns``."""
+        ws = self.written.get((eui, seq & 0xFF), ())
+        i = ws.index(last_ns) if last_ns in ws else -1
+        if i < 0:
+            return None
+        j = i
+        while j > 0 and last_ns - ws[j - 1] < BLINK_SPREAD_NS:
+            j -= 1
+        return ws[j]
+
     def last_write_before(self, eui: str, seq: int, t_ns: int) -> int | None:
         best = None
         for w in self.written.get((eui, seq & 0xFF), ()):
@@ -161,7 +174,7 @@ class _Recorder:
 def _client_process(url: str, n_clients: int, seconds: float, conn: Any) -> None:
     """Runs in its own process, so that JSON parsing on the client side neither slows the emulator
     nor is slowed by it: ``n_clients`` WebSocket clients for ``seconds``; sends back, per client,
-    ``(receive perf ns, tag, seq, server latency us)`` of every location message."""
+    ``(receive perf ns, tag, seq, server latency us, t_us)`` of every location message."""
     import websockets
 
     async def one(out: list) -> None:
@@ -173,18 +186,23 @@ def _client_process(url: str, n_clients: int, seconds: float, conn: Any) -> None
                     text = await asyncio.wait_for(ws.recv(), 0.5)
                 except asyncio.TimeoutError:
                     continue
-                now = time.perf_counter_ns()
-                doc = json.loads(text)
-                for m in doc if isinstance(doc, list) else [doc]:
-                    if m.get("type") == "location":
-                        out.append((now, m["tag"], m["seq"], m["latency_us"]))
+                out.append((time.perf_counter_ns(), text))  # parsed after the run: keep the client quick
 
     async def main() -> list:
         outs: list[list] = [[] for _ in range(n_clients)]
         await asyncio.gather(*(one(o) for o in outs))
         return outs
 
-    conn.send(asyncio.run(main()))
+    parsed = []
+    for out in asyncio.run(main()):
+        rows = []
+        for now, text in out:
+            doc = json.loads(text)
+            for m in doc if isinstance(doc, list) else [doc]:
+                if m.get("type") == "location":
+                    rows.append((now, m["tag"], m["seq"], m["latency_us"], m["t_us"]))
+        parsed.append(rows)
+    conn.send(parsed)
     conn.close()
 
 
@@ -247,10 +265,12 @@ async def _one(dispatch: str, args: argparse.Namespace) -> dict[str, Any]:
             await emu.stop()
     lat: list[float] = []
     outside: list[float] = []
+    to_read: list[float] = []
+    epoch_ns = time.time_ns() - time.perf_counter_ns()
     fixes = 0
     unmatched = 0
     for g in got:
-        for recv_ns, tag, seq, server_us in g:
+        for recv_ns, tag, seq, server_us, t_us in g:
             if not t0_ns <= recv_ns < t1_ns:
                 continue
             fixes += 1
@@ -260,8 +280,14 @@ async def _one(dispatch: str, args: argparse.Namespace) -> dict[str, Any]:
                 continue
             lat.append((recv_ns - w) / 1e3)
             outside.append((recv_ns - w) / 1e3 - server_us)
+            first = rec.first_write(tag, seq, w)
+            if first is not None:
+                # t_us is the server clock of the blink's first report read; both processes derive
+                # it from the same monotonic clock, so this is the pty hop of the first report
+                to_read.append(t_us - (first + epoch_ns) / 1e3)
     p50, p99 = _quantiles(lat)
     o50, o99 = _quantiles(outside)
+    r50, r99 = _quantiles(to_read)
     wall = w1 - w0
     return {
         "dispatch": dispatch, "e2e_latency_us_p50": round(p50, 1), "e2e_latency_us_p99": round(p99, 1),
@@ -269,6 +295,7 @@ async def _one(dispatch: str, args: argparse.Namespace) -> dict[str, Any]:
         "fixes_per_s": round(fixes / wall / max(args.clients, 1), 1),
         "matched": len(lat), "unmatched": unmatched,
         "outside_daemon_us_p50": round(o50, 1), "outside_daemon_us_p99": round(o99, 1),
+        "first_report_pty_us_p50": round(r50, 1), "first_report_pty_us_p99": round(r99, 1),
         "server_latency_us_p50": status["pipeline"]["read_to_publish_us_p50"],
         "server_latency_us_p99": status["pipeline"]["read_to_publish_us_p99"],
         "loop_lag_ms_p99": status["event_loop_lag_ms"]["p99"],
@@ -308,6 +335,7 @@ def run(args: argparse.Namespace) -> int:
     for key, unit in (("e2e_latency_us_p50", "us"), ("e2e_latency_us_p99", "us"),
                       ("server_latency_us_p50", "us"), ("server_latency_us_p99", "us"),
                       ("outside_daemon_us_p50", "us"), ("outside_daemon_us_p99", "us"),
+                      ("first_report_pty_us_p50", "us"), ("first_report_pty_us_p99", "us"),
                       ("loop_lag_ms_p99", "ms"), ("cpu_pct", "%"), ("rss_mb", "MB"), ("fixes_per_s", "/s"),
                       ("matched", ""), ("unmatched", "")):
         rows.append((f"{key} ({unit})" if unit else key, str(res["detail"][key]), str(alt[key])))
