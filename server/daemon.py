@@ -15,11 +15,13 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import errno
 import gc
 import logging
 import math
 import os
 import signal
+import socket
 import time
 from typing import Any, Callable
 
@@ -48,6 +50,8 @@ ASSEMBLY_YIELDS = 3
 polled, one for their data_received, one for the pipeline's per-iteration assembly."""
 WEB_STOP_TIMEOUT_S = 3.0
 """uvicorn closes idle connections at once and tells WebSocket clients to go; this bounds a stuck one."""
+LISTEN_BACKLOG = 128
+"""Pending connections: a few viewers and engine clients reconnecting at once after a restart."""
 STARTUP_TIMEOUT_S = 10.0
 """The web server binds in milliseconds; a port already in use fails fast rather than hanging."""
 
@@ -291,22 +295,26 @@ class Daemon:
                 yield
 
         srv = self.config.server
+        # Bind here rather than in uvicorn, which answers a bind failure with sys.exit().
+        sock = _listen(srv.host, srv.port)
         ucfg = uvicorn.Config(create_app(self), host=srv.host, port=srv.port, log_level="warning",
                               lifespan="off", ws="websockets-sansio", access_log=False)
         self._web = Server(ucfg)
-        task = self._web_task = self.tasks.spawn("web", self._web.serve())
+        task = self._web_task = self.tasks.spawn("web", self._web.serve(sockets=[sock]))
         t0 = time.monotonic()
         while not self._web.started:
             if task.done():
                 exc = task.exception() if not task.cancelled() else None
                 raise XrlocError(f"web server on {srv.host}:{srv.port} did not start"
-                                 f"{': ' + str(exc) if exc else ' (port in use?)'}")
+                                 f"{': ' + str(exc) if exc else ''}")
             if time.monotonic() - t0 > STARTUP_TIMEOUT_S:
                 raise XrlocError(f"web server on {srv.host}:{srv.port} did not start in {STARTUP_TIMEOUT_S:g} s")
             await asyncio.sleep(0.01)
-        host, port = self._web.servers[0].sockets[0].getsockname()[:2]
+        host, port = sock.getsockname()[:2]
         self.port = port
         shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+        if ":" in shown:
+            shown = f"[{shown}]"
         self.url = f"http://{shown}:{port}/"
 
     # -- background tasks --------------------------------------------------------------------------
@@ -554,6 +562,27 @@ class Daemon:
                 if isinstance(v, (int, float)) and not isinstance(v, bool):
                     extra.append((f"xrloc_mac_{k}", {}, v))
         return self.metrics.render(extra)
+
+
+def _listen(host: str, port: int) -> socket.socket:
+    """A listening TCP socket on ``host:port``; :class:`XrlocError` saying what to do when it fails."""
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as exc:
+        raise XrlocError(f"cannot listen on {host!r}: {exc.strerror} (check server.host)") from None
+    family, stype, proto, _, addr = infos[0]
+    sock = socket.socket(family, stype, proto)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(addr)
+        sock.listen(LISTEN_BACKLOG)
+    except OSError as exc:
+        sock.close()
+        hint = " (another xrloc running? choose another server.port or --port)" \
+            if exc.errno == errno.EADDRINUSE else ""
+        raise XrlocError(f"cannot listen on {host}:{port}: {exc.strerror}{hint}") from None
+    sock.set_inheritable(True)
+    return sock
 
 
 def _safe(fn: Callable[[], dict[str, Any]]) -> dict[str, Any]:

@@ -262,3 +262,18 @@ async def test_serve_runs_and_stops_cleanly_on_sigterm(pty_receivers, tmp_path):
         if proc.returncode is None:
             proc.kill()
             await proc.wait()
+
+
+async def test_port_in_use_is_a_clear_error(pty_receivers, tmp_path):
+    from xrloc_core.errors import XrlocError
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        cfg = daemon_config(pty_receivers.paths, tmp_path / "state",
+                            extra={"server": {"port": port, "state_dir": str(tmp_path / "state")}})
+        d = Daemon(cfg)
+        with pytest.raises(XrlocError, match="Address already in use"):
+            await d.start()
+    assert d.store is None and len(d.tasks) == 0  # the failed start cleaned up after itself
