@@ -86,6 +86,7 @@ class Daemon:
         self._web_task: asyncio.Task | None = None
         self._started_s = 0.0
         self._client_ids = 0
+        self._frozen = False
         self.url = ""
 
     def next_client_id(self) -> int:
@@ -130,6 +131,7 @@ class Daemon:
         # of the collector's full scans, which would otherwise stall the loop for tens of ms.
         gc.collect()
         gc.freeze()
+        self._frozen = True
 
     async def stop(self) -> None:
         """Stop in reverse order; safe to call twice or after a failed start."""
@@ -150,6 +152,9 @@ class Daemon:
         if self.store is not None:
             await asyncio.to_thread(self.store.close)
             self.store = None
+        if self._frozen:  # an embedding process (tests, the demo) gets its memory back
+            gc.unfreeze()
+            self._frozen = False
 
     async def _db(self, fn: Callable[..., Any], *args: Any, **kw: Any) -> Any:
         """Run a store call on the store's single writer thread."""

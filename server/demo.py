@@ -91,6 +91,7 @@ async def demo(args: argparse.Namespace, on_ready=None, stop: asyncio.Event | No
         if args.dispatch:
             config = dataclasses.replace(config, server=dataclasses.replace(config.server, dispatch=args.dispatch))
         daemon = Daemon(config, truth=truth, seed=args.seed)
+        print("xrloc demo: starting (a first run compiles the filter kernels: up to a minute)", flush=True)
 
         def ready(d: Daemon) -> None:
             token = " (writes need the XRLOC_API_TOKEN bearer token)" if os.environ.get(TOKEN_ENV) else ""
