@@ -277,3 +277,17 @@ async def test_port_in_use_is_a_clear_error(pty_receivers, tmp_path):
         with pytest.raises(XrlocError, match="Address already in use"):
             await d.start()
     assert d.store is None and len(d.tasks) == 0  # the failed start cleaned up after itself
+
+
+def test_port_backoff_doubles_to_the_cap_with_jitter():
+    import random
+
+    from server.ports import BACKOFF_BASE_S, BACKOFF_JITTER, BACKOFF_MAX_S, backoff_delay
+
+    rng = random.Random(4)
+    for n in range(12):
+        nominal = min(BACKOFF_BASE_S * 2 ** n, BACKOFF_MAX_S)
+        delays = [backoff_delay(n, rng) for _ in range(200)]
+        assert all(nominal * (1 - BACKOFF_JITTER) <= v <= nominal * (1 + BACKOFF_JITTER) for v in delays)
+        assert max(delays) - min(delays) > nominal * BACKOFF_JITTER  # really jittered
+    assert backoff_delay(10_000, rng) <= BACKOFF_MAX_S * (1 + BACKOFF_JITTER)
