@@ -29,7 +29,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ,
                         help=f"blink rate per tag, Hz (default {DEFAULT_RATE_HZ:g})")
     parser.add_argument("--host", default="127.0.0.1", help="listen address (default 127.0.0.1)")
-    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"HTTP port (default {DEFAULT_PORT})")
+    parser.add_argument("--port", type=int, default=None,
+                        help=f"HTTP port (default {DEFAULT_PORT}, or any free one if that is taken)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the emulated room (default 0)")
     parser.add_argument("--trajectory", default="walk", choices=("walk", "figure8", "static"),
                         help="how the emulated tags move (default walk)")
@@ -47,8 +48,26 @@ def _check(args: argparse.Namespace) -> None:
         raise XrlocError(f"--tags must be 1..254 (one-byte tag addresses), got {args.tags}")
     if not 0 < args.rate <= 1000 or args.tags * args.rate > 1000:
         raise XrlocError(f"--tags x --rate must fit the MAC's 1000 blinks/s (got {args.tags} x {args.rate:g} Hz)")
-    if not 0 <= args.port <= 65535:
+    if args.port is not None and not 0 <= args.port <= 65535:
         raise XrlocError(f"--port must be 0..65535, got {args.port}")
+
+
+def _port(args: argparse.Namespace) -> int:
+    """The asked port; without ``--port``, 8000 unless something already listens there."""
+    import errno
+    import socket
+
+    if args.port is not None:
+        return args.port
+    with socket.socket() as s:
+        try:
+            s.bind((args.host, DEFAULT_PORT))
+        except OSError as exc:
+            if exc.errno != errno.EADDRINUSE:
+                raise
+            print(f"xrloc demo: port {DEFAULT_PORT} is taken, using a free one", flush=True)
+            return 0
+    return DEFAULT_PORT
 
 
 class TruthCache:
@@ -82,7 +101,8 @@ async def demo(args: argparse.Namespace, on_ready=None, stop: asyncio.Event | No
 
         room, held = realistic_room(scenario)
     emu = Emulator(EmulatorOptions(scenario=scenario, run_dir=run_dir, truth_port=None,
-                                   server_host=args.host, server_port=args.port, state_dir=state_dir), room=room)
+                                   server_host=args.host, server_port=_port(args), state_dir=state_dir),
+                   room=room)
     truth = TruthCache()
     emu.truth.add_callback(truth.record)
     await emu.start()
