@@ -21,7 +21,7 @@ import numpy as np
 from .constants import C_M_S
 from .geometry import Setup
 from .kernels import pf
-from .kernels.likelihood import _pack
+from .kernels.likelihood import LP_SIZE, _pack
 from .kernels.pf import _pf_update
 from .kernels.rng import _fill_normal, _fill_uniform, seed_state
 from .likelihood import LikelihoodParams, ModelArrays, model_arrays, pack_lp
@@ -139,9 +139,10 @@ class TagFilter:
         self._n_init = max(int(math.ceil(p.init_density_per_m2 * room.area_m2)), p.n_min)
         self._n_max = max(p.n_max or self._n_init, self._n_init, p.n_min)
         self._tag_z = setup.room.tag_z
-        self._lp = pack_lp(setup, p.likelihood)
         self._ma = model_arrays(setup, bias)
+        self._bias_rows = _bias_rows(self._ma)
         self._fp = _pack_fp(p, setup, self._ma, self._n_max)
+        self._lp = self._fp[pf.FP_LP:pf.FP_LP + LP_SIZE]
         r = self._nr = self._ma.n
         self._cap = 0
         self._args: tuple | None = None
@@ -150,11 +151,10 @@ class TagFilter:
         self._uargs_scratch: _Scratch | None = None
         # between blinks: the results st, the counters and the divergence windows in one array,
         # so that the fused kernel keeps them without a Python attribute per blink
-        self._bk = np.zeros(pf.bk_size(self._fp))
+        self._bk = np.zeros(pf.bk_size(self._fp, r))
         self._st = self._bk[:pf.ST_SIZE]
+        self._rho, self._ph, self._vt, self._vp = self._bk[len(self._bk) - 4 * r:].reshape(4, r)
         self._reserve(max(4 * p.n_min, 64))
-        self._blink = np.zeros((4, r))
-        self._rho, self._ph, self._vt, self._vp = self._blink
         self.reset()
 
     # -- public --------------------------------------------------------------------------------
@@ -176,6 +176,7 @@ class TagFilter:
     def set_bias(self, bias: HardwareBias) -> None:
         """Use a new hardware bias from the next blink on (the cloud is kept)."""
         self._ma = model_arrays(self.setup, bias)
+        self._bias_rows = _bias_rows(self._ma)
         self._args = self._uargs = None
 
     @property
@@ -295,9 +296,8 @@ class TagFilter:
         """The arguments of :func:`pf._pf_update` after (toa, phase, t), for scratch sc."""
         if sc is None:
             sc = _scratch(self._nr, self._cap)
-        ma = self._ma
-        self._uargs = (self._state, self._rs, self._fp, ma.ants, ma.alpha, ma.beta, ma.gamma,
-                       ma.delta_m, self._lp, self._blink, self._bk, sc.f, sc.i)
+        self._uargs = (self._state, self._rs, self._fp, self._ma.ants, self._bias_rows, self._bk,
+                       sc.f, sc.i)
         self._uargs_scratch = sc
         return self._uargs
 
@@ -514,7 +514,13 @@ def _pack_fp(p: FilterParams, setup: Setup, ma: ModelArrays, n_limit: int) -> np
     fp[pf.FP_CONVERGE_MAX] = p.converge_max_blinks
     fp[pf.FP_KWAVE] = ma.kwave
     fp[pf.FP_TAG_Z] = ma.tag_z
+    fp[pf.FP_LP:pf.FP_LP + LP_SIZE] = pack_lp(setup, p.likelihood)
     return fp
+
+
+def _bias_rows(ma: ModelArrays) -> np.ndarray:
+    """The per-receiver bias arrays of ma as rows (4, R): alpha, beta, gamma, delta_m."""
+    return np.array([ma.alpha, ma.beta, ma.gamma, ma.delta_m])
 
 
 class _Scratch:

@@ -111,25 +111,28 @@ def _residuals_ws(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rh
                 coef[m] = coef[m - 1] * (gi - (m - 1)) / m
             # distances first (kept in rt); a tight cloud (converged filter) then needs one
             # reference distance d0 and BIAS_TIGHT_TERMS terms, since |d / d0 - 1| <= BIAS_TIGHT_U
-            dmin = 1e300
-            dmax = 0.0
             for k in range(n):
                 dx = px[k] - ax
                 dy = py[k] - ay
-                d = math.sqrt(dx * dx + dy * dy + dz2)
-                rt[k] = d
-                dmin = min(dmin, d)
-                dmax = max(dmax, d)
+                rt[k] = math.sqrt(dx * dx + dy * dy + dz2)
+            # the range of distances in a loop of its own: min / max in the loop above would keep
+            # it scalar (2.5 ns against 0.9 ns per particle for both loops)
+            dmin = 1e300
+            dmax = 0.0
+            for k in range(n):
+                dmin = min(dmin, rt[k])
+                dmax = max(dmax, rt[k])
             d0 = 0.5 * (dmin + dmax)
             if dmin >= BIAS_MIN_DISTANCE_M and dmax - d0 <= BIAS_TIGHT_U * d0:
                 inv0 = 1.0 / d0
                 g0 = bi * math.pow(d0, gi)
+                # Horner over BIAS_TIGHT_TERMS = 6 coefficients held in registers (a loop over
+                # coef reloads them for every particle: a third of this loop's time)
+                c0, c1, c2, c3, c4, c5 = coef[0], coef[1], coef[2], coef[3], coef[4], coef[5]
                 for k in range(n):
                     d = rt[k]
                     u = d * inv0 - 1.0
-                    acc = coef[BIAS_TIGHT_TERMS - 1]
-                    for m in range(BIAS_TIGHT_TERMS - 2, -1, -1):
-                        acc = acc * u + coef[m]
+                    acc = ((((c5 * u + c4) * u + c3) * u + c2) * u + c1) * u + c0
                     rt[k] = ri - d
                     s, c = _sincos(pi0 - kwave * d - g0 * acc)
                     cp[k] = c

@@ -17,7 +17,7 @@ import numpy as np
 from numba import njit, types
 
 from ..constants import C_M_S
-from .likelihood import RESIDUALS_WS_SIZE, _loglik_ws, _pack, _residuals_ws
+from .likelihood import LP_SIZE, RESIDUALS_WS_SIZE, _loglik_ws, _pack, _residuals_ws
 from .rng import _fill_normal, _fill_normal_into, _fill_uniform
 
 (FP_SIGMA_A, FP_SIGMA_A_MAN, FP_P_MAN, FP_V_MAX, FP_XMIN, FP_XMAX, FP_YMIN, FP_YMAX, FP_ESS_FRAC,
@@ -26,9 +26,9 @@ from .rng import _fill_normal, _fill_normal_into, _fill_uniform
  # the blink-level decisions of :func:`_pf_update` (FilterParams of the same names)
  FP_MIN_RX, FP_GAP_GROW, FP_GAP_RESEED, FP_LATE_TOL, FP_N_LIMIT, FP_TRACK_SIGMA, FP_TRACK_AFTER,
  FP_DIV_COST, FP_DIV_BLINKS, FP_DIV_FAST_COST, FP_DIV_FAST_BLINKS, FP_CONVERGE_MAX,
- # the model's scalars (ModelArrays.kwave, tag_z)
- FP_KWAVE, FP_TAG_Z) = range(33)
-FP_SIZE = 33
+ # the model's scalars (ModelArrays.kwave, tag_z), then the likelihood's tunables (LP_SIZE)
+ FP_KWAVE, FP_TAG_Z, FP_LP) = range(34)
+FP_SIZE = FP_LP + LP_SIZE
 
 (ST_X, ST_Y, ST_VX, ST_VY, ST_CXX, ST_CXY, ST_CYY, ST_CVXX, ST_CVYY, ST_ESS, ST_LL_BEST, ST_BETA,
  ST_N, ST_RESAMPLED, ST_BINS, ST_COST, ST_SIGMA) = range(17)
@@ -36,8 +36,9 @@ ST_SIZE = 17
 
 # Bookkeeping of a filter between blinks, after the results st in one array ``bk`` (float64):
 # last blink time (NaN before the first), particle count, blinks since the (re-)seed, blinks with
-# a loose cloud, lost flag, last misfit, state (index into measurement.STATES), and the two
-# divergence windows as rings of 0/1 flags with running sums, lengths and oldest positions.
+# a loose cloud, lost flag, last misfit, state (index into measurement.STATES), the two
+# divergence windows as rings of 0/1 flags with running sums, lengths and oldest positions, and
+# last the packed blink (4, R): rho, phase, vt, vp (see likelihood._pack).
 (BK_T_LAST, BK_N, BK_SINCE_SEED, BK_LOOSE, BK_LOST, BK_COST, BK_STATE, BK_N_SLOW, BK_N_FAST,
  BK_LEN_SLOW, BK_LEN_FAST, BK_HEAD_SLOW, BK_HEAD_FAST) = range(ST_SIZE, ST_SIZE + 13)
 BK_RING = ST_SIZE + 13
@@ -53,9 +54,9 @@ UPDATE_RESEED, UPDATE_RESEED_KEEP = 3, 4
 the old cloud): the caller re-seeds."""
 
 
-def bk_size(fp: np.ndarray) -> int:
-    """Length of the bookkeeping array for the tunables fp."""
-    return BK_RING + int(fp[FP_DIV_BLINKS]) + int(fp[FP_DIV_FAST_BLINKS])
+def bk_size(fp: np.ndarray, nr: int) -> int:
+    """Length of the bookkeeping array for the tunables fp and nr receivers."""
+    return BK_RING + int(fp[FP_DIV_BLINKS]) + int(fp[FP_DIV_FAST_BLINKS]) + 4 * nr
 
 
 def scratch_sizes(nr: int, cap: int) -> tuple[int, int]:
@@ -547,21 +548,22 @@ _F8 = types.float64
 _C1 = types.Array(_F8, 1, "C")
 _C2 = types.Array(_F8, 2, "C")
 UPDATE_SIGNATURE = types.Tuple((types.int64,) + (_F8,) * 7)(
-    _C1, _C1, _F8, _C2, types.Array(types.uint64, 1, "C"), _C1, _C2, _C1, _C1, _C1, _C1, _C1, _C2,
-    _C1, _C1, types.Array(types.int64, 1, "C"))
+    _C1, _C1, _F8, _C2, types.Array(types.uint64, 1, "C"), _C1, _C2, _C2, _C1, _C1,
+    types.Array(types.int64, 1, "C"))
 """The one compiled form of :func:`_pf_update`: other argument types raise TypeError instead of
 compiling a second specialisation (the caller converts and retries through the general path)."""
 
 
 @njit(UPDATE_SIGNATURE, cache=True, nogil=True)
-def _pf_update(toa, phase, t, state, rs, fp, ants, alpha, beta, gamma, delta_m, lp, blink, bk, fs,
-               fi):
+def _pf_update(toa, phase, t, state, rs, fp, ants, bias, bk, fs, fi):
     """One converged blink, start to finish: check and pack it, step the cloud, keep the
     divergence windows and decide the state.
 
     toa (R,) s and phase (R,) rad (NaN = missed), t (s); state (6, cap) rows px, py, vx, vy, mo,
-    logw; blink (4, R) receives rho, phase, vt, vp; bk the bookkeeping (BK_*, st in its first
-    ST_SIZE entries); fs, fi scratch for >= cap particles. Returns (code, x, y, vx, vy, cxx,
+    logw; ants (R, 3) m; bias (4, R) rows alpha, beta, gamma, delta_m of ModelArrays; bk the
+    bookkeeping (BK_*, st in its first ST_SIZE entries, the packed blink in its last 4 R); fs, fi
+    scratch for >= cap particles. Few arguments: each costs ~50 ns of dispatch from Python.
+    Returns (code, x, y, vx, vy, cxx,
     cxy, cyy): code a STATE_* with the fix's mean (m, m/s) and covariance (m**2); UPDATE_RESEED
     or UPDATE_RESEED_KEEP when the caller must re-seed; UPDATE_SLOW, with nothing changed, for
     everything that is not a plain blink of a running filter: bad input, the first blink, a gap
@@ -581,10 +583,11 @@ def _pf_update(toa, phase, t, state, rs, fp, ants, alpha, beta, gamma, delta_m, 
     m = max(n, int(fp[FP_N_MIN]))
     if cap < min(2 * m, int(fp[FP_N_LIMIT])) or cap > 8 * m:
         return slow
-    rho = blink[0]
-    ph = blink[1]
-    vt = blink[2]
-    vp = blink[3]
+    blink = bk[bk.shape[0] - 4 * nr:]
+    rho = blink[:nr]
+    ph = blink[nr:2 * nr]
+    vt = blink[2 * nr:3 * nr]
+    vp = blink[3 * nr:]
     nt, npp = _pack(toa, phase, C_M_S, rho, ph, vt, vp)  # writes nothing for an infinite value
     if nt < 0 or max(nt, npp) < fp[FP_MIN_RX]:
         return slow
@@ -594,8 +597,8 @@ def _pf_update(toa, phase, t, state, rs, fp, ants, alpha, beta, gamma, delta_m, 
         bk[BK_T_LAST] = t
     st = bk[:ST_SIZE]
     n = _pf_step(state[0], state[1], state[2], state[3], state[4], state[5], rs, fp, fp[FP_TAG_Z],
-                 ants, fp[FP_KWAVE], alpha, beta, gamma, delta_m, rho, ph, vt, vp, lp, fs, fi, st,
-                 n, dt)
+                 ants, fp[FP_KWAVE], bias[0], bias[1], bias[2], bias[3], rho, ph, vt, vp,
+                 fp[FP_LP:FP_LP + LP_SIZE], fs, fi, st, n, dt)
     bk[BK_N] = n
     bk[BK_SINCE_SEED] += 1.0
     cost = st[ST_COST]
