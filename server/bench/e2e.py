@@ -220,16 +220,19 @@ async def _one(dispatch: str, args: argparse.Namespace) -> dict[str, Any]:
             run_dir=run_dir, truth_port=None, server_port=port, state_dir=os.path.join(run_dir, "state")))
         rec = _Recorder(emu)
         await emu.start()
+        log_path = os.path.join(run_dir, "daemon.log")
+        log_file = open(log_path, "w", encoding="utf-8")  # a file, not a pipe: it never fills up
         proc = subprocess.Popen(
             [sys.executable, "-m", "server.cli", "serve", "--config", emu.config_path, "--dispatch", dispatch],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            stdout=subprocess.DEVNULL, stderr=log_file)
         base = f"http://127.0.0.1:{port}"
         try:
             async with httpx.AsyncClient(base_url=base, timeout=2.0) as http:
                 t0 = time.monotonic()
                 while True:
                     if proc.poll() is not None:
-                        raise RuntimeError(f"daemon exited: {proc.stderr.read()[-2000:]}")
+                        with open(log_path, encoding="utf-8", errors="replace") as fh:
+                            raise RuntimeError(f"daemon exited: {fh.read()[-2000:]}")
                     try:
                         if (await http.get("/v1/status")).status_code == 200:
                             break
@@ -261,7 +264,7 @@ async def _one(dispatch: str, args: argparse.Namespace) -> dict[str, Any]:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-            proc.stderr.close()
+            log_file.close()
             await emu.stop()
     lat: list[float] = []
     outside: list[float] = []

@@ -23,21 +23,6 @@ TRACK_TIMEOUT_S = 40.0
 """Joining (a join request every ~2 s, LoRa air time both ways) and converging take well under this."""
 
 
-class Truth:
-    """Every blink's true position, by (EUI, sequence byte), in arrival order."""
-
-    def __init__(self, emu: Emulator) -> None:
-        self.by_key: dict[tuple[str, int], list] = {}
-        emu.truth.add_callback(self.record)
-
-    def record(self, t) -> None:
-        self.by_key.setdefault((f"{t.eui:016x}", t.seq & 0xFF), []).append(t.position[:2].copy())
-
-    def position(self, eui: str, seq: int):
-        laps = self.by_key.get((eui, seq & 0xFF))
-        return None if not laps else laps[-1]  # the newest lap of the 8-bit sequence is this blink's
-
-
 async def start_emulator(tmp_path, **scenario) -> Emulator:
     emu = Emulator(EmulatorOptions(scenario=Scenario(**scenario), run_dir=str(tmp_path / "run"),
                                    truth_port=None, server_port=0, state_dir=str(tmp_path / "state")))
@@ -76,12 +61,17 @@ class EmulatorProcess:
         self._reader = None
 
     async def start(self) -> None:
-        self.proc = await asyncio.create_subprocess_exec(
-            sys.executable, "-m", "server.cli", "emulate", "--dir", self.run_dir, "--server-port", "0",
-            "--truth-port", "0", *self.args, stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
+        os.makedirs(self.run_dir, exist_ok=True)
+        self.log = os.path.join(self.run_dir, "emulator.log")
+        with open(self.log, "wb") as err:  # a file, not a pipe nobody reads: it cannot fill up
+            self.proc = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "server.cli", "emulate", "--dir", self.run_dir, "--server-port", "0",
+                "--truth-port", "0", *self.args, stdout=asyncio.subprocess.DEVNULL, stderr=err)
         info = os.path.join(self.run_dir, "emulator.json")
         await wait_for(lambda: os.path.exists(info) or self.proc.returncode is not None, 30.0, "the emulator")
-        assert self.proc.returncode is None, (await self.proc.stderr.read()).decode()
+        if self.proc.returncode is not None:
+            with open(self.log, encoding="utf-8", errors="replace") as fh:
+                raise AssertionError(f"the emulator exited: {fh.read()[-2000:]}")
         with open(info, encoding="utf-8") as fh:
             self.info = json.load(fh)
         reader, self._writer = await asyncio.open_connection("127.0.0.1", self.info["truth_port"])
