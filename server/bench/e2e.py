@@ -209,6 +209,7 @@ def _client_process(url: str, n_clients: int, seconds: float, conn: Any) -> None
 async def _one(dispatch: str, args: argparse.Namespace) -> dict[str, Any]:
     import httpx
 
+    from xrloc_core.errors import XrlocError
     from xrloc_core.sim.scenario import Scenario
 
     from ..emulator import Emulator, EmulatorOptions
@@ -232,14 +233,14 @@ async def _one(dispatch: str, args: argparse.Namespace) -> dict[str, Any]:
                 while True:
                     if proc.poll() is not None:
                         with open(log_path, encoding="utf-8", errors="replace") as fh:
-                            raise RuntimeError(f"daemon exited: {fh.read()[-2000:]}")
+                            raise XrlocError(f"daemon exited: {fh.read()[-2000:]}")
                     try:
                         if (await http.get("/v1/status")).status_code == 200:
                             break
                     except httpx.TransportError:
                         pass
                     if time.monotonic() - t0 > START_TIMEOUT_S:
-                        raise RuntimeError("daemon did not start")
+                        raise XrlocError(f"daemon did not answer within {START_TIMEOUT_S:g} s (see {log_path})")
                     await asyncio.sleep(0.2)
                 await asyncio.sleep(WARMUP_S)
                 ctx = multiprocessing.get_context("spawn")
