@@ -187,17 +187,25 @@ def _pair_sum(n, vt, vp, lp, work, out):
     sp = 1.0 / npp if npp >= 2.0 else 0.0
     for i in range(nr):
         for j in range(i + 1, nr):
-            if st > 0.0 and vt[i] > 0.0 and vt[j] > 0.0:
-                ri = work[0, i]
-                rj = work[0, j]
+            pt = st > 0.0 and vt[i] > 0.0 and vt[j] > 0.0
+            pp = sp > 0.0 and vp[i] > 0.0 and vp[j] > 0.0
+            ri = work[0, i]
+            rj = work[0, j]
+            ci = work[1, i]
+            si = work[2, i]
+            cj = work[1, j]
+            sj = work[2, j]
+            if pt and pp:
+                # both terms of the pair in one pass over out (a third less memory traffic)
+                for k in range(n):
+                    e = ri[k] - rj[k]
+                    q = (1.0 - ci[k] * cj[k] - si[k] * sj[k]) * ap
+                    out[k] -= st * min(e * e * at, ct) + sp * min(q, cpp)
+            elif pt:
                 for k in range(n):
                     e = ri[k] - rj[k]
                     out[k] -= st * min(e * e * at, ct)
-            if sp > 0.0 and vp[i] > 0.0 and vp[j] > 0.0:
-                ci = work[1, i]
-                si = work[2, i]
-                cj = work[1, j]
-                sj = work[2, j]
+            elif pp:
                 for k in range(n):
                     q = (1.0 - ci[k] * cj[k] - si[k] * sj[k]) * ap
                     out[k] -= sp * min(q, cpp)
