@@ -465,10 +465,9 @@ class Daemon:
             if rec.enabled and not enabled:
                 self.mac.remove_tag(eui)
                 self._tag_removed(eui)
-            elif enabled and not rec.enabled:
+            elif enabled and (not rec.enabled or rate != rec.rate_hz or eui not in self._assign):
+                # add_tag re-rates a tag the MAC knows and reserves afresh one it timed out
                 self._assignment_changed(self._mac_call(self.mac.add_tag, eui, rate))
-            elif enabled and rate != rec.rate_hz:
-                self._assignment_changed(self._mac_call(self.mac.set_rate, eui, rate))
         changes.setdefault("registered", True)
         self._tags[eui] = await self._db(self.store.update_tag, eui, **changes)
         if not enabled and self.pipeline is not None:
