@@ -465,7 +465,7 @@ class Daemon:
             if rec.enabled and not enabled:
                 self.mac.remove_tag(eui)
                 self._tag_removed(eui)
-            elif enabled and (not rec.enabled or rate != rec.rate_hz or eui not in self._assign):
+            elif enabled and (not rec.enabled or rate != rec.rate_hz):
                 # add_tag re-rates a tag the MAC knows and reserves afresh one it timed out
                 self._assignment_changed(self._mac_call(self.mac.add_tag, eui, rate))
         changes.setdefault("registered", True)
