@@ -128,8 +128,7 @@ async def demo(args: argparse.Namespace, on_ready=None, stop: asyncio.Event | No
         await run_until_signalled(daemon, ready, stop)
     finally:
         await emu.stop()
-        if not args.state_dir:
-            shutil.rmtree(run_dir, ignore_errors=True)
+        shutil.rmtree(run_dir, ignore_errors=True)  # links and config; --state-dir lives elsewhere
 
 
 def run(args: argparse.Namespace) -> int:
