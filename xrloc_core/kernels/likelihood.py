@@ -189,25 +189,20 @@ def _pair_sum(n, vt, vp, lp, work, out):
         for j in range(i + 1, nr):
             pt = st > 0.0 and vt[i] > 0.0 and vt[j] > 0.0
             pp = sp > 0.0 and vp[i] > 0.0 and vp[j] > 0.0
-            ri = work[0, i]
-            rj = work[0, j]
-            ci = work[1, i]
-            si = work[2, i]
-            cj = work[1, j]
-            sj = work[2, j]
+            # work indexed in place: six row views per pair cost their reference counting
             if pt and pp:
                 # both terms of the pair in one pass over out (a third less memory traffic)
                 for k in range(n):
-                    e = ri[k] - rj[k]
-                    q = (1.0 - ci[k] * cj[k] - si[k] * sj[k]) * ap
+                    e = work[0, i, k] - work[0, j, k]
+                    q = (1.0 - work[1, i, k] * work[1, j, k] - work[2, i, k] * work[2, j, k]) * ap
                     out[k] -= st * min(e * e * at, ct) + sp * min(q, cpp)
             elif pt:
                 for k in range(n):
-                    e = ri[k] - rj[k]
+                    e = work[0, i, k] - work[0, j, k]
                     out[k] -= st * min(e * e * at, ct)
             elif pp:
                 for k in range(n):
-                    q = (1.0 - ci[k] * cj[k] - si[k] * sj[k]) * ap
+                    q = (1.0 - work[1, i, k] * work[1, j, k] - work[2, i, k] * work[2, j, k]) * ap
                     out[k] -= sp * min(q, cpp)
 
 
