@@ -383,3 +383,93 @@ def test_scratch_is_per_thread():
     with ThreadPoolExecutor(1) as pool:
         other = pool.submit(_scratch, 6, 100).result()
     assert other is not mine
+
+
+# -- the fused per-blink kernel against the general path ------------------------------------------
+
+class GeneralOnly(TagFilter):
+    """The same filter with every blink through the general (Python-driven) path."""
+
+    def update(self, m):
+        return self._update_general(m)
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_fused_update_equals_the_general_path(seed):
+    # a walk with a gap, late blinks, a blink seen by two receivers and a wrong-ambiguity start,
+    # so that both paths also pass through growth, predict-only steps and a re-seed
+    meas, truth = track(30 + seed, 2.0)
+    meas = list(meas)
+    m = meas[80]
+    meas[80] = Measurement(m.tag, m.seq, m.t, np.where(np.arange(6) < 2, m.toa, np.nan),
+                           np.where(np.arange(6) < 2, m.phase, np.nan))
+    meas[120] = Measurement(meas[120].tag, meas[120].seq, meas[110].t, meas[120].toa, meas[120].phase)
+    meas = meas[:150] + [Measurement(x.tag, x.seq, x.t + 0.4, x.toa, x.phase) for x in meas[150:]]
+    x, y = wrong_ambiguity(tuple(truth[0]))
+    starts = np.column_stack([np.full(200, x), np.full(200, y), np.zeros(200), np.zeros(200)])
+    fused, general = TagFilter(SETUP, seed=seed), GeneralOnly(SETUP, seed=seed)
+    for f in (fused, general):
+        f.set_particles(starts, meas[0].t - 0.01)
+    slow = []
+    plain = fused._update_general
+    fused._update_general = lambda m: slow.append(m.seq) or plain(m)
+    a, b = run(fused, meas), run(general, meas)
+    assert a == b
+    assert 0 < len(slow) < 0.15 * len(meas)  # the fused kernel took the plain blinks
+    assert fused.reseeds == general.reseeds >= 1
+    assert sum(x is None for x in a) == 1 and a[-1].state == "tracking"
+    assert (fused.n_particles, fused._t_last, fused._since_seed, fused._loose, fused._lost) == \
+        (general.n_particles, general._t_last, general._since_seed, general._loose, general._lost)
+    np.testing.assert_array_equal(fused._bk, general._bk)
+
+
+def test_divergence_windows_equal_running_medians():
+    fp = TagFilter(SETUP, seed=0)._fp
+    ks, kf = int(fp[pf.FP_DIV_BLINKS]), int(fp[pf.FP_DIV_FAST_BLINKS])
+    bk = np.zeros(pf.bk_size(fp, 6))
+    rng = np.random.default_rng(17)
+    costs = []
+    for k in range(400):
+        if k % 97 == 96:  # a loose blink empties both windows
+            pf._clear_windows(bk)
+            costs = []
+            continue
+        c = float(rng.choice([0.7, 3.0, 12.0], p=[0.5, 0.3, 0.2]))
+        costs.append(c)
+        pf._push_windows(bk, fp, c)
+        slow = len(costs) >= ks and np.median(costs[-ks:]) > fp[pf.FP_DIV_COST]
+        fast = len(costs) >= kf and np.median(costs[-kf:]) > fp[pf.FP_DIV_FAST_COST]
+        assert pf._diverged(bk, fp) == (slow or fast)
+        assert bk[pf.BK_N_SLOW] == sum(x > fp[pf.FP_DIV_COST] for x in costs[-ks:])
+
+
+def test_any_array_type_is_fused_like_float64():
+    meas, _ = track(15, 0.6)
+    a, b = TagFilter(SETUP, seed=1), TagFilter(SETUP, seed=1)
+    for k, m in enumerate(meas):
+        toa = m.toa.copy()
+        ph = m.phase.astype(np.float32).astype(np.float64)
+        alt = [toa.copy(), ph.copy()]
+        if k % 3 == 0:
+            alt = [np.repeat(toa, 2)[::2], np.repeat(ph, 2)[::2]]    # strided views
+        elif k % 3 == 1:
+            for v in alt:
+                v.setflags(write=False)                              # read-only
+        fa = a.update(Measurement(m.tag, m.seq, m.t, toa, ph))
+        fb = b.update(Measurement(m.tag, m.seq, np.float64(m.t) if k % 2 else m.t, *alt))
+        assert fa == fb
+    assert b.state == "tracking"
+    c = TagFilter(SETUP, seed=1)
+    c.update(meas[0])
+    with pytest.raises(ValueError, match="shape"):
+        c.update(Measurement("t", 1, meas[1].t, meas[1].toa.reshape(2, 3), meas[1].phase.reshape(2, 3)))
+
+
+def test_scratch_views_are_the_kernels_buffers():
+    sc = _scratch(6, 100)
+    for name in ("ll", "w", "tmp", "z", "u", "ws", "work"):
+        assert np.shares_memory(getattr(sc, name), sc.f), name
+    assert np.shares_memory(sc.idx, sc.i) and np.shares_memory(sc.table, sc.i)
+    assert sc.work.shape[1:] == (6, sc.cap) and sc.tmp.shape == (5, sc.cap) and sc.table.size == 4 * sc.cap
+    views = [sc.ll, sc.w, sc.tmp, sc.z, sc.u, sc.ws, sc.work]
+    assert sum(v.size for v in views) == sc.f.size  # disjoint and covering
