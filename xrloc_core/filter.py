@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import threading
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
@@ -122,6 +122,15 @@ class FilterParams:
             raise ValueError("min_receivers must be at least 2")
 
 
+_new_object = object.__new__
+_FIX_DIRECT = ([f.name for f in fields(Fix)] == ["tag", "seq", "t", "x", "y", "z", "vx", "vy", "cov", "state"]
+               and not hasattr(Fix, "__post_init__") and "__slots__" not in vars(Fix))
+"""Fix is a plain frozen dataclass, so a converged blink fills the new record's __dict__ directly
+(~0.4 us instead of ~1.1 us for the generated __init__ with its ten object.__setattr__ calls, a
+twentieth of the update). Should Fix ever validate in __post_init__, use slots or change its
+fields, this is False and the constructor is used."""
+
+
 class TagFilter:
     """Particle filter of one tag. ``update`` returns a :class:`Fix` or None (predict-only step).
 
@@ -222,8 +231,22 @@ class TagFilter:
             return self._update_general(m)
         if code >= pf.UPDATE_RESEED:
             return self._reseed(m, t, code == pf.UPDATE_RESEED_KEEP)
-        return Fix(self.tag or m.tag, m.seq, t, r[1], r[2], self._tag_z, r[3], r[4],
-                   ((r[5], r[6]), (r[6], r[7])), STATES[code])
+        if not _FIX_DIRECT:
+            return Fix(self.tag or m.tag, m.seq, t, r[1], r[2], self._tag_z, r[3], r[4],
+                       ((r[5], r[6]), (r[6], r[7])), STATES[code])
+        fix = _new_object(Fix)
+        d = fix.__dict__
+        d["tag"] = self.tag or m.tag
+        d["seq"] = m.seq
+        d["t"] = t
+        d["x"] = r[1]
+        d["y"] = r[2]
+        d["z"] = self._tag_z
+        d["vx"] = r[3]
+        d["vy"] = r[4]
+        d["cov"] = ((r[5], r[6]), (r[6], r[7]))
+        d["state"] = STATES[code]
+        return fix
 
     def particles(self) -> tuple[np.ndarray, np.ndarray]:
         """Copies of the cloud: states (n, 4) [x, y, vx, vy] and normalised weights (n,)."""

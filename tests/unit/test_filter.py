@@ -473,3 +473,22 @@ def test_scratch_views_are_the_kernels_buffers():
     assert sc.work.shape[1:] == (6, sc.cap) and sc.tmp.shape == (5, sc.cap) and sc.table.size == 4 * sc.cap
     views = [sc.ll, sc.w, sc.tmp, sc.z, sc.u, sc.ws, sc.work]
     assert sum(v.size for v in views) == sc.f.size  # disjoint and covering
+
+
+def test_fused_fix_is_a_plain_fix():
+    import dataclasses
+
+    from xrloc_core import filter as filter_module
+    from xrloc_core.measurement import Fix
+
+    assert filter_module._FIX_DIRECT  # Fix is still a plain frozen dataclass: the direct path runs
+    meas, _ = track(16, 0.3)
+    f = TagFilter(SETUP, seed=2)
+    fixes = run(f, meas)
+    fx = fixes[-1]
+    again = Fix(*[getattr(fx, x.name) for x in dataclasses.fields(Fix)])
+    assert type(fx) is Fix and fx == again and hash(fx) == hash(again) and repr(fx) == repr(again)
+    assert fx.to_json() == again.to_json() and dataclasses.replace(fx, x=0.0).x == 0.0
+    assert all(type(v) is float for v in (fx.t, fx.x, fx.y, fx.vx, fx.vy, *fx.cov[0], *fx.cov[1]))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        fx.x = 1.0
