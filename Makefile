@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
-# The numba cache lives in the checkout so a second run starts warm (see docs/operations.md).
+# The numba cache lives in the checkout so a second run starts warm (docs/filter.md).
 export NUMBA_CACHE_DIR ?= $(CURDIR)/.venv/numba-cache
 
 .PHONY: demo test venv clean

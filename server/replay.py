@@ -2,7 +2,8 @@
 
     xrloc replay --array ARRAY.toml [--calibration CAL.toml] --input MEAS.jsonl --output FIXES.jsonl
 
-``-`` stands for stdin / stdout. Each tag in the input gets its own filter, created in order of first
+``-`` stands for stdin / stdout. An output file is written to a temporary name beside it and renamed
+into place when the run succeeds, so a failed run never leaves a half-written FIXES.jsonl. Each tag in the input gets its own filter, created in order of first
 appearance and seeded from ``--seed`` and that order, so a replay is reproducible. A malformed line stops
 the run with its line number and the reason (exit status 2) unless ``--skip-bad`` is given, in which
 case bad lines are counted, reported on stderr, and skipped.
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import sys
 from typing import IO, Iterator
 
@@ -27,17 +29,31 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 @contextlib.contextmanager
 def _open(path: str, mode: str) -> Iterator[IO[str]]:
+    """``path`` for reading, or for writing atomically (temporary file, fsync, rename on success)."""
+    from xrloc_core.errors import XrlocError
+
     if path == "-":
         yield sys.stdin if "r" in mode else sys.stdout
         return
+    target = path if "r" in mode else f"{path}.tmp-{os.getpid()}"
     try:
-        fh = open(path, mode, encoding="utf-8")
+        fh = open(target, mode, encoding="utf-8")
     except OSError as exc:
-        from xrloc_core.errors import XrlocError
-
         raise XrlocError(f"cannot open {path}: {exc.strerror}") from None
-    with fh:
-        yield fh
+    if "r" in mode:
+        with fh:
+            yield fh
+        return
+    try:
+        with fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(target, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(target)
+        raise
 
 
 def tag_seed(base: int, order: int) -> int:

@@ -26,6 +26,11 @@ from .errors import MeasurementError
 
 STATES = ("converging", "tracking", "lost")
 
+MAX_TOA_SPREAD_S = 1e-6
+"""Largest TOA spread across the receivers of one blink that is accepted: 300 m of path, far beyond
+any module (1 m aperture: 3.3 ns, plus nanoseconds of cable offsets). A larger spread means the
+TOAs are not in seconds (nanoseconds, ticks) or the reports of different blinks were mixed."""
+
 
 @dataclass(frozen=True, eq=False)
 class Measurement:
@@ -112,11 +117,18 @@ def measurement_from_json(doc: Any, n_receivers: int | None = None, line: int | 
     seq = doc.get("seq")
     if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
         raise MeasurementError(f"'seq' must be a non-negative integer, got {seq!r}", line)
-    t = doc.get("t")
+    if "t" not in doc:
+        raise MeasurementError("missing field 't'", line)
+    t = doc["t"]
     if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t):
         raise MeasurementError(f"'t' must be a finite number of seconds, got {t!r}", line)
     toa = _channel(doc, "toa", n_receivers, line)
     phase = _channel(doc, "phase", len(toa), line)
+    finite = toa[np.isfinite(toa)]
+    if finite.size > 1 and float(finite.max() - finite.min()) > MAX_TOA_SPREAD_S:
+        raise MeasurementError(
+            f"'toa' values span {float(finite.max() - finite.min()):.3g} s across receivers, more than one "
+            f"blink can ({MAX_TOA_SPREAD_S:g} s): give TOAs in seconds", line)
     point = doc.get("point")
     if point is not None and not isinstance(point, str):
         raise MeasurementError("'point' must be a string", line)
@@ -131,6 +143,8 @@ def parse_measurement(text: str, n_receivers: int | None = None, line: int | Non
     """Parse one JSONL line (NaN and Infinity literals are rejected)."""
     try:
         doc = json.loads(text, parse_constant=_reject_constant)
+    except json.JSONDecodeError as exc:
+        raise MeasurementError(f"not valid JSON: {exc.msg} at column {exc.colno}", line) from None
     except (ValueError, RecursionError) as exc:
         raise MeasurementError(f"not valid JSON: {exc}", line) from None
     return measurement_from_json(doc, n_receivers, line)

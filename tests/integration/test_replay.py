@@ -79,6 +79,11 @@ def test_malformed_line_stops_with_its_number_or_is_skipped(recording):
     r = run("--array", str(d / "array.toml"), "--input", "-", "--output", "-", stdin=text)
     assert r.returncode == 2
     assert "line 41" in r.stderr and "toa" in r.stderr
+    # a failed run to a file leaves neither a partial output nor its temporary file
+    (d / "in.jsonl").write_text(text, encoding="utf-8")
+    r = run("--array", str(d / "array.toml"), "--input", str(d / "in.jsonl"), "--output", str(d / "out.jsonl"))
+    assert r.returncode == 2
+    assert not (d / "out.jsonl").exists() and not list(d.glob("out.jsonl.tmp-*"))
     r = run("--array", str(d / "array.toml"), "--input", "-", "--output", "-", "--skip-bad", stdin=text)
     assert r.returncode == 0
     assert "skipped 1 malformed line" in r.stderr

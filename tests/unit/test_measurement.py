@@ -127,3 +127,21 @@ def test_corrupted_valid_lines_never_escape_as_other_errors(data):
     # non-blank line is accounted for as either a measurement or a counted error
     assert seqs[0] == 1 and seqs[-1] == 2
     assert len(seqs) + len(errs) == sum(1 for t in io.StringIO(text) if t.strip())
+
+
+def test_toas_not_in_seconds_are_refused():
+    ns = [3.0, 3.2, None, 3.9, 4.1, 4.6]  # nanoseconds given as plain numbers
+    with pytest.raises(MeasurementError, match="give TOAs in seconds"):
+        parse_measurement(line(toa=ns), 6)
+    ok = [1000.0 + 1e-9 * k for k in range(6)]  # a large common offset is fine
+    assert parse_measurement(line(toa=ok), 6).n_toa == 6
+
+
+def test_json_errors_give_one_line_number_and_a_column():
+    with pytest.raises(MeasurementError) as info:
+        parse_measurement('{"tag": "a" "seq": 1}', 6, line=4)
+    assert str(info.value) == "line 4: not valid JSON: Expecting ',' delimiter at column 13"
+    d = dict(GOOD)
+    del d["t"]
+    with pytest.raises(MeasurementError, match="missing field 't'"):
+        parse_measurement(json.dumps(d), 6)
