@@ -94,6 +94,12 @@ DOWNLINK_ATTEMPTS = 3
 """A downlink the gateway could not send (busy, not ready, timeout) is tried this often in all."""
 UNASSIGNED_MEMORY = 256
 """Refused tags remembered so that no short id equal to their factory address is handed out."""
+WIRE_FIELD_MAX = 0xFFFF
+"""TIME_SYNC carries the slot length (us) and the slots per superframe in 16-bit fields."""
+SLOT_US_TOLERANCE = 1e-6
+"""slot_s * 1e6 may miss a whole number by float round-off (0.001 * 1e6), never by more."""
+MIN_SUPERFRAME_S = 0.1
+"""TIME_SYNC numbers superframes in 32 bits: at 0.1 s or longer that lasts 13.6 years of gateway uptime."""
 SETTLE_S = 0.05
 """After the sync that gives a tag its time reference, blinks older than this were unscheduled."""
 
@@ -141,27 +147,42 @@ class MacConfig:
         def bad(key: str, msg: str) -> ConfigError:
             return ConfigError(None, f"mac.{key}", msg)
 
+        def number(v: object) -> bool:
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
         positive = ("sync_period_s", "slot_s", "silence_timeout_s", "assign_retry_s", "min_sync_gap_s",
                     "drift_tolerance_s", "loss_window_s", "sync_lead_s", "tick_s")
-        for key in positive + ("reslot_holdoff_s",):
+        for key in positive:
             v = getattr(self, key)
-            low_ok = v > 0 if key in positive else v >= 0
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not (low_ok and math.isfinite(v)):
+            if not number(v) or not v > 0:
                 raise bad(key, f"must be a positive number of seconds, got {v!r}")
+        if not number(self.reslot_holdoff_s) or self.reslot_holdoff_s < 0:
+            raise bad("reslot_holdoff_s", f"must be a non-negative number of seconds, got {self.reslot_holdoff_s!r}")
         for key in ("superframe_slots", "assign_attempts", "confirm_blinks", "drift_blinks", "loss_min",
                     "reslot_lead_superframes"):
             v = getattr(self, key)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise bad(key, f"must be a positive integer, got {v!r}")
-        if self.join not in ("open", "registered"):
+        if self.superframe_slots > WIRE_FIELD_MAX:
+            raise bad("superframe_slots", f"must be at most {WIRE_FIELD_MAX} (a 16-bit field of TIME_SYNC), "
+                                          f"got {self.superframe_slots}")
+        slot_us = self.slot_s * 1e6
+        if not 1 <= round(slot_us) <= WIRE_FIELD_MAX or abs(slot_us - round(slot_us)) > SLOT_US_TOLERANCE:
+            raise bad("slot_s", f"must be a whole number of microseconds from 1e-6 to {WIRE_FIELD_MAX}e-6 s "
+                                f"(TIME_SYNC carries it in us), got {self.slot_s!r}")
+        if self.superframe_slots * round(slot_us) < round(MIN_SUPERFRAME_S * 1e6):
+            raise bad("superframe_slots", f"superframe_slots * slot_s must be at least {MIN_SUPERFRAME_S:g} s "
+                                          f"(TIME_SYNC numbers superframes in 32 bits), got {self.superframe_s:g} s")
+        if not isinstance(self.join, str) or self.join not in ("open", "registered"):
             raise bad("join", f'must be "open" or "registered", got {self.join!r}')
         if self.drift_tolerance_s >= self.slot_s / 2:
             raise bad("drift_tolerance_s", f"must be below half a slot ({self.slot_s / 2:g} s)")
-        if not 0 < self.loss_threshold < 1:
+        if not number(self.loss_threshold) or not 0 < self.loss_threshold < 1:
             raise bad("loss_threshold", f"must be a fraction between 0 and 1, got {self.loss_threshold!r}")
-        delays = tuple(self.join_sync_delays_s)
-        if any(not isinstance(d, (int, float)) or not (d >= 0 and math.isfinite(d)) for d in delays):
-            raise bad("join_sync_delays_s", f"must be non-negative seconds, got {self.join_sync_delays_s!r}")
+        delays = self.join_sync_delays_s
+        if (not isinstance(delays, (tuple, list))
+                or any(not number(d) or d < 0 for d in delays)):
+            raise bad("join_sync_delays_s", f"must be a list of non-negative seconds, got {delays!r}")
         object.__setattr__(self, "join_sync_delays_s", tuple(float(d) for d in delays))
 
     @property

@@ -378,11 +378,31 @@ async def test_restore_keeps_assignments_and_skips_clashes():
 
 @pytest.mark.parametrize("key, value", [("sync_period_s", 0), ("sync_period_s", -1.0), ("join", "closed"),
                                         ("drift_tolerance_s", 0.6e-3), ("superframe_slots", 0),
-                                        ("loss_threshold", 1.5), ("join_sync_delays_s", (-1.0,))])
+                                        ("loss_threshold", 1.5), ("join_sync_delays_s", (-1.0,)),
+                                        ("tick_s", "fast"), ("sync_period_s", True), ("slot_s", None),
+                                        ("reslot_holdoff_s", "0"), ("loss_threshold", "0.2"),
+                                        ("join_sync_delays_s", 5), ("join_sync_delays_s", "0.3"),
+                                        ("join_sync_delays_s", (0.3, "10")), ("join", ["open"]),
+                                        ("superframe_slots", 65536), ("superframe_slots", 1000.0),
+                                        ("slot_s", 1.5e-6), ("slot_s", 0.0655351), ("slot_s", 0.070),
+                                        ("slot_s", 1e-7), ("superframe_slots", 99)])
 def test_bad_config_names_the_key(key, value):
     with pytest.raises(ConfigError) as err:
         MacConfig(**{key: value})
     assert err.value.key == f"mac.{key}"
+    with pytest.raises(ConfigError) as err:
+        config_from_options({key: value})
+    assert err.value.key == f"mac.{key}" and str(err.value).startswith(f"<config>: mac.{key}: ")
+
+
+@pytest.mark.parametrize("slot_s, slots", [(2e-6, 50_000), (0.001, 100), (0.001, 1000), (0.000488, 2048),
+                                           (0.065535, 65535)])
+def test_any_accepted_slot_layout_fits_a_time_sync(slot_s, slots):
+    cfg = MacConfig(slot_s=slot_s, superframe_slots=slots, drift_tolerance_s=slot_s / 4)
+    at_us = 10 * 365 * 86400 * 10**6  # a gateway up for ten years
+    sync = TimeSync(at_us, int(at_us // (cfg.superframe_s * 1e6)), int(round(cfg.slot_s * 1e6)),
+                    cfg.superframe_slots)
+    assert decode_mac(sync.encode()) == sync and sync.slot_us == round(slot_s * 1e6)
 
 
 def test_config_from_the_mac_table():
