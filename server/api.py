@@ -271,9 +271,12 @@ async def _send(client: Client) -> None:
 
 
 async def _drain(ws: WebSocket) -> None:
-    """Read (and ignore, for now) client messages until the client goes away."""
+    """Read (and ignore, for now) client messages until the client goes away. Binary frames (a
+    client's keep-alive, say) are ignored too: ``receive_text`` would raise ``KeyError`` on them."""
     try:
         while True:
-            await ws.receive_text()
+            msg = await ws.receive()
+            if msg["type"] == "websocket.disconnect":
+                return
     except (WebSocketDisconnect, RuntimeError):
         return

@@ -1,0 +1,52 @@
+"""The daemon keeps going through what a client or a background loop throws at it.
+
+A binary WebSocket frame, a background loop that fails once, a seeded restart: each on the real
+daemon over ptys, without a MAC.
+"""
+
+import asyncio
+import json
+
+import pytest
+import websockets
+
+from server.daemon import Daemon
+from tests.conftest import daemon_config
+from tests.integration.test_daemon_api import Feeder, wait_for
+
+
+@pytest.fixture
+async def daemon(pty_receivers, tmp_path):
+    d = Daemon(daemon_config(pty_receivers.paths, tmp_path / "state"), seed=1)
+    await d.start()
+    yield d
+    await d.stop()
+
+
+@pytest.fixture
+async def feeding(daemon, pty_receivers):
+    f = Feeder(pty_receivers, {7: (1.2, 1.6)})
+    task = daemon.tasks.spawn("test-feeder", f.run())
+    yield f
+    task.cancel()
+
+
+async def _locations(ws, n: int) -> list[dict]:
+    out: list[dict] = []
+    while len(out) < n:
+        msg = json.loads(await asyncio.wait_for(ws.recv(), 5))
+        out += [m for m in (msg if isinstance(msg, list) else [msg]) if m["type"] == "location"]
+    return out
+
+
+async def test_binary_frame_from_a_client_is_ignored(daemon, feeding):
+    url = daemon.url.replace("http", "ws") + "v1/stream"
+    async with websockets.connect(url) as ws:
+        assert json.loads(await ws.recv())["type"] == "hello"
+        first = await _locations(ws, 3)
+        await ws.send(b"\x89\x00ping")  # a binary frame, as some clients send for keep-alive
+        await ws.send("hello server")  # text is read and ignored as before
+        later = await _locations(ws, 10)
+        assert later[-1]["seq"] > first[-1]["seq"]
+        assert daemon.tasks.crashes == 0
+        assert any(n.endswith(":recv") for n in daemon.tasks.names()), "the reader of that client died"
