@@ -23,6 +23,7 @@ import os
 import signal
 import socket
 import time
+import zlib
 from typing import Any, Callable
 
 from xrloc_core import __version__
@@ -58,6 +59,12 @@ STARTUP_TIMEOUT_S = 10.0
 
 def unscheduled_name(addr: int) -> str:
     return f"addr-{addr}"
+
+
+def tag_seed(seed: int, tag: str) -> int:
+    """The filter seed of ``tag`` in a daemon seeded with ``seed``: the same in every process
+    (``hash(str)`` is randomised per process, CRC-32 is not)."""
+    return seed * 1_000_003 + zlib.crc32(tag.encode("utf-8")) % 1_000_003
 
 
 class Daemon:
@@ -187,7 +194,7 @@ class Daemon:
             return self._filter_factory(tag)
         from xrloc_core.filter import TagFilter
 
-        seed = None if self._seed is None else (self._seed * 1_000_003 + hash(tag) % 1_000_003)
+        seed = None if self._seed is None else tag_seed(self._seed, tag)
         return TagFilter(self.config.setup, bias=self.bias, seed=seed, tag=tag)
 
     def _warm_up(self) -> None:

@@ -50,3 +50,27 @@ async def test_binary_frame_from_a_client_is_ignored(daemon, feeding):
         assert later[-1]["seq"] > first[-1]["seq"]
         assert daemon.tasks.crashes == 0
         assert any(n.endswith(":recv") for n in daemon.tasks.names()), "the reader of that client died"
+
+
+SEEDED_FILTER = """
+import sys
+from server.daemon import Daemon
+from tests.conftest import daemon_config
+d = Daemon(daemon_config([f"/dev/null{i}" for i in range(6)], sys.argv[1]), seed=5)
+print(d._make_filter("addr-7")._seed, d._make_filter("70b3d5499a1c0001")._seed)
+"""
+
+
+def test_seeded_filters_are_the_same_in_every_process(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    seeds = set()
+    for hash_seed in ("1", "2", "3"):
+        r = subprocess.run([sys.executable, "-c", SEEDED_FILTER, str(tmp_path)], capture_output=True, text=True,
+                           timeout=60, env={**os.environ, "PYTHONHASHSEED": hash_seed}, check=True)
+        seeds.add(r.stdout.strip())
+    assert len(seeds) == 1, seeds
+    a, b = seeds.pop().split()
+    assert a != b  # and still one stream per tag
