@@ -260,6 +260,8 @@ class _Counters:
     downlink_failures: int = 0
     unknown_blinks: int = 0
     callback_errors: int = 0
+    task_errors: int = 0
+    """Downlinks or syncs that raised while being built or sent; the task carried on."""
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -737,22 +739,33 @@ class MacController:
         assert self._queue is not None
         while True:
             d = await self._queue.get()
-            packet = d.build()
-            if packet is None:
-                continue
-            ok = await self._transmit(packet, None, d.kind)
-            if ok:
-                if d.sent is not None:
-                    d.sent()
-                continue
-            d.attempts += 1
-            if d.attempts < DOWNLINK_ATTEMPTS:
-                await asyncio.sleep(SYNC_RETRY_S)
-                self._queue.put_nowait(d)
-            else:
+            try:
+                await self._send_downlink(d)
+            except Exception as exc:  # a packet that cannot be built or encoded must not stop the sender
+                self.counters.task_errors += 1
                 self.counters.downlink_failures += 1
+                self._warn(f"loop:sender:{d.kind}", "MAC: %s dropped: %s", d.kind, exc, exc_info=exc)
                 if d.failed is not None:
-                    d.failed()
+                    self._call(lambda _: d.failed(), None)
+
+    async def _send_downlink(self, d: _Downlink) -> None:
+        assert self._queue is not None
+        packet = d.build()
+        if packet is None:
+            return
+        ok = await self._transmit(packet, None, d.kind)
+        if ok:
+            if d.sent is not None:
+                d.sent()
+            return
+        d.attempts += 1
+        if d.attempts < DOWNLINK_ATTEMPTS:
+            await asyncio.sleep(SYNC_RETRY_S)
+            self._queue.put_nowait(d)
+        else:
+            self.counters.downlink_failures += 1
+            if d.failed is not None:
+                d.failed()
 
     async def _transmit(self, packet: bytes, at_us: int | None, kind: str) -> Any:
         try:
@@ -791,7 +804,13 @@ class MacController:
             now = self._now()
             self._extra_syncs = [t for t in self._extra_syncs if t > now + self.config.min_sync_gap_s]
             ready = self.gateway.ready
-            if await self._send_sync():
+            try:
+                sent = await self._send_sync()
+            except Exception as exc:  # a sync that cannot be built or encoded must not stop the syncs
+                self.counters.task_errors += 1
+                self._warn("loop:sync", "MAC: sync failed: %s", exc, exc_info=exc)
+                sent = False
+            if sent:
                 self._next_sync = self._now() + self.config.sync_period_s
                 continue
             if ready:

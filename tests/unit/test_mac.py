@@ -240,6 +240,40 @@ async def test_a_failed_sync_is_retried_and_counted(mac):
     assert mac.gateway.fail_next == 0 and mac.status()["counters"]["sync_failures"] == 1
 
 
+def fail_first(monkeypatch, cls, n: int) -> list[int]:
+    """Make ``cls.encode`` raise ValueError on its first ``n`` calls; returns the call counter."""
+    real = cls.encode
+    calls = [0]
+
+    def encode(self):
+        calls[0] += 1
+        if calls[0] <= n:
+            raise ValueError(f"{cls.__name__} cannot be encoded")
+        return real(self)
+    monkeypatch.setattr(cls, "encode", encode)
+    return calls
+
+
+async def test_a_failing_encoder_stops_neither_downlinks_nor_syncs(mac, monkeypatch, caplog):
+    gw = mac.gateway
+    await until(lambda: gw.of(TimeSync))
+    n_syncs = len(gw.of(TimeSync))
+    assignments = fail_first(monkeypatch, SlotAssignment, 2)
+    syncs = fail_first(monkeypatch, TimeSync, 2)
+    caplog.set_level("DEBUG", logger="server.mac")
+    gw.join(EUI0 + 1)  # its assignment and its extra sync both fail twice, then go out
+    await until(lambda: gw.of(SlotAssignment) and len(gw.of(TimeSync)) > n_syncs)
+    assert assignments[0] >= 3 and syncs[0] >= 3
+    assert gw.of(SlotAssignment)[0].eui == EUI0 + 1
+    c = mac.status()["counters"]
+    assert c["task_errors"] == 4 and c["downlink_failures"] == 2
+    mac.remove_tag(eui(1))  # the sender still works for other kinds too
+    await until(lambda: gw.of(Leave))
+    for what in ("assignment dropped", "sync failed"):
+        levels = [r.levelname for r in caplog.records if what in r.getMessage()]
+        assert levels == ["WARNING", "DEBUG"], (what, levels)
+
+
 async def joined(mac, n, rate=100.0):
     gw = mac.gateway
     for i in range(n):
