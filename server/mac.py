@@ -60,6 +60,7 @@ from xrloc_core.wire.mac import (
     decode_mac,
 )
 
+from .gateway import GatewayUnavailable
 from .ports import LogOnce
 from .tasks import TaskSet
 
@@ -739,6 +740,7 @@ class MacController:
         assert self._queue is not None
         while True:
             d = await self._queue.get()
+            await self._until_ready()
             try:
                 await self._send_downlink(d)
             except Exception as exc:  # a packet that cannot be built or encoded must not stop the sender
@@ -747,6 +749,11 @@ class MacController:
                 self._warn(f"loop:sender:{d.kind}", "MAC: %s dropped: %s", d.kind, exc, exc_info=exc)
                 if d.failed is not None:
                     self._call(lambda _: d.failed(), None)
+
+    async def _until_ready(self) -> None:
+        """Hold downlinks while the gateway is opening or away; repeats are rebuilt when it is back."""
+        while not self.gateway.ready:
+            await asyncio.sleep(self.config.tick_s)
 
     async def _send_downlink(self, d: _Downlink) -> None:
         assert self._queue is not None
@@ -770,6 +777,10 @@ class MacController:
     async def _transmit(self, packet: bytes, at_us: int | None, kind: str) -> Any:
         try:
             res = await self.gateway.transmit(packet, at_us=at_us)
+        except GatewayUnavailable as exc:
+            # The gateway's own supervisor reports its port; here it only means "try again later".
+            log.debug("MAC: %s not sent: %s", kind, exc)
+            return None
         except XrlocError as exc:
             self._warn(f"tx:{type(exc).__name__}", "MAC: %s not sent: %s", kind, exc)
             return None

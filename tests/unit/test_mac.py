@@ -12,6 +12,7 @@ from xrloc_core.errors import ConfigError
 from xrloc_core.wire.gateway import TxStatus
 from xrloc_core.wire.mac import JoinRequest, Leave, LeaveReason, Reslot, SlotAssignment, TimeSync, decode_mac
 
+from server.gateway import GatewayUnavailable
 from server.mac import CapacityError, MacConfig, MacController, TagAssignment, config_from_options
 
 EUI0 = 0x70B3D5499A1C0000
@@ -57,6 +58,8 @@ class FakeGateway:
         return at_us
 
     async def transmit(self, packet, *, at_us=None):
+        if not self.ready:
+            raise GatewayUnavailable("gateway fake is not ready (opening)")
         await asyncio.sleep(0)
         if self.fail_next and at_us is not None:  # fail timed transmissions (syncs) only
             self.fail_next -= 1
@@ -272,6 +275,26 @@ async def test_a_failing_encoder_stops_neither_downlinks_nor_syncs(mac, monkeypa
     for what in ("assignment dropped", "sync failed"):
         levels = [r.levelname for r in caplog.records if what in r.getMessage()]
         assert levels == ["WARNING", "DEBUG"], (what, levels)
+
+
+async def test_downlinks_wait_quietly_for_a_gateway_that_is_opening(caplog):
+    m = make_mac()
+    m.gateway.ready = False
+    caplog.set_level("DEBUG", logger="server.mac")
+    await m.start()
+    try:
+        m.gateway.join(EUI0 + 1)
+        await until(lambda: m.status()["tags"].get(eui(1), {}).get("state") == "assigning")
+        await asyncio.sleep(0.1)  # several assignment repeats and sync attempts fall in here
+        assert m.gateway.sent == []
+        m.gateway.ready = True
+        await until(lambda: m.gateway.of(SlotAssignment) and m.gateway.of(TimeSync))
+        assert m.gateway.of(SlotAssignment)[0].eui == EUI0 + 1
+        c = m.status()["counters"]
+        assert c["downlink_failures"] == 0 and c["sync_failures"] == 0
+    finally:
+        await m.stop()
+    assert [r for r in caplog.records if r.levelno >= 30] == []
 
 
 async def joined(mac, n, rate=100.0):
