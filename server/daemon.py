@@ -31,6 +31,7 @@ from xrloc_core.errors import XrlocError
 
 from .config import DEFAULT_CONFIG_PATH, DaemonConfig
 from .metrics import LoopLagMonitor, Metrics
+from .ports import LogOnce
 from .stream import StreamHub, plain_message, truth_message
 from .tasks import TaskSet
 
@@ -94,6 +95,8 @@ class Daemon:
         self._started_s = 0.0
         self._client_ids = 0
         self._frozen = False
+        self._loop_warn = LogOnce(log)
+        self._loop_errors: dict[str, Any] = {}  # loop name -> its Counter of failed steps
         self.url = ""
 
     def next_client_id(self) -> int:
@@ -331,36 +334,54 @@ class Daemon:
 
     # -- background tasks --------------------------------------------------------------------------
 
+    # Each loop survives a failing step: a dead assembly timer would leave incomplete blinks
+    # waiting until the assembler overflows, a dead status stream would freeze the viewer's panel.
+
+    def _loop_failed(self, name: str, exc: Exception) -> None:
+        c = self._loop_errors[name] = self.metrics.counter("xrloc_loop_errors_total", loop=name)
+        c.inc()
+        self._loop_warn(name, "background loop %s failed (continuing): %s", name, exc, exc_info=exc)
+
     async def _assembly_timer(self) -> None:
         timeout = self.config.assembly_timeout_s
         while True:
-            deadline = self.pipeline.next_deadline_ns()
-            now = time.perf_counter_ns()
-            if deadline is None:
-                await asyncio.sleep(timeout)
-                continue
-            if deadline > now:
-                await asyncio.sleep((deadline - now) * 1e-9)
-            # Let the reports that are already waiting in the ports be read and assembled before
-            # calling anything a timeout: after a stall they arrive in the next loop iterations.
-            for _ in range(ASSEMBLY_YIELDS):
-                await asyncio.sleep(0)
-            self.pipeline.expire()
+            try:
+                deadline = self.pipeline.next_deadline_ns()
+                now = time.perf_counter_ns()
+                if deadline is None:
+                    await asyncio.sleep(timeout)
+                    continue
+                if deadline > now:
+                    await asyncio.sleep((deadline - now) * 1e-9)
+                # Let the reports that are already waiting in the ports be read and assembled before
+                # calling anything a timeout: after a stall they arrive in the next loop iterations.
+                for _ in range(ASSEMBLY_YIELDS):
+                    await asyncio.sleep(0)
+                self.pipeline.expire()
+            except Exception as exc:
+                self._loop_failed("assembly-timer", exc)
+                await asyncio.sleep(timeout)  # a persistent failure must not spin the loop
 
     async def _truth_stream(self) -> None:
         while True:
             await asyncio.sleep(TRUTH_PERIOD_S)
-            if not self.hub.wants_truth:
-                continue
-            t_us = self.pipeline.server_time_us()
-            for tag, pos in self.truth():
-                self.hub.publish("truth", tag, truth_message(tag, t_us, pos))
+            try:
+                if not self.hub.wants_truth:
+                    continue
+                t_us = self.pipeline.server_time_us()
+                for tag, pos in self.truth():
+                    self.hub.publish("truth", tag, truth_message(tag, t_us, pos))
+            except Exception as exc:
+                self._loop_failed("truth-stream", exc)
 
     async def _status_stream(self) -> None:
         while True:
             await asyncio.sleep(STATUS_PERIOD_S)
-            if len(self.hub):
-                self.hub.publish("status", "", plain_message({"type": "status", **self.brief_status()}))
+            try:
+                if len(self.hub):
+                    self.hub.publish("status", "", plain_message({"type": "status", **self.brief_status()}))
+            except Exception as exc:
+                self._loop_failed("status-stream", exc)
 
     # -- MAC callbacks -----------------------------------------------------------------------------
 
@@ -545,6 +566,7 @@ class Daemon:
             "tags": {"known": len(self._tags), "assigned": len(self._assign)},
             "tasks": self.tasks.names(),
             "task_crashes": self.tasks.crashes,
+            "loop_errors": {name: c.value for name, c in self._loop_errors.items()},
         }
 
     def metrics_text(self) -> str:

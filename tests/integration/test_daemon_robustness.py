@@ -74,3 +74,51 @@ def test_seeded_filters_are_the_same_in_every_process(tmp_path):
     assert len(seeds) == 1, seeds
     a, b = seeds.pop().split()
     assert a != b  # and still one stream per tag
+
+
+class FailOnce:
+    """Wraps ``fn``; its first call raises, the later ones pass through."""
+
+    def __init__(self, fn):
+        self.fn = fn
+        self.calls = 0
+
+    def __call__(self, *args, **kw):
+        self.calls += 1
+        if self.calls == 1:
+            raise RuntimeError("injected failure")
+        return self.fn(*args, **kw)
+
+
+async def test_background_loops_survive_a_failing_step(pty_receivers, tmp_path, caplog):
+    import httpx
+
+    truth = FailOnce(lambda: [("addr-7", (1.2, 1.6, 0.0))])
+    d = Daemon(daemon_config(pty_receivers.paths, tmp_path / "state"), truth=truth, seed=1)
+    await d.start()
+    try:
+        d.pipeline.expire = FailOnce(d.pipeline.expire)
+        d.brief_status = FailOnce(d.brief_status)
+        f = Feeder(pty_receivers, {7: (1.2, 1.6)})
+        f.skip = (3,)  # every blink is incomplete: only the assembly timer lets it through
+        feeder = d.tasks.spawn("test-feeder", f.run())
+        url = d.url.replace("http", "ws") + "v1/stream?truth=1"
+        async with websockets.connect(url) as ws:
+            types: set[str] = set()
+            while not {"status", "truth", "location"} <= types:
+                msg = json.loads(await asyncio.wait_for(ws.recv(), 5))
+                types |= {m["type"] for m in (msg if isinstance(msg, list) else [msg])}
+        feeder.cancel()
+        timeouts = d.pipeline.assembler.stats.timeouts
+        assert timeouts > 10, "incomplete blinks were not flushed after the timer's failure"
+        async with httpx.AsyncClient(base_url=d.url, timeout=5.0) as c:
+            st = (await c.get("/v1/status")).json()
+            text = (await c.get("/metrics")).text
+        assert st["loop_errors"] == {"assembly-timer": 1, "truth-stream": 1, "status-stream": 1}
+        assert st["task_crashes"] == 0
+        assert {"xrloc:assembly-timer", "xrloc:truth-stream", "xrloc:status-stream"} <= set(st["tasks"])
+        assert 'xrloc_loop_errors_total{loop="assembly-timer"} 1' in text
+        warned = [r for r in caplog.records if "injected failure" in r.getMessage()]
+        assert len(warned) == 3 and all(r.levelname == "WARNING" for r in warned)
+    finally:
+        await d.stop()
