@@ -26,17 +26,21 @@ from xrloc_core.wire.gateway import (
 )
 from xrloc_core.wire.min import MinDecoder
 
+import server.gateway
 from server.gateway import GatewayClient, GatewayRejected, GatewayTimeout, GatewayUnavailable
 
 
 class ScriptedGateway:
     """The device side of a pty: answers like an SX1272 gateway, with a clock ``offset_s`` ahead of the
-    host and running ``ppm`` fast. ``mute`` stops answers of the given message types."""
+    host and running ``ppm`` fast, by the host clock ``clock`` (s). ``mute`` stops answers of the given
+    message types."""
 
-    def __init__(self, folder, *, offset_s: float = 1234.5, ppm: float = 0.0) -> None:
+    def __init__(self, folder, *, offset_s: float = 1234.5, ppm: float = 0.0,
+                 clock=time.perf_counter) -> None:
         self.path = os.path.join(str(folder), "lora-gw")
         self.offset_s = offset_s
         self.ppm = ppm
+        self.clock = clock
         self.received: list[object] = []
         self.mute: set[type] = set()
         self.refuse_radio = False
@@ -46,7 +50,7 @@ class ScriptedGateway:
         self.plug()
 
     def now_us(self) -> int:
-        h = time.perf_counter()
+        h = self.clock()
         return int(round((h + self.offset_s + self.ppm * 1e-6 * h) * 1e6))
 
     def plug(self) -> None:
@@ -115,14 +119,34 @@ async def client(gateway):
     await c.stop()
 
 
-async def test_start_applies_radio_settings_and_learns_the_clock(gateway, client):
-    radio = gateway.of(SetRadio)
-    assert len(radio) == 1 and radio[0].settings.sf == 8 and radio[0].settings.tx_power_dbm == 10
-    assert len(gateway.of(TimeQuery)) >= 3
-    est = client.gateway_time_us()
-    assert abs(est - gateway.now_us()) < 3000  # within a few ms: a pty round trip
-    st = client.status()
-    assert st["ready"] and st["port"]["state"] == "open" and st["clock"]["known"]
+async def test_start_applies_radio_settings_and_learns_the_clock(tmp_path, monkeypatch):
+    # One host clock for both ends that stands still unless the test moves it: every query's round
+    # trip is then zero and the clock model must reproduce the gateway's reading exactly.
+    host = [1000.0]
+    monkeypatch.setattr(server.gateway, "host_now_s", lambda: host[0])
+    gateway = ScriptedGateway(tmp_path, offset_s=4321.0, ppm=15.0, clock=lambda: host[0])
+    client = GatewayClient(gateway.path, radio=RadioSettings(sf=8, tx_power_dbm=10), request_timeout_s=0.3,
+                           seed=1)
+    await client.start()
+    try:
+        assert await client.wait_ready(5.0)
+        radio = gateway.of(SetRadio)
+        assert len(radio) == 1 and radio[0].settings.sf == 8 and radio[0].settings.tx_power_dbm == 10
+        assert len(gateway.of(TimeQuery)) >= 3
+        assert abs(client.gateway_time_us() - gateway.now_us()) <= 1  # us rounding only
+        assert client.gateway_time_us(host_s=1010.0) == pytest.approx(1010.0e6 + 4321.0e6 + 15.0 * 1000.0,
+                                                                     abs=2)  # no rate from a 0 s baseline
+        host[0] += 0.5
+        # Not queried since: the model extrapolates its offset and misses the 15 ppm of the half second.
+        assert gateway.now_us() - client.gateway_time_us() == pytest.approx(7.5, abs=1)
+        t_us = await client.query_time()
+        assert t_us == gateway.now_us()
+        st = client.status()
+        assert st["ready"] and st["port"]["state"] == "open" and st["clock"]["known"]
+        assert st["clock"]["samples"] == len(gateway.of(TimeQuery))
+    finally:
+        await client.stop()
+        gateway.unplug()
 
 
 async def test_transmissions_are_matched_counted_and_never_overlap(gateway, client):
