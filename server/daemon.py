@@ -158,7 +158,7 @@ class Daemon:
             except Exception as exc:
                 log.error("MAC did not stop cleanly: %s", exc, exc_info=exc)
         if self.pipeline is not None:
-            self.pipeline.close()
+            await self.pipeline.close()
         if self.store is not None:
             await asyncio.to_thread(self.store.close)
             self.store = None

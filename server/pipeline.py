@@ -122,10 +122,12 @@ class Pipeline:
     def start(self) -> None:
         self._loop = asyncio.get_running_loop()
 
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
+    async def close(self) -> None:
+        """Stop the filter pool: queued updates are cancelled, running ones finish. The wait runs in
+        a thread, so the loop keeps serving (and delivering results) meanwhile."""
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            await asyncio.to_thread(pool.shutdown, wait=True, cancel_futures=True)
 
     def server_time_us(self, perf_ns: int | None = None) -> int:
         return ((time.perf_counter_ns() if perf_ns is None else perf_ns) + self._epoch_offset_ns) // 1000
@@ -203,7 +205,7 @@ class Pipeline:
         live.blinks += 1
         live.last_seen_s = time.time()
         t_us = self.server_time_us(read_ns) if t_us is None else t_us
-        if self._pool is None:
+        if self.dispatch == "inline":
             t0 = time.perf_counter_ns()
             try:
                 fix = live.filter.update(m)
@@ -212,6 +214,8 @@ class Pipeline:
                 return
             self.s_filter.observe((time.perf_counter_ns() - t0) * 1e-9)
             self._fixed(live, fix, t_us, read_ns)
+            return
+        if self._pool is None:  # closed: nothing localizes any more
             return
         if live.busy:
             if len(live.queue) == live.queue.maxlen:

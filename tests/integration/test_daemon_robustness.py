@@ -122,3 +122,50 @@ async def test_background_loops_survive_a_failing_step(pty_receivers, tmp_path, 
         assert len(warned) == 3 and all(r.levelname == "WARNING" for r in warned)
     finally:
         await d.stop()
+
+
+# -- pool dispatch ---------------------------------------------------------------------------------
+
+def _pool_pipeline(filter_factory):
+    from server.metrics import Metrics
+    from server.pipeline import Pipeline
+    from server.stream import StreamHub
+    from xrloc_core.geometry import paper_setup
+
+    return Pipeline(paper_setup(), assembler=None, decode_report=lambda f: None, filter_factory=filter_factory,
+                    hub=StreamHub(), metrics=Metrics(), dispatch="pool", pool_workers=1)
+
+
+def _measurement(tag: str, seq: int):
+    import numpy as np
+
+    from xrloc_core.measurement import Measurement
+
+    return Measurement(tag, seq, 0.01 * seq, np.zeros(6), np.zeros(6))
+
+
+async def test_pool_close_waits_for_running_updates_off_the_loop():
+    import threading
+    import time
+
+    entered, release = threading.Event(), threading.Event()
+    released_in_time: list[bool] = []
+
+    class HeldFilter:
+        def update(self, m):
+            entered.set()
+            released_in_time.append(release.wait(5))  # set by the loop while close() waits
+            return None
+
+    pipe = _pool_pipeline(lambda tag: HeldFilter())
+    pipe.start()
+    pipe.measurement_received(_measurement("a", 0), time.perf_counter_ns())
+    assert await asyncio.to_thread(entered.wait, 5)
+    closing = asyncio.create_task(pipe.close())
+    await asyncio.sleep(0)
+    assert not closing.done()  # the running update holds it...
+    release.set()  # ...and the loop is free to let it go
+    await asyncio.wait_for(closing, 10)
+    assert released_in_time == [True]
+    pipe.measurement_received(_measurement("a", 1), time.perf_counter_ns())  # after close: dropped
+    assert len(released_in_time) == 1
