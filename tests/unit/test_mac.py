@@ -129,12 +129,13 @@ class Blinks:
         return [a for e in list(self.mac.status()["tags"]) if (a := self.mac.assignment(e)) is not None]
 
 
-def make_mac(**overrides) -> MacController:
+def make_mac(*, clock=time.monotonic, **overrides) -> MacController:
     gw = FakeGateway()
     events = {"assigned": [], "removed": []}
     allowed = {"deny": set()}
     m = MacController(gw, MacConfig(**{**FAST, **overrides}), on_assignment=events["assigned"].append,
-                      on_removed=events["removed"].append, allow_join=lambda e: e not in allowed["deny"])
+                      on_removed=events["removed"].append, allow_join=lambda e: e not in allowed["deny"],
+                      clock=clock)
     m.events = events
     m.deny = allowed["deny"]
     return m
@@ -143,14 +144,6 @@ def make_mac(**overrides) -> MacController:
 @pytest.fixture
 async def mac():
     m = make_mac()
-    await m.start()
-    yield m
-    await m.stop()
-
-
-@pytest.fixture
-async def quick_timeout_mac():
-    m = make_mac(silence_timeout_s=0.5)
     await m.start()
     yield m
     await m.stop()
@@ -355,19 +348,27 @@ async def test_the_drifting_tag_not_its_victim_is_corrected_on_collisions(mac):
     assert mac.assignment(victim.eui).slot == victim.slot  # the victim keeps its slot
 
 
-async def test_a_silent_tag_times_out(quick_timeout_mac):
-    mac = quick_timeout_mac
-    b = await joined(mac, 2)
-    quiet, loud = b.assignments()
-    deadline = time.monotonic() + 1.2
-    while time.monotonic() < deadline:
-        mac.observe_blink(loud.short_id, 0, 1e6 + time.monotonic())
-        await asyncio.sleep(0.02)
-    assert mac.events["removed"] == [quiet.eui]
-    assert mac.eui_for(quiet.short_id) is None and mac.assignment(loud.eui) is not None
-    leave = mac.gateway.of(Leave)
-    assert leave and leave[-1].short_id == quiet.short_id and leave[-1].reason == LeaveReason.TIMEOUT
-    assert mac.status()["used_slots"] == 100
+async def test_a_silent_tag_times_out():
+    skipped = [0.0]
+    mac = make_mac(silence_timeout_s=1.0, clock=lambda: time.monotonic() + skipped[0])
+    await mac.start()
+    try:
+        b = await joined(mac, 2)
+        quiet, loud = b.assignments()
+        skipped[0] += 0.6  # both silent for 0.6 s of MAC time: inside the timeout
+        b.superframe(skip=lambda sid, k: sid == quiet.short_id)
+        await asyncio.sleep(5 * FAST["tick_s"])
+        assert mac.events["removed"] == [] and mac.gateway.of(Leave) == []
+        skipped[0] += 0.6  # the quiet tag has now been silent for 1.2 s, the loud one for 0.6 s
+        b.superframe(skip=lambda sid, k: sid == quiet.short_id)
+        await until(lambda: mac.events["removed"])
+        assert mac.events["removed"] == [quiet.eui]
+        assert mac.eui_for(quiet.short_id) is None and mac.assignment(loud.eui) is not None
+        leave = mac.gateway.of(Leave)
+        assert leave and leave[-1].short_id == quiet.short_id and leave[-1].reason == LeaveReason.TIMEOUT
+        assert mac.status()["used_slots"] == 100
+    finally:
+        await mac.stop()
 
 
 async def test_remove_tag_sends_leave_and_frees_slots(mac):
