@@ -50,6 +50,8 @@ class TagLive:
     last_seen_s: float = 0.0
     busy: bool = False
     queue: deque = field(default_factory=lambda: deque(maxlen=TAG_QUEUE_MAX))
+    pending_bias: tuple | None = None
+    """``(bias,)`` waiting for the pool's update of this filter to end; a filter is never changed mid-update."""
 
     def as_dict(self) -> dict[str, Any]:
         f = self.last_fix
@@ -241,6 +243,7 @@ class Pipeline:
 
     def _pool_done(self, live: TagLive, fut: Future, t_us: int, read_ns: int) -> None:
         live.busy = False
+        self._apply_bias(live)
         try:
             fix, dt_ns = fut.result()
         except Exception as exc:  # includes cancellation at shutdown
@@ -275,9 +278,18 @@ class Pipeline:
         self.tags.pop(tag, None)
 
     def set_bias(self, bias: Any) -> None:
+        """Give every running filter the hardware bias ``bias``: now when it is idle, else as soon as
+        its update in the pool returns (before its next one)."""
         for live in self.tags.values():
             if hasattr(live.filter, "set_bias"):
-                live.filter.set_bias(bias)
+                live.pending_bias = (bias,)
+                if not live.busy:
+                    self._apply_bias(live)
+
+    def _apply_bias(self, live: TagLive) -> None:
+        if live.pending_bias is not None:
+            (bias,), live.pending_bias = live.pending_bias, None
+            live.filter.set_bias(bias)
 
     def status(self) -> dict[str, Any]:
         states: dict[str, int] = {}

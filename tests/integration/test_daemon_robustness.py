@@ -169,3 +169,46 @@ async def test_pool_close_waits_for_running_updates_off_the_loop():
     assert released_in_time == [True]
     pipe.measurement_received(_measurement("a", 1), time.perf_counter_ns())  # after close: dropped
     assert len(released_in_time) == 1
+
+
+async def test_pool_bias_change_waits_for_the_running_update():
+    import threading
+    import time
+
+    entered, release = threading.Event(), threading.Event()
+    events: list[str] = []
+
+    class RecordingFilter:
+        inside = False
+
+        def update(self, m):
+            self.inside = True
+            events.append(f"update{m.seq}")
+            entered.set()
+            release.wait(5)
+            self.inside = False
+            return None
+
+        def set_bias(self, bias):
+            events.append("set_bias" + ("-inside" if self.inside else ""))
+            self.bias = bias
+
+    pipe = _pool_pipeline(lambda tag: RecordingFilter())
+    pipe.start()
+    try:
+        pipe.measurement_received(_measurement("a", 0), time.perf_counter_ns())
+        assert await asyncio.to_thread(entered.wait, 5)
+        pipe.set_bias("bias-1")
+        pipe.set_bias("bias-2")  # the newest wins
+        assert events == ["update0"]
+        release.set()
+        await wait_for(lambda: not pipe.tags["a"].busy, timeout_s=5)
+        assert events == ["update0", "set_bias"] and pipe.tags["a"].filter.bias == "bias-2"
+        pipe.set_bias("bias-3")  # idle filter: at once
+        assert events[-1] == "set_bias" and pipe.tags["a"].filter.bias == "bias-3"
+        pipe.measurement_received(_measurement("a", 1), time.perf_counter_ns())
+        await wait_for(lambda: not pipe.tags["a"].busy, timeout_s=5)
+        assert events == ["update0", "set_bias", "set_bias", "update1"]
+    finally:
+        release.set()
+        await pipe.close()
