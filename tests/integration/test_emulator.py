@@ -148,21 +148,31 @@ async def test_gateway_drives_the_mac_over_the_host_protocol():
             res = await expect(gw.TxResult)
             assert res.req == 2 and res.status == gw.TxStatus.SENT
             now = (await (w.write(gw.TimeQuery(3).frame()) or expect(gw.TimeReply))).t_us
-            for k, at in enumerate((now + 100_000, now + 2_100_000)):
+            wanted = (now + 100_000, now + 400_000)
+            for k, at in enumerate(wanted):
                 sync = wire_mac.TimeSync(at, at // 1_000_000).encode()
                 w.write(gw.TxAt(10 + k, at, sync).frame())
             # A transmission in the past is refused, not silently moved.
             w.write(gw.TxAt(20, max(0, now - 2_000_000), wire_mac.TimeSync(0, 0).encode()).frame())
             late = await expect(gw.TxResult)
             assert late.req == 20 and late.status == gw.TxStatus.TOO_LATE
-            first = await expect(gw.TxResult)
-            assert first.req == 10 and first.status == gw.TxStatus.SENT
-            assert abs(first.t_us - (now + 100_000)) < 1500
-            await asyncio.sleep(2.6)
-            mine = [b for b in truths if b.eui == eui]
-            slotted = [b for b in mine if b.slot is not None]
-            assert slotted and all(b.address == 77 for b in slotted)
+            # Timed transmissions start when the gateway clock reads the asked time (us rounding) and
+            # are answered in that order.
+            for k, at in enumerate(wanted):
+                res = await expect(gw.TxResult)
+                assert res.req == 10 + k and res.status == gw.TxStatus.SENT
+                assert abs(res.t_us - at) <= 1
+            # Synchronised, the tag blinks in its slot: wait for 25 such blinks (half a second at 50 Hz).
+            for _ in range(300):
+                slotted = [b for b in truths if b.eui == eui and b.slot is not None]
+                if len(slotted) >= 25:
+                    break
+                await asyncio.sleep(0.01)
+            assert len(slotted) >= 25 and all(b.address == 77 for b in slotted)
             assert all((b.slot - 3) % 20 == 0 for b in slotted)
+            mine = [b for b in truths if b.eui == eui]
+            first_slotted = next(i for i, b in enumerate(mine) if b.slot is not None)
+            assert all(b.slot is not None for b in mine[first_slotted:])  # never back to unscheduled
             # Join requests keep coming from the other tag only.
             assert any(b.slot is None for b in truths if b.eui != eui)
             # New modem settings change the air time of everything sent from then on.
