@@ -410,12 +410,19 @@ def _misfit(x, y, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, v
 def _misfit_ws(x, y, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
                work, tmp, ws):
     """:func:`_misfit` with caller-owned scratch: work (3, R, >= 1), tmp (>= 4, >= R), ws."""
-    nr = ants.shape[0]
     px = tmp[0]
     py = tmp[1]
     px[0] = x
     py[0] = y
     _residuals_ws(px, py, 1, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, work, ws)
+    return _misfit_at(work, 0, vt, vp, lp, tmp)
+
+
+@njit(cache=True, nogil=True)
+def _misfit_at(work, k, vt, vp, lp, tmp):
+    """The misfit of particle k from the residuals work (3, R, > k) of :func:`_residuals_ws`;
+    tmp (>= 4, >= R) scratch. A filter step takes them from its likelihood pass."""
+    nr = vt.shape[0]
     st_ = tmp[2]
     sp_ = tmp[3]
     for i in range(nr):
@@ -431,13 +438,13 @@ def _misfit_ws(x, y, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase
     for i in range(nr):
         for j in range(i + 1, nr):
             if vt[i] > 0.0 and vt[j] > 0.0:
-                e = work[0, i, 0] - work[0, j, 0]
+                e = work[0, i, k] - work[0, j, k]
                 q = min(e * e * lp[0], lp[1])
                 tt += q
                 st_[i] += q
                 st_[j] += q
             if vp[i] > 0.0 and vp[j] > 0.0:
-                q = min((1.0 - work[1, i, 0] * work[1, j, 0] - work[2, i, 0] * work[2, j, 0]) * lp[2],
+                q = min((1.0 - work[1, i, k] * work[1, j, k] - work[2, i, k] * work[2, j, k]) * lp[2],
                         lp[3])
                 tp += q
                 sp_[i] += q
@@ -485,9 +492,9 @@ def _pf_step(px, py, vx, vy, mo, logw, rs, fp,
     for k in range(1, n):
         if ll[k] > ll[kb]:
             kb = k
-    # tmp is free until the resampler: the misfit's scratch
-    st[ST_COST] = _misfit_ws(px[kb], py[kb], tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho,
-                             phase, vt, vp, lp, work, tmp, ws)
+    # from the residuals of the likelihood pass (their bias series differs from an exact
+    # evaluation by < 1e-6 rad); tmp is free until the resampler
+    st[ST_COST] = _misfit_at(work, kb, vt, vp, lp, tmp)
     if st[ST_ESS] < fp[FP_ESS_FRAC] * n:
         _fill_uniform(rs, u, 2)
         n = _resample(px, py, vx, vy, mo, logw, n, w, u[0], u[1], fp, idx, tmp, table, st)
