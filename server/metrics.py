@@ -12,7 +12,7 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Iterable
+from typing import Callable, Iterable
 
 import numpy as np
 
@@ -27,20 +27,26 @@ LOOP_LAG_PERIOD_S = 0.05
 
 @dataclass
 class Counter:
-    """A monotonically increasing count with a sliding-window rate."""
+    """A monotonically increasing count with a sliding-window rate; ``clock()`` in seconds."""
 
     value: int = 0
+    clock: Callable[[], float] = time.monotonic
     _marks: deque = field(default_factory=lambda: deque(maxlen=64))
+
+    def __post_init__(self) -> None:
+        self._marks.append((self.clock(), self.value))  # the first read has a baseline too
 
     def inc(self, n: int = 1) -> None:
         self.value += n
 
     def rate(self, now_s: float | None = None) -> float:
-        """Events per second over about the last :data:`RATE_WINDOW_S` (sampled lazily)."""
-        now = time.monotonic() if now_s is None else now_s
+        """Events per second over the last :data:`RATE_WINDOW_S`, or since the last read before it
+        when reads are further apart (sampled lazily, at each read)."""
+        now = self.clock() if now_s is None else now_s
         marks = self._marks
         marks.append((now, self.value))
-        while len(marks) > 1 and now - marks[0][0] > RATE_WINDOW_S:
+        # keep the newest mark at least a window old: a slow poller gets the rate over its own gap
+        while len(marks) > 1 and now - marks[1][0] >= RATE_WINDOW_S:
             marks.popleft()
         t0, v0 = marks[0]
         if now - t0 < 0.2:  # too young a window gives a meaningless rate
@@ -77,7 +83,8 @@ class Summary:
 class Metrics:
     """All series of one daemon: ``counter(name, **labels)``, ``gauge``, ``summary``."""
 
-    def __init__(self) -> None:
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+        self._clock = clock
         self._counters: dict[tuple[str, tuple], Counter] = {}
         self._gauges: dict[tuple[str, tuple], float] = {}
         self._summaries: dict[tuple[str, tuple], Summary] = {}
@@ -90,7 +97,7 @@ class Metrics:
         key = (name, tuple(sorted(labels.items())))
         c = self._counters.get(key)
         if c is None:
-            c = self._counters[key] = Counter()
+            c = self._counters[key] = Counter(clock=self._clock)
         return c
 
     def set_gauge(self, name: str, value: float, **labels: str) -> None:
