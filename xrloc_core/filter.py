@@ -149,10 +149,15 @@ class TagFilter:
         self._n_max = max(p.n_max or self._n_init, self._n_init, p.n_min)
         self._tag_z = setup.room.tag_z
         self._ma = model_arrays(setup, bias)
-        self._bias_rows = _bias_rows(self._ma)
-        self._fp = _pack_fp(p, setup, self._ma, self._n_max)
-        self._lp = self._fp[pf.FP_LP:pf.FP_LP + LP_SIZE]
         r = self._nr = self._ma.n
+        # tunables, bias and antennas in one array (one kernel argument), as views by name
+        self._pk = np.zeros(pf.model_size(r))
+        self._fp = self._pk[:pf.FP_SIZE]
+        self._fp[:] = _pack_fp(p, setup, self._ma, self._n_max)
+        self._lp = self._fp[pf.FP_LP:pf.FP_LP + LP_SIZE]
+        self._bias_rows = self._pk[pf.FP_SIZE:pf.FP_SIZE + 4 * r].reshape(4, r)
+        self._ants = self._pk[pf.FP_SIZE + 4 * r:].reshape(r, 3)
+        self._set_model(self._ma)
         self._cap = 0
         self._args: tuple | None = None
         self._args_scratch: _Scratch | None = None
@@ -184,8 +189,7 @@ class TagFilter:
 
     def set_bias(self, bias: HardwareBias) -> None:
         """Use a new hardware bias from the next blink on (the cloud is kept)."""
-        self._ma = model_arrays(self.setup, bias)
-        self._bias_rows = _bias_rows(self._ma)
+        self._set_model(model_arrays(self.setup, bias))
         self._args = self._uargs = None
 
     @property
@@ -319,10 +323,14 @@ class TagFilter:
         """The arguments of :func:`pf._pf_update` after (toa, phase, t), for scratch sc."""
         if sc is None:
             sc = _scratch(self._nr, self._cap)
-        self._uargs = (self._state, self._rs, self._fp, self._ma.ants, self._bias_rows, self._bk,
-                       sc.f, sc.i)
+        self._uargs = (self._state, self._rs, self._pk, self._bk, sc.f)
         self._uargs_scratch = sc
         return self._uargs
+
+    def _set_model(self, ma: ModelArrays) -> None:
+        self._ma = ma
+        self._bias_rows[:] = (ma.alpha, ma.beta, ma.gamma, ma.delta_m)
+        self._ants[:] = ma.ants
 
     def _update_general(self, m: Measurement) -> Fix | None:
         """:meth:`update` for every case: checks, first blink, gaps, predict-only, resizing."""
@@ -494,7 +502,7 @@ class TagFilter:
             args = self._args = (
                 self._px, self._py, self._vx, self._vy, self._mo, self._logw, self._rs, self._fp,
                 ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta, ma.gamma, ma.delta_m, self._rho,
-                self._ph, self._vt, self._vp, self._lp, sc.f, sc.i, self._st)
+                self._ph, self._vt, self._vp, self._lp, sc.f, self._st)
             self._args_scratch = sc
         self._bk[pf.BK_N] = pf._pf_step(*args, n, dt)
         return self._st.tolist()
@@ -541,23 +549,16 @@ def _pack_fp(p: FilterParams, setup: Setup, ma: ModelArrays, n_limit: int) -> np
     return fp
 
 
-def _bias_rows(ma: ModelArrays) -> np.ndarray:
-    """The per-receiver bias arrays of ma as rows (4, R): alpha, beta, gamma, delta_m."""
-    return np.array([ma.alpha, ma.beta, ma.gamma, ma.delta_m])
-
-
 class _Scratch:
-    """Work arrays of the kernels for ``cap`` particles and ``nr`` receivers: two buffers f, i
-    (what the kernels take) and, for the Python side, their views by name (``pf._views``)."""
+    """Work arrays of the kernels for ``cap`` particles and ``nr`` receivers: one buffer f (what
+    the kernels take) and, for the Python side, its views by name (``pf._views``)."""
 
     def __init__(self, nr: int, cap: int) -> None:
         self.nr = nr
         self.cap = cap
-        nf, ni = pf.scratch_sizes(nr, cap)
-        self.f = np.zeros(nf)
-        self.i = np.zeros(ni, dtype=np.int64)
+        self.f = np.zeros(pf.scratch_size(nr, cap))
         (self.ll, self.w, self.tmp, self.z, self.u, self.ws, self.work, self.idx,
-         self.table) = pf._views(self.f, self.i, nr)
+         self.table) = pf._views(self.f, nr)
 
 
 _local = threading.local()

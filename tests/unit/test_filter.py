@@ -469,10 +469,12 @@ def test_scratch_views_are_the_kernels_buffers():
     sc = _scratch(6, 100)
     for name in ("ll", "w", "tmp", "z", "u", "ws", "work"):
         assert np.shares_memory(getattr(sc, name), sc.f), name
-    assert np.shares_memory(sc.idx, sc.i) and np.shares_memory(sc.table, sc.i)
+    assert np.shares_memory(sc.idx, sc.f) and np.shares_memory(sc.table, sc.f)
+    assert sc.idx.dtype == sc.table.dtype == np.int64
     assert sc.work.shape[1:] == (6, sc.cap) and sc.tmp.shape == (5, sc.cap) and sc.table.size == 4 * sc.cap
-    views = [sc.ll, sc.w, sc.tmp, sc.z, sc.u, sc.ws, sc.work]
+    views = [sc.ll, sc.w, sc.tmp, sc.z, sc.u, sc.ws, sc.work, sc.idx, sc.table]
     assert sum(v.size for v in views) == sc.f.size  # disjoint and covering
+    assert not any(np.shares_memory(a, b) for k, a in enumerate(views) for b in views[k + 1:])
 
 
 def test_fused_fix_is_a_plain_fix():

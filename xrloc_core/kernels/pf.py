@@ -59,21 +59,34 @@ def bk_size(fp: np.ndarray, nr: int) -> int:
     return BK_RING + int(fp[FP_DIV_BLINKS]) + int(fp[FP_DIV_FAST_BLINKS]) + 4 * nr
 
 
-def scratch_sizes(nr: int, cap: int) -> tuple[int, int]:
-    """Lengths of the float64 and int64 scratch buffers of :func:`_pf_step` (see :func:`_views`)."""
-    return 17 * cap + 2 + RESIDUALS_WS_SIZE + 3 * nr * cap, 5 * cap
+def scratch_size(nr: int, cap: int) -> int:
+    """Length of the scratch buffer of :func:`_pf_step` for cap particles (see :func:`_views`)."""
+    return (22 + 3 * nr) * cap + 2 + RESIDUALS_WS_SIZE
+
+
+def model_size(nr: int) -> int:
+    """Length of the packed model of :func:`_pf_update` for nr receivers."""
+    return FP_SIZE + 7 * nr
 
 
 @njit(cache=True, nogil=True)
-def _views(fs, fi, nr):
-    """The kernels' work arrays as views of two scratch buffers for cap = len(fi) // 5 particles:
-    ll (cap,), w (cap,), tmp (5, cap), z (8 cap,), u (2 cap + 2,), ws (RESIDUALS_WS_SIZE,),
-    work (3, nr, cap) from fs; idx (cap,), table (4 cap,) from fi."""
-    c = fi.shape[0] // 5
+def _scratch_cap(fs, nr):
+    """The particle capacity of the scratch buffer fs, or -1 if it has no valid length."""
+    c = (fs.shape[0] - 2 - RESIDUALS_WS_SIZE) // (22 + 3 * nr)
+    return c if c >= 0 and fs.shape[0] == (22 + 3 * nr) * c + 2 + RESIDUALS_WS_SIZE else -1
+
+
+@njit(cache=True, nogil=True)
+def _views(fs, nr):
+    """The kernels' work arrays as views of one float64 scratch buffer for cap particles
+    (:func:`scratch_size`): ll (cap,), w (cap,), tmp (5, cap), z (8 cap,), u (2 cap + 2,),
+    ws (RESIDUALS_WS_SIZE,), work (3, nr, cap), then int64 idx (cap,) and table (4 cap,)."""
+    c = _scratch_cap(fs, nr)
     o = 17 * c + 2
+    o2 = o + RESIDUALS_WS_SIZE + 3 * nr * c
+    fi = fs[o2:o2 + 5 * c].view(np.int64)
     return (fs[:c], fs[c:2 * c], fs[2 * c:7 * c].reshape((5, c)), fs[7 * c:15 * c], fs[15 * c:o],
-            fs[o:o + RESIDUALS_WS_SIZE],
-            fs[o + RESIDUALS_WS_SIZE:o + RESIDUALS_WS_SIZE + 3 * nr * c].reshape((3, nr, c)),
+            fs[o:o + RESIDUALS_WS_SIZE], fs[o + RESIDUALS_WS_SIZE:o2].reshape((3, nr, c)),
             fi[:c], fi[c:5 * c])
 
 TEMPER_STEPS = 7
@@ -466,17 +479,17 @@ def _misfit_at(work, k, vt, vp, lp, tmp):
 @njit(cache=True, nogil=True)
 def _pf_step(px, py, vx, vy, mo, logw, rs, fp,
              tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
-             fs, fi, st, n, dt):
+             fs, st, n, dt):
     """One blink: predict by dt (skipped when dt <= 0), weight with the tempered likelihood,
     moments into st, and when the ESS falls below ess_frac * n: resample, resize (KLD), roughen.
 
     The per-blink scalars n (particles) and dt (s) come last, so a caller can keep the rest of
     the arguments in one tuple. Returns the new particle count. rs (4,) uint64 generator state;
     draws, in this order: 2n normals and n uniforms (predict, only when dt > 0), 2 uniforms
-    (resampler) and 8 n_new uniforms (roughening), only when resampling. fs, fi: scratch
-    buffers (:func:`scratch_sizes`) for at least n_max particles.
+    (resampler) and 8 n_new uniforms (roughening), only when resampling. fs: scratch buffer
+    (:func:`scratch_size`) for at least n_max particles.
     """
-    ll, w, tmp, z, u, ws, work, idx, table = _views(fs, fi, ants.shape[0])
+    ll, w, tmp, z, u, ws, work, idx, table = _views(fs, ants.shape[0])
     st[ST_RESAMPLED] = 0.0
     st[ST_N] = n
     st[ST_BINS] = 0.0
@@ -555,21 +568,21 @@ _F8 = types.float64
 _C1 = types.Array(_F8, 1, "C")
 _C2 = types.Array(_F8, 2, "C")
 UPDATE_SIGNATURE = types.Tuple((types.int64,) + (_F8,) * 7)(
-    _C1, _C1, _F8, _C2, types.Array(types.uint64, 1, "C"), _C1, _C2, _C2, _C1, _C1,
-    types.Array(types.int64, 1, "C"))
+    _C1, _C1, _F8, _C2, types.Array(types.uint64, 1, "C"), _C1, _C1, _C1)
 """The one compiled form of :func:`_pf_update`: other argument types raise TypeError instead of
 compiling a second specialisation (the caller converts and retries through the general path)."""
 
 
 @njit(UPDATE_SIGNATURE, cache=True, nogil=True)
-def _pf_update(toa, phase, t, state, rs, fp, ants, bias, bk, fs, fi):
+def _pf_update(toa, phase, t, state, rs, pk, bk, fs):
     """One converged blink, start to finish: check and pack it, step the cloud, keep the
     divergence windows and decide the state.
 
     toa (R,) s and phase (R,) rad (NaN = missed), t (s); state (6, cap) rows px, py, vx, vy, mo,
-    logw; ants (R, 3) m; bias (4, R) rows alpha, beta, gamma, delta_m of ModelArrays; bk the
-    bookkeeping (BK_*, st in its first ST_SIZE entries, the packed blink in its last 4 R); fs, fi
-    scratch for >= cap particles. Few arguments: each costs ~50 ns of dispatch from Python.
+    logw; rs (4,) generator state; pk the model (:func:`model_size`): fp (FP_SIZE,), bias rows
+    (4, R) alpha, beta, gamma, delta_m of ModelArrays, antennas (R, 3) m; bk the bookkeeping
+    (BK_*, st in its first ST_SIZE entries, the packed blink in its last 4 R); fs scratch for
+    >= cap particles. Few arguments: each array costs ~100 ns of dispatch from Python.
     Returns (code, x, y, vx, vy, cxx,
     cxy, cyy): code a STATE_* with the fix's mean (m, m/s) and covariance (m**2); UPDATE_RESEED
     or UPDATE_RESEED_KEEP when the caller must re-seed; UPDATE_SLOW, with nothing changed, for
@@ -577,12 +590,15 @@ def _pf_update(toa, phase, t, state, rs, fp, ants, bias, bk, fs, fi):
     longer than gap_grow_after_s, too few receivers, a capacity to adjust.
     """
     slow = (UPDATE_SLOW, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    nr = ants.shape[0]
+    nr = (pk.shape[0] - FP_SIZE) // 7
+    fp = pk[:FP_SIZE]
+    bias = pk[FP_SIZE:FP_SIZE + 4 * nr].reshape((4, nr))
+    ants = pk[FP_SIZE + 4 * nr:FP_SIZE + 7 * nr].reshape((nr, 3))
     cap = state.shape[1]
     n = int(bk[BK_N])
     t_last = bk[BK_T_LAST]
     if toa.shape[0] != nr or phase.shape[0] != nr or not math.isfinite(t) or n == 0 \
-            or not math.isfinite(t_last) or fi.shape[0] < 5 * cap:
+            or not math.isfinite(t_last) or _scratch_cap(fs, nr) < cap:
         return slow
     dt = t - t_last
     if dt > fp[FP_GAP_GROW] or dt > fp[FP_GAP_RESEED] or dt < -fp[FP_LATE_TOL]:
@@ -605,7 +621,7 @@ def _pf_update(toa, phase, t, state, rs, fp, ants, bias, bk, fs, fi):
     st = bk[:ST_SIZE]
     n = _pf_step(state[0], state[1], state[2], state[3], state[4], state[5], rs, fp, fp[FP_TAG_Z],
                  ants, fp[FP_KWAVE], bias[0], bias[1], bias[2], bias[3], rho, ph, vt, vp,
-                 fp[FP_LP:FP_LP + LP_SIZE], fs, fi, st, n, dt)
+                 fp[FP_LP:FP_LP + LP_SIZE], fs, st, n, dt)
     bk[BK_N] = n
     bk[BK_SINCE_SEED] += 1.0
     cost = st[ST_COST]
