@@ -53,6 +53,21 @@ def test_bad_scripts_name_the_line(tmp_path, text, where):
     assert exc.value.key == where
 
 
+@pytest.mark.parametrize("line", ["t1,2,5.0,1.0", "t1,2,1.0,-0.01", "t1,2,3.0001,3.0"])
+def test_waypoints_outside_the_room_are_refused_naming_tag_waypoint_and_bounds(tmp_path, line):
+    p = tmp_path / "out.csv"
+    p.write_text(f"t1,0,1.0,1.0\n{line}\nt2,0,2.0,2.0\nt2,1,2.0,1.0\n", encoding="utf-8")
+    assert set(load_script(str(p))) == {"t1", "t2"}  # without a room nothing is checked
+    with pytest.raises(ConfigError) as exc:
+        room_config(Scenario(trajectory="script", script_path=str(p)))  # the paper's 3 x 3 m room
+    x, y = line.split(",")[2:]
+    msg = str(exc.value)
+    assert exc.value.key == "line 2" and "tag t1 at t=2 s" in msg and "x 0..3 m, y 0..3 m" in msg
+    assert f"({float(x):g}, {float(y):g}) m" in msg
+    p.write_text("t1,0,0.0,0.0\nt1,2,3.0,3.0\n", encoding="utf-8")  # the corners are inside
+    assert [t.name for t in room_config(Scenario(trajectory="script", script_path=str(p))).tags] == ["t1"]
+
+
 def test_scenario_validation():
     with pytest.raises(ValueError):
         Scenario(trajectory="spiral")

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ..errors import ConfigError
-from ..geometry import Setup, paper_setup
+from ..geometry import Room, Setup, paper_setup
 from ..model import HardwareBias
 from . import trajectory as tr
 from .bias import random_bias
@@ -82,8 +82,12 @@ def _spread(setup: Setup, n: int) -> np.ndarray:
     return np.array([(xs[k % cols], ys[k // cols]) for k in range(n)])
 
 
-def load_script(path: str) -> dict[str, tr.Path]:
-    """Read a waypoint file (see the module docstring); raises :class:`ConfigError` naming the line."""
+def load_script(path: str, room: Room | None = None) -> dict[str, tr.Path]:
+    """Read a waypoint file (see the module docstring); raises :class:`ConfigError` naming the line.
+
+    With ``room``, a waypoint outside it is refused too (naming the tag, the waypoint and the bounds):
+    the emulator would otherwise place a tag where no daemon could ever find it.
+    """
     try:
         with open(path, encoding="utf-8") as fh:
             text = fh.read()
@@ -110,6 +114,10 @@ def load_script(path: str) -> dict[str, tr.Path]:
                 raise ValueError("t, x and y must be finite")
         except (ValueError, KeyError, TypeError) as exc:
             raise ConfigError(path, f"line {lineno}", f"bad waypoint: {exc}") from None
+        if room is not None and not room.contains(x, y):
+            raise ConfigError(path, f"line {lineno}",
+                              f"waypoint of tag {tag} at t={t:g} s, (x, y) = ({x:g}, {y:g}) m lies outside the "
+                              f"room x {room.min[0]:g}..{room.max[0]:g} m, y {room.min[1]:g}..{room.max[1]:g} m")
         points.setdefault(tag, []).append((t, x, y))
     if not points:
         raise ConfigError(path, None, "no waypoints in the trajectory script")
@@ -127,7 +135,7 @@ def tag_specs(sc: Scenario, rng: np.random.Generator) -> tuple[TagSpec, ...]:
     """The scenario's tags, named t1..tN (or as in the script), EUIs from :data:`EUI_BASE`."""
     setup = sc.setup
     if sc.trajectory == "script":
-        named = list(load_script(sc.script_path).items())
+        named = list(load_script(sc.script_path, setup.room).items())
     else:
         spots = _spread(setup, sc.n_tags)
         named = []
