@@ -17,11 +17,15 @@ import argparse
 import re
 from dataclasses import dataclass
 
-from xrloc_core.errors import ConfigError
+from xrloc_core.errors import XrlocError
 
 FAULT_KINDS = ("vanish", "silence", "noise", "flips", "gateway")
 _FAULT_RE = re.compile(r"^(?P<kind>[a-z]+)(?::(?P<rx>\d+))?@(?P<start>[0-9.]+)(?:\+(?P<dur>[0-9.]+))?"
                        r"(?:=(?P<value>[0-9.eE+-]+))?$")
+
+
+class UsageError(XrlocError):
+    """A command-line option of ``xrloc emulate`` is wrong; the message starts with the option."""
 
 
 @dataclass(frozen=True)
@@ -40,18 +44,18 @@ def parse_fault(text: str) -> FaultSpec:
     """Parse one ``--fault`` argument; raises ``ValueError`` saying what is expected."""
     m = _FAULT_RE.match(text.strip())
     if m is None or m["kind"] not in FAULT_KINDS:
-        raise ValueError(f"fault {text!r}: expected KIND[:RX]@START[+DURATION][=VALUE] with KIND one of "
+        raise ValueError(f"expected KIND[:RX]@START[+DURATION][=VALUE] with KIND one of "
                          f"{', '.join(FAULT_KINDS)}")
     kind = m["kind"]
     rx = int(m["rx"]) if m["rx"] is not None else None
     if (kind == "gateway") != (rx is None):
         hint = "the gateway takes no receiver" if kind == "gateway" else f"name a receiver, e.g. {kind}:2@5"
-        raise ValueError(f"fault {text!r}: {hint}")
+        raise ValueError(hint)
     value = float(m["value"]) if m["value"] is not None else None
     if kind in ("noise", "flips") and value is None:
-        raise ValueError(f"fault {text!r}: {kind} needs =VALUE ({'bytes/s' if kind == 'noise' else 'probability'})")
+        raise ValueError(f"{kind} needs =VALUE ({'bytes/s' if kind == 'noise' else 'probability'})")
     if kind in ("silence", "gateway") and m["dur"] is None:
-        raise ValueError(f"fault {text!r}: {kind} needs +DURATION")
+        raise ValueError(f"{kind} needs +DURATION")
     return FaultSpec(kind, rx, float(m["start"]), float(m["dur"]) if m["dur"] is not None else None, value)
 
 
@@ -113,35 +117,43 @@ def run(args: argparse.Namespace) -> int:
     import json
     import signal
 
-    from xrloc_core.sim.scenario import Scenario
+    from xrloc_core.sim.scenario import Scenario, room_config
 
     from .emulator import Emulator, EmulatorOptions, format_paths
 
+    faults = []
+    for text in args.fault:
+        try:
+            faults.append(parse_fault(text))
+        except ValueError as exc:
+            raise UsageError(f"--fault {text}: {exc}") from None
     try:
-        faults = [parse_fault(s) for s in args.fault]
         scenario = Scenario(n_tags=args.tags, rate_hz=args.rate,
                             trajectory="script" if args.script else args.trajectory, script_path=args.script,
                             bias=args.bias, noise_scale=args.noise_scale, nlos_prob=args.nlos, miss_prob=args.miss,
                             multipath_plane_m=args.multipath, mac=args.mac, capture_db=args.capture_db,
                             lora_loss_prob=args.lora_loss, rx_clock_start_s=args.rx_clock_start, seed=args.seed)
+        # Built here, before any terminal is opened: a bad script is refused with nothing to undo.
+        room = room_config(scenario)
         options = EmulatorOptions(scenario, run_dir=args.dir, reports=args.reports,
                                   truth_port=None if args.truth_port < 0 else args.truth_port,
                                   server_port=args.server_port)
-        n = scenario.setup.array.n
-        for f in faults:
-            if f.rx is not None and not 0 <= f.rx < n:
-                raise ValueError(f"fault {f.kind}:{f.rx}: receivers are numbered 0..{n - 1}")
     except ValueError as exc:
-        raise ConfigError(None, None, str(exc)) from None
+        raise UsageError(str(exc)) from None
+    n = scenario.setup.array.n
+    for text, f in zip(args.fault, faults):
+        if f.rx is not None and not 0 <= f.rx < n:
+            raise UsageError(f"--fault {text}: receivers are numbered 0..{n - 1}")
 
     async def main() -> None:
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-        async with Emulator(options) as emu:
+        async with Emulator(options, room=room) as emu:
             schedule_faults(emu, faults)
             print(format_paths(emu), flush=True)
+            print(f"\nxrloc serve --config {emu.config_path}", flush=True)
             if args.duration > 0:
                 loop.call_later(args.duration, stop.set)
             if args.status_every > 0:

@@ -20,11 +20,14 @@ async def test_emulate_prints_devices_serves_reports_and_stops_on_sigterm(tmp_pa
         "--no-mac", "--dir", str(tmp_path), "--fault", "silence:1@0+30",
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
     try:
-        lines = [(await asyncio.wait_for(proc.stdout.readline(), 20.0)).decode() for _ in range(9)]
+        lines = [(await asyncio.wait_for(proc.stdout.readline(), 20.0)).decode() for _ in range(11)]
         devices = [re.match(r"receiver (\d): (\S+)\s+->\s+(\S+)", ln) for ln in lines[:6]]
         assert all(devices) and [d[3] for d in devices] == [str(tmp_path / f"rx{i}") for i in range(6)]
         assert lines[7].split()[1] == str(tmp_path / "xrloc.toml")
         port = int(re.search(r"tcp://127.0.0.1:(\d+)", lines[8])[1])
+        # The closing hint names the config the emulator wrote, once its devices are up.
+        assert lines[9] == "\n" and lines[10] == f"xrloc serve --config {tmp_path / 'xrloc.toml'}\n"
+        assert (tmp_path / "xrloc.toml").is_file()
         meta = json.loads((tmp_path / "emulator.json").read_text(encoding="utf-8"))
         assert meta["truth_port"] == port and meta["pid"] == proc.pid
 
@@ -53,11 +56,30 @@ async def test_emulate_prints_devices_serves_reports_and_stops_on_sigterm(tmp_pa
     assert not os.path.lexists(tmp_path / "rx0")
 
 
-@pytest.mark.parametrize("spec,message", [("melt:1@2", b"KIND[:RX]@START"), ("vanish:6@1", b"numbered 0..5")])
+@pytest.mark.parametrize("spec,message", [
+    ("melt:1@2", b"xrloc emulate: --fault melt:1@2: expected KIND[:RX]@START"),
+    ("vanish:6@1", b"xrloc emulate: --fault vanish:6@1: receivers are numbered 0..5\n"),
+    ("silence:1@2", b"xrloc emulate: --fault silence:1@2: silence needs +DURATION\n"),
+])
 async def test_emulate_refuses_a_bad_fault_with_a_clear_message(tmp_path, spec, message):
     proc = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "server.cli", "emulate", "--dir", str(tmp_path), "--fault", spec,
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
     out, err = await asyncio.wait_for(proc.communicate(), 20.0)
     assert proc.returncode == 2
-    assert message in err and b"Traceback" not in err
+    assert err.startswith(message) and b"<config>" not in err and b"Traceback" not in err
+    assert out == b"" and not os.path.lexists(tmp_path / "rx0")
+
+
+async def test_emulate_refuses_a_script_leaving_the_room_before_opening_devices(tmp_path):
+    script = tmp_path / "walk.csv"
+    script.write_text("cup,0,1.0,1.0\ncup,4,5.0,1.0\n", encoding="utf-8")
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "server.cli", "emulate", "--dir", str(tmp_path / "run"), "--script", str(script),
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+    out, err = await asyncio.wait_for(proc.communicate(), 20.0)
+    assert proc.returncode == 2 and out == b"" and b"Traceback" not in err
+    text = err.decode()
+    assert text.startswith(f"xrloc emulate: {script}: line 2: ")
+    assert "tag cup at t=4 s" in text and "(5, 1) m" in text and "x 0..3 m, y 0..3 m" in text
+    assert not os.path.lexists(tmp_path / "run" / "rx0")
