@@ -58,6 +58,11 @@ STARTUP_TIMEOUT_S = 10.0
 """The web server binds in milliseconds; a port already in use fails fast rather than hanging."""
 
 
+MAC_COUNTS = frozenset({"syncs", "reslots", "moves", "joins", "joins_refused", "joins_rejected", "timeouts",
+                        "uplink_errors", "downlink_failures"})
+"""The MAC status figures that only grow (exported as counters); its other numbers go up and down."""
+
+
 def unscheduled_name(addr: int) -> str:
     return f"addr-{addr}"
 
@@ -97,6 +102,7 @@ class Daemon:
         self._frozen = False
         self._loop_warn = LogOnce(log)
         self._loop_errors: dict[str, Any] = {}  # loop name -> its Counter of failed steps
+        self.metrics.describe("xrloc_loop_errors_total", "Failed steps of a background loop (it carries on)")
         self.url = ""
 
     def next_client_id(self) -> int:
@@ -571,30 +577,46 @@ class Daemon:
 
     def metrics_text(self) -> str:
         extra: list[tuple[str, dict[str, str], float]] = []
+        counts: list[tuple[str, dict[str, str], float]] = []
+        m = self.metrics
+
+        def count(name: str, help_text: str, labels: dict[str, str], v: float) -> None:
+            m.describe(name, help_text)
+            counts.append((name, labels, v))
+
+        def gauge(name: str, help_text: str, labels: dict[str, str], v: float) -> None:
+            m.describe(name, help_text)
+            extra.append((name, labels, v))
+
         for s in self.ports:
             st = s.stats
             lbl = {"port": st.name}
-            extra.append(("xrloc_port_open", lbl, 1.0 if st.state == "open" else 0.0))
-            extra.append(("xrloc_port_bytes", lbl, st.bytes))
-            extra.append(("xrloc_port_frames", lbl, st.frames))
-            extra.append(("xrloc_port_losses", lbl, st.losses))
-            extra.append(("xrloc_port_handler_errors", lbl, st.handler_errors))
+            gauge("xrloc_port_open", "1 while the receiver port is open", lbl, 1.0 if st.state == "open" else 0.0)
+            count("xrloc_port_bytes_total", "Bytes read from the port", lbl, st.bytes)
+            count("xrloc_port_frames_total", "MIN frames decoded from the port", lbl, st.frames)
+            count("xrloc_port_losses_total", "Times the open port was lost", lbl, st.losses)
+            count("xrloc_port_handler_errors_total", "Frame handlers that raised", lbl, st.handler_errors)
             for k, v in s.decoder_stats().items():
-                extra.append((f"xrloc_port_min_{k}", lbl, v))
-        extra.append(("xrloc_stream_clients", {}, len(self.hub)))
-        extra.append(("xrloc_tags_known", {}, len(self._tags)))
-        extra.append(("xrloc_tags_assigned", {}, len(self._assign)))
+                count(f"xrloc_port_min_{k}_total", f"MIN decoder {k.replace('_', ' ')}, over all sessions",
+                      lbl, v)
+        gauge("xrloc_stream_clients", "WebSocket stream clients connected", {}, len(self.hub))
+        gauge("xrloc_tags_known", "Tags in the state store", {}, len(self._tags))
+        gauge("xrloc_tags_assigned", "Tags holding a MAC slot assignment", {}, len(self._assign))
         if self.pipeline is not None:
-            extra.append(("xrloc_filters", {}, len(self.pipeline.tags)))
+            gauge("xrloc_filters", "Per-tag filters running", {}, len(self.pipeline.tags))
             for k, v in self.pipeline.assembler.stats.as_dict().items():
-                extra.append((f"xrloc_assembly_{k}", {}, v))
+                count(f"xrloc_assembly_{k}_total", f"Blink assembler: {k.replace('_', ' ')}", {}, v)
         lag = self.lag.summary
-        extra.append(("xrloc_event_loop_lag_max_seconds", {}, 0.0 if lag.count == 0 else lag.max()))
+        gauge("xrloc_event_loop_lag_max_seconds", "Largest recent event-loop lateness", {},
+              0.0 if lag.count == 0 else lag.max())
         if self.mac is not None:
             for k, v in _safe(self.mac.status).items():
                 if isinstance(v, (int, float)) and not isinstance(v, bool):
-                    extra.append((f"xrloc_mac_{k}", {}, v))
-        return self.metrics.render(extra)
+                    if k in MAC_COUNTS:
+                        count(f"xrloc_mac_{k}_total", f"MAC: {k.replace('_', ' ')}", {}, v)
+                    else:
+                        gauge(f"xrloc_mac_{k}", f"MAC: {k.replace('_', ' ')}", {}, v)
+        return m.render(extra, counts)
 
 
 def _listen(host: str, port: int) -> socket.socket:

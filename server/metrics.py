@@ -110,21 +110,27 @@ class Metrics:
             s = self._summaries[key] = Summary()
         return s
 
-    def render(self, extra_gauges: Iterable[tuple[str, dict[str, str], float]] = ()) -> str:
-        """Prometheus text format; ``extra_gauges`` are computed at scrape time."""
+    def render(self, extra_gauges: Iterable[tuple[str, dict[str, str], float]] = (),
+               extra_counters: Iterable[tuple[str, dict[str, str], float]] = ()) -> str:
+        """Prometheus text format; ``extra_gauges`` and ``extra_counters`` (counts that only grow,
+        named ``*_total``) are computed at scrape time. A series nobody described gets its name as
+        its help, so every series has a ``# HELP`` line."""
         lines: list[str] = []
         typed: set[str] = set()
 
         def head(name: str, kind: str) -> None:
             if name not in typed:
                 typed.add(name)
-                if name in self._help:
-                    lines.append(f"# HELP {name} {self._help[name]}")
+                help_text = self._help.get(name, name.replace("_", " "))
+                lines.append(f"# HELP {name} {_escape_help(help_text)}")
                 lines.append(f"# TYPE {name} {kind}")
 
-        for (name, labels), c in sorted(self._counters.items()):
+        counters: dict[tuple[str, tuple], float] = {k: c.value for k, c in self._counters.items()}
+        for name, labels, v in extra_counters:
+            counters[(name, tuple(sorted(labels.items())))] = v
+        for (name, labels), v in sorted(counters.items()):
             head(name, "counter")
-            lines.append(f"{name}{_labels(labels)} {c.value}")
+            lines.append(f"{name}{_labels(labels)} {_num(v) if isinstance(v, float) else int(v)}")
         gauges = dict(self._gauges)
         for name, labels, v in extra_gauges:
             gauges[(name, tuple(sorted(labels.items())))] = float(v)
@@ -142,6 +148,10 @@ class Metrics:
 
 def _escape(v: str) -> str:
     return v.replace("\\", "\\\\").replace("\n", "\\n").replace('"', '\\"')
+
+
+def _escape_help(v: str) -> str:
+    return v.replace("\\", "\\\\").replace("\n", "\\n")
 
 
 def _labels(labels: tuple) -> str:

@@ -116,6 +116,12 @@ class Pipeline:
         m.describe("xrloc_reports_total", "Receiver reports decoded, per receiver")
         m.describe("xrloc_blinks_total", "Blinks assembled from receiver reports")
         m.describe("xrloc_fixes_total", "Location fixes published")
+        m.describe("xrloc_reports_malformed_total", "MIN frames of a report type that did not decode")
+        m.describe("xrloc_blinks_unknown_tag_total", "Blinks of tags the MAC has not named, or disabled ones")
+        m.describe("xrloc_filter_no_fix_total", "Filter updates that gave no fix (converging, rejected)")
+        m.describe("xrloc_filter_errors_total", "Filter updates that raised")
+        m.describe("xrloc_blinks_dropped_busy_total", "Blinks dropped because the tag's filter was behind")
+        m.describe("xrloc_tap_errors_total", "Measurement taps (calibration capture) that raised")
         m.describe("xrloc_filter_update_seconds", "Particle filter update time")
         m.describe("xrloc_read_to_publish_seconds", "From the last report byte read to the fix publish")
 

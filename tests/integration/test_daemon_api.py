@@ -223,7 +223,7 @@ async def test_garbage_and_bad_crc_are_counted_and_skipped(daemon, feeding, pty_
         text = (await c.get("/metrics")).text
     assert st["crc_errors"] >= 5 and st["pipeline"]["malformed_reports"] >= 5
     assert st["receivers"][0]["state"] == "open"
-    assert 'xrloc_port_min_crc_errors{port="rx0"}' in text
+    assert 'xrloc_port_min_crc_errors_total{port="rx0"}' in text
     assert "# TYPE xrloc_fixes_total counter" in text
 
 

@@ -212,3 +212,24 @@ async def test_pool_bias_change_waits_for_the_running_update():
     finally:
         release.set()
         await pipe.close()
+
+
+async def test_metrics_export_counts_as_counters_each_with_help(daemon, feeding):
+    import httpx
+
+    from tests.unit.test_metrics import families
+
+    await wait_for(lambda: daemon.pipeline.c_fixes.value > 10)
+    async with httpx.AsyncClient(base_url=daemon.url, timeout=5.0) as c:
+        r = await c.get("/metrics")
+    fam = families(r.text)
+    kinds = {name: f["type"] for name, f in fam.items()}
+    for name in ("xrloc_port_bytes_total", "xrloc_port_frames_total", "xrloc_port_min_crc_errors_total",
+                 "xrloc_port_min_bytes_in_total", "xrloc_assembly_emitted_total", "xrloc_fixes_total"):
+        assert kinds.get(name) == "counter", name
+    assert kinds["xrloc_port_open"] == "gauge" and kinds["xrloc_stream_clients"] == "gauge"
+    assert not [n for n, k in kinds.items() if k == "counter" and not n.endswith("_total")]
+    assert not [n for n, k in kinds.items() if k != "counter" and n.endswith("_total")]
+    assert all(f["help"] for f in fam.values())
+    rx0 = [s for s in fam["xrloc_port_bytes_total"]["samples"] if 'port="rx0"' in s]
+    assert len(rx0) == 1 and int(rx0[0].split()[-1]) > 0

@@ -57,3 +57,39 @@ def test_a_fresh_read_is_not_a_rate():
     c.inc(5)
     clock.t += 0.05
     assert c.rate() == 0.0  # 5 events in 50 ms says nothing yet
+
+
+def families(text: str) -> dict[str, dict]:
+    """name -> {"help", "type", "samples"} from Prometheus text, checking HELP/TYPE precede samples."""
+    out: dict[str, dict] = {}
+    current = None
+    for line in text.splitlines():
+        if line.startswith("# HELP "):
+            name, help_text = line[7:].split(" ", 1)
+            assert name not in out, f"{name} described twice"
+            current = out[name] = {"help": help_text, "type": None, "samples": []}
+        elif line.startswith("# TYPE "):
+            name, kind = line[7:].split(" ")
+            assert current is not None and name in out and out[name]["type"] is None
+            out[name]["type"] = kind
+        else:
+            series = line.split("{")[0].split(" ")[0]
+            base = series.removesuffix("_sum").removesuffix("_count") if current["type"] == "summary" else series
+            assert base == next(reversed(out)), f"sample {line!r} outside its family"
+            out[base]["samples"].append(line)
+    return out
+
+
+def test_render_types_and_describes_every_series():
+    m = Metrics(clock=Clock())
+    m.counter("a_total", port="rx0").inc(3)
+    m.describe("a_total", "Things\nthat happened")
+    m.summary("lat_seconds").observe(0.002)
+    text = m.render([("g_open", {"port": "rx0"}, 1.0)], [("b_total", {"port": 'r"1'}, 7), ("b_total", {}, 2)])
+    fam = families(text)
+    assert {k: v["type"] for k, v in fam.items()} == {
+        "a_total": "counter", "b_total": "counter", "g_open": "gauge", "lat_seconds": "summary"}
+    assert fam["a_total"]["help"] == "Things\\nthat happened" and fam["b_total"]["help"] == "b total"
+    assert fam["a_total"]["samples"] == ['a_total{port="rx0"} 3']
+    assert sorted(fam["b_total"]["samples"]) == ['b_total 2', 'b_total{port="r\\"1"} 7']
+    assert fam["g_open"]["samples"] == ['g_open{port="rx0"} 1.0']
