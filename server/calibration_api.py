@@ -40,7 +40,12 @@ MAX_CALIBRATION_TEXT = 1 << 20
 MAX_SURVEY_SIGMA_MM = 100.0
 """A point known no better than 10 cm cannot calibrate phase (10 cm is more than a wavelength)."""
 
-SessionId = Annotated[int, Path(ge=1, description="calibration session id")]
+ROW_ID_MAX = 2**63 - 1
+"""Session ids and version numbers are SQLite rowids: a larger number names nothing and cannot even be
+bound as a query parameter (OverflowError), so it is refused as input."""
+
+SessionId = Annotated[int, Path(ge=1, le=ROW_ID_MAX, description="calibration session id")]
+VersionId = Annotated[int, Path(ge=1, le=ROW_ID_MAX, description="stored calibration version")]
 Blinks = Annotated[int, Field(ge=MIN_BLINKS, le=MAX_BLINKS, description="blinks to capture at the point")]
 
 
@@ -92,7 +97,7 @@ class ActiveVersion(BaseModel):
     """Which stored calibration version to use."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
-    version: int = Field(ge=1)
+    version: int = Field(ge=1, le=ROW_ID_MAX)
 
 
 def calibration_router(daemon: "Daemon", auth: Any) -> APIRouter:
@@ -123,7 +128,7 @@ def calibration_router(daemon: "Daemon", auth: Any) -> APIRouter:
         return await call(service.upload(body.toml, body.name, body.activate))
 
     @router.get("/versions/{version}")
-    async def version(version: Annotated[int, Path(ge=1)]) -> dict[str, Any]:
+    async def version(version: VersionId) -> dict[str, Any]:
         return await call(service.version(version))
 
     @router.put("/active", dependencies=[auth],

@@ -368,6 +368,21 @@ MALFORMED = [
     ("PUT", "/v1/calibration/active", {"version": "latest"}, 422, "version"),
     ("PUT", "/v1/calibration/active", {"version": 12}, 404, "no calibration version 12"),
     ("GET", "/v1/calibration/versions/12", None, 404, "no calibration version 12"),
+    # ids beyond SQLite's 64-bit rowids name nothing: refused as input, never a 500
+    ("GET", "/v1/calibration/versions/100000000000000000000", None, 422, "version"),
+    ("GET", "/v1/calibration/versions/9223372036854775808", None, 422, "version"),
+    ("GET", "/v1/calibration/versions/9223372036854775807", None, 404, "no calibration version 9223372036854775807"),
+    ("GET", "/v1/calibration/versions/0", None, 422, "version"),
+    ("GET", "/v1/calibration/sessions/100000000000000000000", None, 422, "sid"),
+    ("GET", "/v1/calibration/sessions/9223372036854775807", None, 404, "no calibration session"),
+    ("DELETE", "/v1/calibration/sessions/100000000000000000000", None, 422, "sid"),
+    ("POST", "/v1/calibration/sessions/100000000000000000000/solve", None, 422, "sid"),
+    ("POST", "/v1/calibration/sessions/100000000000000000000/points",
+     {"name": "p1", "position": [1, 1], "tag": "addr-7"}, 422, "sid"),
+    ("PUT", "/v1/calibration/active", {"version": 1e20}, 422, "version"),
+    ("PUT", "/v1/calibration/active", {"version": 2**63}, 422, "version"),
+    ("PUT", "/v1/calibration/active", {"version": 0}, 422, "version"),
+    ("POST", "/solve", {"reference": 10**20}, 422, "reference"),
 ]
 """(method, path or a path below a new session, body, status, words the message must contain)."""
 
