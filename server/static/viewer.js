@@ -8,6 +8,7 @@ const STALE_S = 2.0;              // a tag not heard for this long is drawn fade
 const CHI2_95_2D = 5.991;         // 95 % quantile of chi-square with 2 degrees of freedom
 const RECONNECT_MAX_MS = 5000;    // back-off cap when the daemon restarts
 const GRID_M = 0.5;
+const TRAIL_JUMP_M = 0.3;         // 30 cm between fixes 10-20 ms apart is no walk (15 m/s)
 
 const state = {
   array: null, room: null, version: "",
@@ -174,7 +175,13 @@ function draw() {
     if (opt.trail && t.trail.length > 1) {
       ctx.lineWidth = 1.5;
       ctx.beginPath();
-      t.trail.forEach(([, x, y], i) => (i ? ctx.lineTo(T.X(x), T.Y(y)) : ctx.moveTo(T.X(x), T.Y(y))));
+      let px = null, py = null;
+      for (const [, x, y] of t.trail) {
+        // a jump (a filter re-seeding) is not a path the tag walked: lift the pen
+        if (px === null || Math.hypot(x - px, y - py) > TRAIL_JUMP_M) ctx.moveTo(T.X(x), T.Y(y));
+        else ctx.lineTo(T.X(x), T.Y(y));
+        px = x; py = y;
+      }
       ctx.stroke();
     }
     const [x, y] = t.fix.pos;
