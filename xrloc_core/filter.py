@@ -4,7 +4,9 @@ One :class:`TagFilter` per tag. ``update(m)`` runs one blink: predict with a jum
 model (constant velocity with a calm / manoeuvre mixture of acceleration noise, or standing
 still), weight with the robust likelihood (tempered while the cloud is too coarse for it), resample
 systematically when the ESS drops, resize the cloud by KLD-sampling, roughen, and watch the fit of
-the best particle to detect a diverged filter and re-seed it. All heavy work runs in numba kernels
+the best particle to detect a diverged filter and re-seed it. A plain blink of a running filter
+is one call of the fused kernel ``pf._pf_update``; first blinks, gaps, predict-only blinks,
+re-seeds and odd inputs take the general path. All heavy work runs in numba kernels
 with ``nogil=True``, so filters of different tags can run in a thread pool beside an asyncio loop;
 a filter itself is not thread-safe (one tag, one caller at a time). Every filter owns its random
 generator state (xoshiro256**, seeded from ``seed``).

@@ -2,11 +2,14 @@
 
 State per particle: position (px, py) in metres, velocity (vx, vy) in m/s, motion regime mo
 (1.0 moving, 0.0 standing still) and log-weight logw.
-Random draws come in as arrays from the filter's own ``numpy.random.Generator``, so a kernel is a
-pure function of its inputs (reproducible, and comparable with the numpy reference draw for draw).
+Random draws come from the filter's own xoshiro256** state ``rs`` (:mod:`.rng`), passed in, so a
+kernel is a pure function of its inputs (reproducible, and comparable with the numpy reference
+draw for draw).
 
-Packed tunables ``fp`` (float64, FP_SIZE) and results ``st`` (float64, ST_SIZE) use the index
-constants below.
+Packed tunables ``fp`` (float64, FP_SIZE), results ``st`` (float64, ST_SIZE) and the filter's
+bookkeeping ``bk`` use the index constants below. :func:`_pf_update` is a whole converged blink
+in one call (few arguments, no allocation); :func:`_pf_step` is its weighting core, also called
+by the filter's general path.
 """
 
 from __future__ import annotations
