@@ -19,6 +19,9 @@ const state = {
 };
 
 const $ = (id) => document.getElementById(id);
+// script errors are counted on <body data-errors> (a test hook, and a hint when debugging)
+document.body.dataset.errors = "0";
+window.addEventListener("error", () => { document.body.dataset.errors = String(Number(document.body.dataset.errors) + 1); });
 const canvas = $("room");
 const ctx = canvas.getContext("2d");
 

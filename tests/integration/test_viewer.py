@@ -111,6 +111,7 @@ async def test_viewer_draws_live_tags(pty_receivers, tmp_path, browser):
         assert sorted(rows) == ["addr-4", "addr-6"]
         # the server's status messages reach the panel
         await browser.wait_for("document.getElementById('srv-rx').textContent === '6 / 6'", timeout_s=5)
+        assert await browser.evaluate("document.body.dataset.errors") == "0"
     finally:
         feeder.cancel()
         await d.stop()
@@ -136,6 +137,7 @@ async def test_demo_viewer_shows_tags_and_truth(tmp_path, browser):
             ".map(td => td.textContent).filter(t => t.endsWith(' cm')); return e.length === 3 ? e : null; })()",
             timeout_s=20)
         assert all(float(e.split()[0]) < 50 for e in errs), errs  # the panel compares fixes with the truth
+        assert await browser.evaluate("document.body.dataset.errors") == "0"
     finally:
         stop.set()
         await asyncio.wait_for(run, 30)
