@@ -619,6 +619,13 @@ class Daemon:
         return m.render(extra, counts)
 
 
+def serving_line(d: Daemon) -> str:
+    """``xrloc 0.1.0 serving on http://127.0.0.1:8000/ (6 of 6 receivers open, MAC on)``."""
+    n_open = sum(1 for s in d.ports if s.stats.state == "open")
+    return (f"xrloc {__version__} serving on {d.url} ({n_open} of {len(d.ports)} receivers open, "
+            f"MAC {'on' if d.mac is not None else 'off'})")
+
+
 def _listen(host: str, port: int) -> socket.socket:
     """A listening TCP socket on ``host:port``; :class:`XrlocError` saying what to do when it fails."""
     try:
@@ -708,8 +715,12 @@ def run(args: argparse.Namespace) -> int:
     os.makedirs(config.server.state_dir, exist_ok=True)
 
     def ready(d: Daemon) -> None:
-        log.warning("xrloc %s serving on %s (%d receivers, MAC %s)", __version__, d.url,
-                    len(config.receivers), "on" if config.gateway else "off")
+        # printed, not logged: the default log level (WARNING) must not hide where xrloc serves
+        print(serving_line(d), flush=True)
+        shut = [s.stats.name for s in d.ports if s.stats.state != "open"]
+        if shut:
+            log.warning("%d of %d receivers open (%s not yet: retrying, see /v1/status)",
+                        len(d.ports) - len(shut), len(d.ports), ", ".join(shut))
 
     asyncio.run(run_until_signalled(Daemon(config), ready))
     return 0

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import random
 import time
 from dataclasses import dataclass
@@ -164,6 +165,7 @@ class PortSupervisor:
         """Supervise forever (until cancelled)."""
         attempt = 0
         st = self.stats
+        lost_at: float | None = None  # monotonic time the open port was lost, until it opens again
         try:
             while True:
                 self._set_state("opening")
@@ -182,23 +184,31 @@ class PortSupervisor:
                 except asyncio.CancelledError:
                     raise
                 except Exception as exc:  # device absent, permission, timeout
-                    st.last_error = f"open failed: {exc}"
-                    self._warn(f"open:{type(exc).__name__}", "%s: cannot open %s: %s", st.name, st.device, exc)
+                    why = describe_error(exc)
+                    st.last_error = f"open failed: {why}"
+                    self._warn(f"open:{type(exc).__name__}", "%s: cannot open %s: %s", st.name, st.device, why)
                 else:
                     assert proto is not None
                     self._transport = transport
                     st.opens += 1
+                    st.last_error = ""
                     opened_at = time.monotonic()
                     self._set_state("open")
-                    log.info("%s: opened %s", st.name, st.device)
+                    if lost_at is None:
+                        log.info("%s: opened %s", st.name, st.device)
+                    else:
+                        self._warn("again", "%s: open again after %.1f s", st.name, opened_at - lost_at)
+                    lost_at = None
                     try:
                         exc = await proto.lost
                     finally:
                         transport.close()
                         self._transport = None
                     st.losses += 1
-                    st.last_error = f"lost: {exc}" if exc else "closed by device"
-                    self._warn("lost", "%s: %s lost (%s)", st.name, st.device, exc or "closed")
+                    lost_at = time.monotonic()
+                    why = describe_error(exc) if exc else "closed by device"
+                    st.last_error = f"lost: {why}"
+                    self._warn("lost", "%s: %s lost (%s)", st.name, st.device, why)
                     if time.monotonic() - opened_at >= STABLE_AFTER_S:
                         attempt = 0
                 delay = backoff_delay(attempt, self._rng)
@@ -211,6 +221,18 @@ class PortSupervisor:
                 self._transport.close()
                 self._transport = None
             self._set_state("closed")
+
+
+def describe_error(exc: BaseException) -> str:
+    """A port error in one short phrase. pyserial repeats the device and the errno
+    (``[Errno 2] could not open port X: [Errno 2] No such file or directory: 'X'``); the caller
+    names the device, so this keeps ``[Errno 2] No such file or directory``."""
+    if isinstance(exc, (asyncio.TimeoutError, TimeoutError)):
+        return f"no answer in {OPEN_TIMEOUT_S:g} s"
+    code = getattr(exc, "errno", None)
+    if isinstance(code, int) and code > 0:
+        return f"[Errno {code}] {os.strerror(code)}"
+    return str(exc) or type(exc).__name__
 
 
 def _decoder_counters(decoder: Any) -> dict[str, int]:

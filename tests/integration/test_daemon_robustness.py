@@ -233,3 +233,73 @@ async def test_metrics_export_counts_as_counters_each_with_help(daemon, feeding)
     assert all(f["help"] for f in fam.values())
     rx0 = [s for s in fam["xrloc_port_bytes_total"]["samples"] if 'port="rx0"' in s]
     assert len(rx0) == 1 and int(rx0[0].split()[-1]) > 0
+
+
+# -- start-up line and port messages ---------------------------------------------------------------
+
+async def test_serve_prints_where_it_serves_and_warns_of_a_missing_receiver(pty_receivers, tmp_path):
+    import re
+    import signal
+    import socket
+    import sys
+
+    from xrloc_core.geometry import paper_setup, setup_to_toml
+
+    missing = str(tmp_path / "no-such-rx")
+    paths = pty_receivers.paths[:5] + [missing]
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cfg = tmp_path / "xrloc.toml"
+    cfg.write_text(setup_to_toml(paper_setup()) + "".join(f'[[receivers]]\nport = "{p}"\n' for p in paths)
+                   + f'[server]\nport = {port}\nstate_dir = "{tmp_path / "state"}"\n', encoding="utf-8")
+    proc = await asyncio.create_subprocess_exec(sys.executable, "-m", "server.cli", "serve", "--config", str(cfg),
+                                                stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+    try:
+        line = (await asyncio.wait_for(proc.stdout.readline(), 60)).decode()
+        m = re.fullmatch(rf"xrloc \S+ serving on http://127\.0\.0\.1:{port}/ \((\d) of 6 receivers open, MAC off\)\n",
+                         line)
+        assert m, line
+        proc.send_signal(signal.SIGTERM)
+        assert await asyncio.wait_for(proc.wait(), 15) == 0
+        err = (await proc.stderr.read()).decode()
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+    assert int(m.group(1)) <= 5
+    warned = [ln for ln in err.splitlines() if "receivers open" in ln]
+    assert len(warned) == 1 and "WARNING" in warned[0] and "rx5" in warned[0], err
+    assert f"rx5: cannot open {missing}: [Errno 2] No such file or directory" in err, err
+    assert "could not open port" not in err and err.count("Errno") == 1, err
+
+
+async def test_port_errors_are_short_and_a_lost_port_says_when_it_is_back(pty_receivers, caplog):
+    import logging
+
+    from server.ports import PortSupervisor
+    from xrloc_core.wire.min import MinDecoder
+
+    caplog.set_level(logging.INFO, logger="server.ports")
+    pty_receivers.unplug(0)
+    sup = PortSupervisor("rx0", pty_receivers.paths[0], 115200, MinDecoder, lambda f, t: None, seed=0)
+    task = asyncio.create_task(sup.run())
+    try:
+        await wait_for(lambda: sup.stats.last_error != "", timeout_s=5)
+        assert sup.stats.last_error == "open failed: [Errno 2] No such file or directory"
+        pty_receivers.replug(0)
+        await wait_for(lambda: sup.stats.state == "open", timeout_s=5)
+        assert sup.stats.last_error == ""
+        pty_receivers.unplug(0)
+        await wait_for(lambda: sup.stats.state != "open", timeout_s=5)
+        assert sup.stats.last_error.startswith("lost: ") and "could not" not in sup.stats.last_error
+        pty_receivers.replug(0)
+        await wait_for(lambda: sup.stats.state == "open", timeout_s=5)
+        assert sup.stats.last_error == ""
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+    msgs = [r.getMessage() for r in caplog.records if r.name == "server.ports"]
+    assert sum("opened" in m for m in msgs) == 1
+    again = [m for m in msgs if "open again after" in m]
+    assert len(again) == 1 and again[0].startswith("rx0: open again after "), msgs
