@@ -157,8 +157,9 @@ class MacConfig:
             v = getattr(self, key)
             if not number(v) or not v > 0:
                 raise bad(key, f"must be a positive number of seconds, got {v!r}")
-        if not number(self.reslot_holdoff_s) or self.reslot_holdoff_s < 0:
-            raise bad("reslot_holdoff_s", f"must be a non-negative number of seconds, got {self.reslot_holdoff_s!r}")
+        holdoff = self.reslot_holdoff_s
+        if not number(holdoff) or holdoff < 0:
+            raise bad("reslot_holdoff_s", f"must be a non-negative number of seconds, got {holdoff!r}")
         for key in ("superframe_slots", "assign_attempts", "confirm_blinks", "drift_blinks", "loss_min",
                     "reslot_lead_superframes"):
             v = getattr(self, key)
@@ -173,7 +174,8 @@ class MacConfig:
                                 f"(TIME_SYNC carries it in us), got {self.slot_s!r}")
         if self.superframe_slots * round(slot_us) < round(MIN_SUPERFRAME_S * 1e6):
             raise bad("superframe_slots", f"superframe_slots * slot_s must be at least {MIN_SUPERFRAME_S:g} s "
-                                          f"(TIME_SYNC numbers superframes in 32 bits), got {self.superframe_s:g} s")
+                                          "(TIME_SYNC numbers superframes in 32 bits), "
+                                          f"got {self.superframe_s:g} s")
         if not isinstance(self.join, str) or self.join not in ("open", "registered"):
             raise bad("join", f'must be "open" or "registered", got {self.join!r}')
         if self.drift_tolerance_s >= self.slot_s / 2:

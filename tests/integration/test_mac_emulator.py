@@ -4,6 +4,7 @@ controller, and the blinks as receiver 0 reports them."""
 from __future__ import annotations
 
 import asyncio
+import logging
 import os
 import time
 from dataclasses import dataclass, field
@@ -120,7 +121,8 @@ async def teardown(r: Rig) -> None:
 
 
 @pytest.mark.parametrize("seed", [3])
-async def test_ten_tags_at_100_hz_join_and_get_distinct_slots(seed):
+async def test_ten_tags_at_100_hz_join_and_get_distinct_slots(seed, caplog):
+    caplog.set_level(logging.DEBUG, logger="server.mac")
     r = await rig(10, seed)
     try:
         assert await wait_for(lambda: len(r.active()) == 10, 20.0), r.mac.status()["tags"]
@@ -139,6 +141,10 @@ async def test_ten_tags_at_100_hz_join_and_get_distinct_slots(seed):
         st = r.mac.status()
         assert st["counters"]["syncs_sent"] >= 2 and st["free_slots"] == 0
         assert r.emu.status()["emulator"]["tx_refused"] == 0
+        # Joins heard while the gateway was still being set up waited for it, without a warning.
+        warnings = [m.getMessage() for m in caplog.records
+                    if m.name == "server.mac" and m.levelno >= logging.WARNING]
+        assert warnings == []
     finally:
         await teardown(r)
 
