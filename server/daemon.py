@@ -102,6 +102,7 @@ class Daemon:
         self._frozen = False
         self._loop_warn = LogOnce(log)
         self._loop_errors: dict[str, Any] = {}  # loop name -> its Counter of failed steps
+        self._last_write: Any = None  # concurrent Future of the newest store write queued by _persist
         self.metrics.describe("xrloc_loop_errors_total", "Failed steps of a background loop (it carries on)")
         self.url = ""
 
@@ -294,7 +295,8 @@ class Daemon:
 
         cfg = self.config
         self.gateway = GatewayClient(cfg.gateway.port, baudrate=cfg.gateway.baudrate)
-        self.mac = MacController(self.gateway, config_from_options(dict(cfg.mac.options), cfg.mac.join),
+        self.mac = MacController(StoreFirstGateway(self.gateway, self._writes_committed),
+                                 config_from_options(dict(cfg.mac.options), cfg.mac.join),
                                  on_assignment=self._assignment_changed, on_removed=self._tag_removed,
                                  allow_join=self._allow_join)
         restore = []
@@ -414,10 +416,20 @@ class Daemon:
         self._persist(self.store.clear_assignment, eui)
 
     def _persist(self, fn: Callable[..., Any], *args: Any) -> None:
+        """Queue a store write from a MAC callback; the MAC's next downlink waits for it
+        (:class:`StoreFirstGateway`), the callback does not."""
         if self.store is None:
             return
         fut = self.store.executor().submit(fn, *args)
         fut.add_done_callback(_log_failure)
+        self._last_write = fut
+
+    async def _writes_committed(self) -> None:
+        """Return once every store write queued so far has committed (or failed, which is logged)."""
+        fut = self._last_write
+        if fut is not None and not fut.done():  # the store thread runs writes in order: the last one suffices
+            with contextlib.suppress(Exception):
+                await asyncio.wrap_future(fut)
 
     # -- tag operations (REST) ---------------------------------------------------------------------
 
@@ -617,6 +629,26 @@ class Daemon:
                     else:
                         gauge(f"xrloc_mac_{k}", f"MAC: {k.replace('_', ' ')}", {}, v)
         return m.render(extra, counts)
+
+
+class StoreFirstGateway:
+    """The gateway client as the MAC sees it: each transmit first waits for the store writes the
+    daemon queued before it. So an assignment is on disk before a tag hears it, and a daemon killed
+    with ``kill -9`` and restarted knows every slot a tag may hold. Everything else is the gateway's."""
+
+    def __init__(self, gateway: Any, writes_committed: Callable[[], Any]) -> None:
+        object.__setattr__(self, "_gateway", gateway)
+        object.__setattr__(self, "_writes_committed", writes_committed)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._gateway, name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        setattr(self._gateway, name, value)  # e.g. the MAC's on_packet
+
+    async def transmit(self, packet: bytes, **kw: Any) -> Any:
+        await self._writes_committed()
+        return await self._gateway.transmit(packet, **kw)
 
 
 def serving_line(d: Daemon) -> str:

@@ -303,3 +303,50 @@ async def test_port_errors_are_short_and_a_lost_port_says_when_it_is_back(pty_re
     assert sum("opened" in m for m in msgs) == 1
     again = [m for m in msgs if "open again after" in m]
     assert len(again) == 1 and again[0].startswith("rx0: open again after "), msgs
+
+
+# -- assignments reach the store before the air ------------------------------------------------------
+
+async def test_an_assignment_is_committed_before_its_downlink_is_sent(pty_receivers, tmp_path):
+    import threading
+
+    from server.daemon import StoreFirstGateway
+    from server.mac import TagAssignment
+    from server.store import Store
+
+    sent: list[tuple[bytes, list]] = []
+
+    class AirGateway:
+        ready = True
+        on_packet = None
+
+        async def transmit(self, packet, *, at_us=None):
+            sent.append((packet, [a.eui for a in store.assignments()]))  # what a kill -9 now would keep
+            return "ok"
+
+    d = Daemon(daemon_config(pty_receivers.paths, tmp_path / "state"))
+    store = d.store = await asyncio.to_thread(Store.open, str(tmp_path / "state"))
+    try:
+        slow = threading.Event()
+        save = store.save_assignment
+
+        def slow_save(*args, **kw):
+            slow.wait(5)  # an fsync that takes its time
+            return save(*args, **kw)
+
+        store.save_assignment = slow_save
+        inner = AirGateway()
+        gw = StoreFirstGateway(inner, d._writes_committed)
+        gw.on_packet = print
+        assert inner.on_packet is print and gw.ready  # the rest is the gateway's own
+        d._assignment_changed(TagAssignment("70b3d5499a1c0001", 1, 3, 20, 50.0, 7))
+        tx = asyncio.create_task(gw.transmit(b"assignment", at_us=None))
+        await asyncio.sleep(0.05)
+        assert not sent and not tx.done()  # held while the write is pending
+        slow.set()
+        assert await asyncio.wait_for(tx, 5) == "ok"
+        assert sent == [(b"assignment", ["70b3d5499a1c0001"])]
+        assert await gw.transmit(b"sync") == "ok"  # nothing pending: straight through
+    finally:
+        slow.set()
+        await asyncio.to_thread(store.close)
