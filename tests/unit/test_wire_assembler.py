@@ -206,3 +206,26 @@ def test_bad_arguments():
     a = BlinkAssembler(6)
     with pytest.raises(ValueError):
         a.add(6, rep(1, 0, 0), 0.0)
+
+
+def test_a_straggler_that_fell_behind_is_waited_for_again():
+    a = BlinkAssembler(6, TIMEOUT, dead_after=2)
+    t = 0.0
+    # a stall: receiver 5's reports of blinks 0 and 1 come after the blinks were emitted
+    for seq in (0, 1):
+        t += 0.01
+        for r in range(5):
+            a.add(r, rep(1, seq, r), t)
+        a.expire(t + TIMEOUT)
+    assert a.alive_mask(1) == 0b011111  # dead for this tag after two misses
+    assert a.add(5, rep(1, 0, 5), t + 2 * TIMEOUT) == []
+    assert a.stats.late == 1
+    assert a.alive_mask(1) == 0b111111  # its late report shows it is alive
+    # so the next blink waits for it and comes out complete instead of early without it
+    t += 0.01
+    out = []
+    for r in range(5):
+        out += a.add(r, rep(1, 2, r), t)
+    assert out == []
+    out += a.add(5, rep(1, 2, 5), t + 0.001)
+    assert len(out) == 1 and out[0].n_toa == 6

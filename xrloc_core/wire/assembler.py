@@ -11,8 +11,9 @@ anything else is the tag moving on (possibly after blinks nobody heard). A blink
 
 A receiver becomes dead for a tag after it missed :attr:`BlinkAssembler.dead_after` of that tag's
 blinks in a row, or for all tags at once through :meth:`BlinkAssembler.receiver_lost` (its port
-closed); one report from it brings it back. So a silent receiver costs a timeout on a few blinks,
-not on every fix. Reports for a blink already emitted are counted as late and dropped.
+closed); one report from it brings it back, even a late one. So a silent receiver costs a timeout on
+a few blinks, not on every fix, and a receiver that fell behind once is waited for again. Reports for a
+blink already emitted are counted as late and dropped.
 
 The emitted measurement carries the module time base: ``toa`` (N,) seconds from the shared
 :class:`StampUnwrapper`, ``t`` the earliest ``toa`` of the blink. ``extra`` holds the host side:
@@ -181,10 +182,15 @@ class BlinkAssembler:
                 useq = st.hi + d
                 st.hi = useq
                 st.hi_raw = raw
-        if useq <= st.emitted:
-            stats.late += 1
-            return out
         bit = 1 << receiver
+        if useq <= st.emitted:
+            # Too late for its blink, but the receiver is alive (a slow one, after a stall): wait for
+            # it again, or one scheduling hiccup would cost its reports for good.
+            stats.late += 1
+            st.alive |= bit
+            st.misses[receiver] = 0
+            self._lost &= ~bit
+            return out
         key = (tag, useq)
         b = self._open.get(key)
         if b is None:
