@@ -149,7 +149,9 @@ def create_app(daemon: "Daemon") -> FastAPI:
     async def _http_error(_: Request, exc: StarletteHTTPException) -> JSONResponse:
         code = {401: "unauthorized", 403: "forbidden", 404: "not_found", 405: "method_not_allowed"}.get(
             exc.status_code, "http_error")
-        return _error(exc.status_code, code, str(exc.detail))
+        resp = _error(exc.status_code, code, str(exc.detail))
+        resp.headers.update(exc.headers or {})  # e.g. the Allow of a 405, WWW-Authenticate
+        return resp
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:

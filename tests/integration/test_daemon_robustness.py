@@ -350,3 +350,17 @@ async def test_an_assignment_is_committed_before_its_downlink_is_sent(pty_receiv
     finally:
         slow.set()
         await asyncio.to_thread(store.close)
+
+
+async def test_a_method_the_path_does_not_have_is_a_405_naming_the_allowed_ones(daemon):
+    import httpx
+
+    async with httpx.AsyncClient(base_url=daemon.url, timeout=5.0) as c:
+        r = await c.put("/v1/tags", json={"id": "70b3d5499a1c0001"})
+        spec = (await c.get("/openapi.json")).json()
+        docs = (await c.get("/docs")).text
+    assert r.status_code == 405 and r.json()["error"] == "method_not_allowed" and r.json()["message"]
+    assert "GET" in r.headers["allow"]  # Starlette names the first route's methods only
+    assert "/v1/tags" in spec["paths"]
+    # docs/api.md says /docs needs the CDN: true as long as the page points there
+    assert "cdn.jsdelivr.net" in docs
