@@ -364,3 +364,25 @@ async def test_a_method_the_path_does_not_have_is_a_405_naming_the_allowed_ones(
     assert "/v1/tags" in spec["paths"]
     # docs/api.md says /docs needs the CDN: true as long as the page points there
     assert "cdn.jsdelivr.net" in docs
+
+
+# -- deployment files agree ------------------------------------------------------------------------
+
+def test_udev_rules_cover_the_devices_the_example_config_names():
+    import pathlib
+    import re
+    import tomllib
+
+    root = pathlib.Path(__file__).resolve().parents[2] / "deploy"
+    rules = [ln for ln in (root / "99-xrloc.rules").read_text(encoding="utf-8").replace("\\\n", " ").splitlines()
+             if ln.strip() and not ln.lstrip().startswith("#")]
+    cfg = tomllib.loads((root / "xrloc.toml").read_text(encoding="utf-8"))
+    assert len(rules) == 2 and all('ENV{ID_MM_DEVICE_IGNORE}="1"' in r and 'GROUP="dialout"' in r for r in rules)
+    rx_rule = next(r for r in rules if 'ATTRS{idVendor}=="0483"' in r and 'ATTRS{idProduct}=="5740"' in r)
+    assert 'SYMLINK+="xrloc-rx-$attr{serial}"' in rx_rule
+    gw_rule = next(r for r in rules if r is not rx_rule)
+    vendor = re.search(r'ENV\{ID_VENDOR\}=="([^"]+)"', gw_rule).group(1)
+    model = re.search(r'ENV\{ID_MODEL\}=="([^"]+)"', gw_rule).group(1)
+    assert cfg["gateway"]["port"] == f"/dev/serial/by-id/usb-{vendor}_{model}-if00"
+    ports = [r["port"] for r in cfg["receivers"]]
+    assert ports == [f"/dev/serial/by-id/usb-XRLoc_EVB1000_RX{i}-if00" for i in range(6)]
