@@ -1,7 +1,9 @@
-"""The daemon keeps going through what a client or a background loop throws at it.
+"""The daemon keeps going through what clients, loops and ports throw at it, and says so plainly.
 
-A binary WebSocket frame, a background loop that fails once, a seeded restart: each on the real
-daemon over ptys, without a MAC.
+A binary WebSocket frame, a background loop that fails once, seeds across processes, the filter
+pool at a bias change and at shutdown, /metrics types, start-up and port messages, store-before-air
+ordering of MAC downlinks, a 405, and the deployment files agreeing with each other. Daemons run on
+real ptys, without a MAC.
 """
 
 import asyncio
