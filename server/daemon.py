@@ -41,12 +41,10 @@ TRUTH_PERIOD_S = 0.02
 """Truth is sampled at 50 Hz for the viewer: smoother than the eye needs, cheap beside 1000 fixes/s."""
 STATUS_PERIOD_S = 1.0
 """Status messages on the stream, for the viewer's panel."""
-ASSEMBLY_DEAD_AFTER = 1 << 30
-"""Never stop waiting for a receiver because it missed blinks of a tag. The assembler's shortcut
-(emit once the receivers still "alive" for the tag reported) turns one scheduling stall into a
-permanent loss: the straggler's next reports arrive after the early emission, count as late and
-never revive it. A receiver that really went away is excluded through its port supervisor
-(``receiver_lost``); a silent one costs a tag one assembly timeout per blink, nothing worse."""
+ASSEMBLY_DEAD_AFTER = 3
+"""Blinks of a tag a receiver may miss in a row before the assembler stops waiting for it: a receiver
+blocked for one tag then costs three assembly timeouts, not one per blink. One late report (a
+receiver that fell behind after a scheduling stall) makes it waited for again."""
 ASSEMBLY_YIELDS = 3
 """Loop iterations between a blink's deadline and its expiry: one for the ports' readiness to be
 polled, one for their data_received, one for the pipeline's per-iteration assembly."""
