@@ -92,6 +92,19 @@ class FailOnce:
         return self.fn(*args, **kw)
 
 
+class RotatingGap(Feeder):
+    """Each blink misses a different receiver: none misses enough in a row to stop being waited for,
+    so every blink stays incomplete until the assembly timer expires it."""
+
+    @property
+    def skip(self):
+        return (self.k % 6,)
+
+    @skip.setter
+    def skip(self, value):
+        pass
+
+
 async def test_background_loops_survive_a_failing_step(pty_receivers, tmp_path, caplog):
     import httpx
 
@@ -101,8 +114,7 @@ async def test_background_loops_survive_a_failing_step(pty_receivers, tmp_path, 
     try:
         d.pipeline.expire = FailOnce(d.pipeline.expire)
         d.brief_status = FailOnce(d.brief_status)
-        f = Feeder(pty_receivers, {7: (1.2, 1.6)})
-        f.skip = (3,)  # every blink is incomplete: only the assembly timer lets it through
+        f = RotatingGap(pty_receivers, {7: (1.2, 1.6)})  # every blink incomplete: only the timer emits it
         feeder = d.tasks.spawn("test-feeder", f.run())
         url = d.url.replace("http", "ws") + "v1/stream?truth=1"
         async with websockets.connect(url) as ws:
