@@ -154,6 +154,14 @@ function draw() {
   ctx.strokeStyle = "#5a6a7a";
   ctx.lineWidth = 2;
   ctx.strokeRect(T.X(room.min[0]), T.Y(room.max[1]), T.s * (room.max[0] - room.min[0]), T.s * (room.max[1] - room.min[1]));
+  // metre labels: x along the array wall, y into the room
+  ctx.fillStyle = "#7d8a97";
+  ctx.font = `${11 * dpr}px sans-serif`;
+  ctx.textAlign = "center";
+  for (let x = Math.ceil(room.min[0]); x <= room.max[0] + 1e-9; x += 1) ctx.fillText(`${x} m`, T.X(x), T.Y(room.min[1]) + 18 * dpr);
+  ctx.textAlign = "right";
+  for (let y = Math.ceil(room.min[1]); y <= room.max[1] + 1e-9; y += 1) ctx.fillText(`${y} m`, T.X(room.min[0]) - 6 * dpr, T.Y(y) + 4 * dpr);
+  ctx.textAlign = "left";
 
   // the array
   if (state.array) {
