@@ -11,8 +11,9 @@ hands the bias to every running filter (``Pipeline.set_bias``) and to the filter
 Sessions and captured blinks live in their own SQLite file beside the daemon's state database
 (``state_dir/calibration.sqlite3``): captures are bulk data (a three-point session at 200 blinks is
 about 80 kB, and abandoned sessions pile up) that the small state database need not carry or back up.
-The same rules hold as for the state store: WAL, ``synchronous=FULL``, numbered migrations in
-``PRAGMA user_version``, an integrity check on open, and a single writer thread. Tables::
+The same rules hold as for the state store (both open through :func:`server.store.open_database`):
+WAL, ``synchronous=FULL``, numbered migrations in ``PRAGMA user_version``, an integrity check on
+open, and a single writer thread. Tables::
 
     sessions(id PK, created_s, name, fingerprint, blinks_default, state, result_toml, error,
              calibration_id, updated_s)
@@ -45,6 +46,8 @@ import numpy as np
 from xrloc_core.errors import CalibrationError, XrlocError
 from xrloc_core.measurement import Measurement
 
+from .store import open_database, transaction
+
 if TYPE_CHECKING:
     from xrloc_core.calibration import Calibration
 
@@ -53,8 +56,6 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 DB_NAME = "calibration.sqlite3"
-BUSY_TIMEOUT_S = 5.0
-"""An operator's sqlite3 shell may hold a read lock briefly; wait rather than fail a capture."""
 FLUSH_PERIOD_S = 0.2
 """Captured blinks are committed in batches this often: 20 blinks at 100 Hz per fsync, and the
 progress an operator sees lags the tag by no more than this."""
@@ -175,48 +176,10 @@ class SessionStore:
     @classmethod
     def open(cls, state_dir: str) -> "SessionStore":
         """Open (creating if needed) ``state_dir/calibration.sqlite3``, check it, migrate it."""
-        try:
-            os.makedirs(state_dir, exist_ok=True)
-        except OSError as exc:
-            raise XrlocError(f"cannot create state directory {state_dir}: {exc.strerror}") from None
         path = os.path.join(state_dir, DB_NAME)
-        try:
-            conn = sqlite3.connect(path, timeout=BUSY_TIMEOUT_S, isolation_level=None, check_same_thread=False)
-            conn.execute("PRAGMA journal_mode=WAL")
-            conn.execute("PRAGMA synchronous=FULL")
-            conn.execute("PRAGMA foreign_keys=ON")
-            ok = conn.execute("PRAGMA integrity_check").fetchone()[0]
-        except sqlite3.DatabaseError as exc:
-            raise XrlocError(f"{path}: not a usable SQLite database ({exc}); move it aside to start "
-                             f"without the stored calibration sessions") from None
-        if ok != "ok":
-            conn.close()
-            raise XrlocError(f"{path}: integrity check failed ({ok}); move it aside to start without the "
-                             f"stored calibration sessions")
-        store = cls(conn, path)
-        store._migrate()
-        return store
-
-    def _migrate(self) -> None:
-        version = self._conn.execute("PRAGMA user_version").fetchone()[0]
-        if version > len(MIGRATIONS):
-            self._conn.close()
-            raise XrlocError(f"{self.path}: schema version {version} is newer than this xrloc "
-                             f"({len(MIGRATIONS)}); upgrade xrloc")
-        for n in range(version, len(MIGRATIONS)):
-            with self._lock:
-                c = self._conn
-                c.execute("BEGIN IMMEDIATE")
-                try:
-                    # executescript() would COMMIT first: run the statements one by one in the transaction
-                    for stmt in (s.strip() for s in MIGRATIONS[n].split(";")):
-                        if stmt:
-                            c.execute(stmt)
-                    c.execute(f"PRAGMA user_version = {n + 1}")
-                    c.execute("COMMIT")
-                except BaseException:
-                    c.execute("ROLLBACK")
-                    raise
+        conn = open_database(path, MIGRATIONS,
+                             advice="move it aside to start without the stored calibration sessions")
+        return cls(conn, path)
 
     def close(self) -> None:
         with self._lock:
@@ -224,16 +187,8 @@ class SessionStore:
 
     def _write(self, fn: Callable[[sqlite3.Connection], Any]) -> Any:
         """Run ``fn`` in one ``BEGIN IMMEDIATE`` .. ``COMMIT`` transaction (rolled back on error)."""
-        with self._lock:
-            c = self._conn
-            c.execute("BEGIN IMMEDIATE")
-            try:
-                out = fn(c)
-                c.execute("COMMIT")
-            except BaseException:
-                c.execute("ROLLBACK")
-                raise
-            return out
+        with transaction(self._conn, self._lock) as c:
+            return fn(c)
 
     # -- sessions ----------------------------------------------------------------------------------
 

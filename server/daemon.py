@@ -92,7 +92,7 @@ class Daemon:
         self.ports: list[Any] = []
         self.bias: Any = None
         self._tags: dict[str, Any] = {}  # eui -> TagRecord, mirror of the store
-        self._assign: dict[str, Any] = {}  # eui -> AssignmentRecord
+        self._assign: dict[str, Any] = {}  # eui -> TagAssignment, mirror of the store
         self._web: Any = None
         self._web_task: asyncio.Task | None = None
         self._started_s = 0.0
@@ -289,7 +289,7 @@ class Daemon:
 
     async def _start_mac(self) -> None:
         from .gateway import GatewayClient
-        from .mac import MacController, TagAssignment, config_from_options
+        from .mac import MacController, config_from_options
 
         cfg = self.config
         self.gateway = GatewayClient(cfg.gateway.port, baudrate=cfg.gateway.baudrate)
@@ -297,12 +297,8 @@ class Daemon:
                                  config_from_options(dict(cfg.mac.options), cfg.mac.join),
                                  on_assignment=self._assignment_changed, on_removed=self._tag_removed,
                                  allow_join=self._allow_join)
-        restore = []
-        for a in self._assign.values():
-            rec = self._tags.get(a.eui)
-            if rec is not None and rec.enabled:
-                restore.append(TagAssignment(a.eui, a.short_id, a.slot, a.period_slots, a.rate_hz, a.epoch))
-        self.mac.restore(restore)
+        self.mac.restore([a for a in self._assign.values()
+                          if (rec := self._tags.get(a.eui)) is not None and rec.enabled])
         await self.mac.start()  # starts the gateway client too
 
     async def _start_web(self) -> None:
@@ -398,14 +394,13 @@ class Daemon:
         return self.config.mac.join == "open"
 
     def _assignment_changed(self, a: Any) -> None:
-        from .store import AssignmentRecord, TagRecord
+        from .store import TagRecord
 
-        rec = AssignmentRecord(a.eui, a.short_id, a.slot, a.period_slots, a.rate_hz, a.epoch)
-        self._assign[a.eui] = rec
+        self._assign[a.eui] = a
         if a.eui not in self._tags:
             now = time.time()
             self._tags[a.eui] = TagRecord(a.eui, "", a.rate_hz, True, False, now, now)
-        self._persist(self.store.save_assignment, rec)
+        self._persist(self.store.save_assignment, a)
 
     def _tag_removed(self, eui: str) -> None:
         self._assign.pop(eui, None)
@@ -475,7 +470,6 @@ class Daemon:
 
     async def create_tag(self, eui: str, *, name: str, rate_hz: float, enabled: bool) -> dict[str, Any]:
         from .api import ApiError
-        from .store import AssignmentRecord
 
         if eui in self._tags:
             raise ApiError(409, "exists", f"tag {eui} exists; PATCH /v1/tags/{eui} changes it")
@@ -486,9 +480,8 @@ class Daemon:
             rec = await self._db(self.store.add_tag, eui, name=name, rate_hz=rate_hz, enabled=enabled,
                                  registered=True)
             if a is not None:
-                arec = AssignmentRecord(a.eui, a.short_id, a.slot, a.period_slots, a.rate_hz, a.epoch)
-                await self._db(self.store.save_assignment, arec)
-                self._assign[eui] = arec
+                await self._db(self.store.save_assignment, a)
+                self._assign[eui] = a
         except BaseException:
             if a is not None:
                 with contextlib.suppress(Exception):

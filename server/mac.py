@@ -108,7 +108,7 @@ SETTLE_S = 0.05
 @dataclass(frozen=True)
 class TagAssignment:
     """A tag's place in the schedule: ``slot`` in [0, period_slots), ``rate_hz`` as granted, ``epoch``
-    the superframe from which it holds."""
+    the superframe from which it holds. Also the stored form (:meth:`server.store.Store.assignments`)."""
 
     eui: str
     short_id: int

@@ -3,9 +3,10 @@
 WAL journal, ``synchronous=FULL`` so a committed transaction survives a power cut, numbered schema
 migrations recorded in ``PRAGMA user_version``, ``PRAGMA integrity_check`` on open. Every write
 method commits before it returns, so anything the API acknowledged survives ``kill -9``.
-One :class:`Store` is the only writer; its methods are synchronous and short, and the daemon
-calls them from a single dedicated thread (:meth:`Store.executor`) so the event loop never blocks
-on an fsync.
+:func:`open_database` and :func:`transaction` keep these rules for every xrloc database (the
+calibration sessions' file too). One :class:`Store` is the only writer; its methods are synchronous
+and short, and the daemon calls them from a single dedicated thread (:meth:`Store.executor`) so the
+event loop never blocks on an fsync.
 
 Tables::
 
@@ -16,15 +17,18 @@ Tables::
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sqlite3
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Iterable
+from typing import Any, Iterator, Sequence
 
 from xrloc_core.errors import XrlocError
+
+from .mac import TagAssignment
 
 DB_NAME = "xrloc.sqlite3"
 BUSY_TIMEOUT_S = 5.0
@@ -65,7 +69,76 @@ MIGRATIONS: tuple[str, ...] = (
 
 
 class StoreError(XrlocError):
-    """The state database is unusable (corrupt, newer schema, unwritable directory)."""
+    """An xrloc database is unusable (corrupt, newer schema, unwritable directory)."""
+
+
+def open_database(path: str, migrations: Sequence[str], *, advice: str) -> sqlite3.Connection:
+    """Open (creating it and its directory if needed) the SQLite file ``path`` the xrloc way.
+
+    WAL journal, ``synchronous=FULL``, foreign keys on, ``PRAGMA integrity_check``, then
+    ``migrations[n]`` (a script of ``;``-separated statements) applied for every ``n`` from
+    ``PRAGMA user_version`` on, each in one transaction with its version bump. The connection is in
+    autocommit mode (transactions through :func:`transaction`) and usable from any one thread at a
+    time. ``advice`` ends the message of a :class:`StoreError` for a broken file ("move it aside ...").
+    """
+    state_dir = os.path.dirname(path) or "."
+    try:
+        os.makedirs(state_dir, exist_ok=True)
+    except OSError as exc:
+        raise StoreError(f"cannot create state directory {state_dir}: {exc.strerror}") from None
+    conn: sqlite3.Connection | None = None
+    try:
+        conn = sqlite3.connect(path, timeout=BUSY_TIMEOUT_S, isolation_level=None, check_same_thread=False)
+        conn.execute("PRAGMA journal_mode=WAL")
+        conn.execute("PRAGMA synchronous=FULL")
+        conn.execute("PRAGMA foreign_keys=ON")
+        ok = conn.execute("PRAGMA integrity_check").fetchone()[0]
+    except sqlite3.DatabaseError as exc:
+        if conn is not None:
+            conn.close()
+        raise StoreError(f"{path}: not a usable SQLite database ({exc}); {advice}") from None
+    if ok != "ok":
+        conn.close()
+        raise StoreError(f"{path}: integrity check failed ({ok}); {advice}")
+    try:
+        _migrate(conn, path, migrations)
+    except BaseException:
+        conn.close()
+        raise
+    return conn
+
+
+def _migrate(conn: sqlite3.Connection, path: str, migrations: Sequence[str]) -> None:
+    version = conn.execute("PRAGMA user_version").fetchone()[0]
+    if version > len(migrations):
+        raise StoreError(f"{path}: schema version {version} is newer than this xrloc "
+                         f"({len(migrations)}); upgrade xrloc")
+    lock = threading.Lock()  # nobody else has the connection yet
+    for n in range(version, len(migrations)):
+        with transaction(conn, lock) as c:
+            # executescript() would COMMIT first; split so the migration and its version bump are atomic
+            for stmt in (s.strip() for s in migrations[n].split(";")):
+                if stmt:
+                    c.execute(stmt)
+            c.execute(f"PRAGMA user_version = {n + 1}")
+
+
+@contextlib.contextmanager
+def transaction(conn: sqlite3.Connection, lock: threading.Lock) -> Iterator[sqlite3.Connection]:
+    """``BEGIN IMMEDIATE`` .. ``COMMIT`` on ``conn`` (autocommit mode) holding ``lock``, the writer's.
+
+    Any exception in the block (or from the commit) rolls the whole transaction back and propagates.
+    """
+    with lock:
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            yield conn
+            conn.execute("COMMIT")
+        except BaseException:
+            # SQLite may already have rolled back (disk full, I/O error): keep the first exception
+            if conn.in_transaction:
+                conn.execute("ROLLBACK")
+            raise
 
 
 @dataclass(frozen=True)
@@ -79,18 +152,6 @@ class TagRecord:
     registered: bool
     created_s: float
     updated_s: float
-
-
-@dataclass(frozen=True)
-class AssignmentRecord:
-    """A tag's MAC slot: ``slot`` in [0, period_slots), ``period_slots`` of 1 ms, ``epoch`` of the plan."""
-
-    eui: str
-    short_id: int
-    slot: int
-    period_slots: int
-    rate_hz: float
-    epoch: int
 
 
 @dataclass(frozen=True)
@@ -119,37 +180,9 @@ class Store:
     @classmethod
     def open(cls, state_dir: str) -> "Store":
         """Open (creating if needed) ``state_dir/xrloc.sqlite3``, check it, migrate it."""
-        try:
-            os.makedirs(state_dir, exist_ok=True)
-        except OSError as exc:
-            raise StoreError(f"cannot create state directory {state_dir}: {exc.strerror}") from None
         path = os.path.join(state_dir, DB_NAME)
-        try:
-            conn = sqlite3.connect(path, timeout=BUSY_TIMEOUT_S, isolation_level=None,
-                                   check_same_thread=False)
-            conn.execute("PRAGMA journal_mode=WAL")
-            conn.execute("PRAGMA synchronous=FULL")
-            conn.execute("PRAGMA foreign_keys=ON")
-            ok = conn.execute("PRAGMA integrity_check").fetchone()[0]
-        except sqlite3.DatabaseError as exc:
-            raise StoreError(f"{path}: not a usable SQLite database ({exc}); move it aside to start fresh") \
-                from None
-        if ok != "ok":
-            conn.close()
-            raise StoreError(f"{path}: integrity check failed ({ok}); restore a backup or move it aside")
-        store = cls(conn, path)
-        store._migrate()
-        return store
-
-    def _migrate(self) -> None:
-        version = self._conn.execute("PRAGMA user_version").fetchone()[0]
-        if version > len(MIGRATIONS):
-            raise StoreError(f"{self.path}: schema version {version} is newer than this xrloc "
-                             f"({len(MIGRATIONS)}); upgrade xrloc")
-        for n in range(version, len(MIGRATIONS)):
-            with self._tx() as c:
-                c.executescript_in_tx(MIGRATIONS[n])
-                c.execute(f"PRAGMA user_version = {n + 1}")
+        conn = open_database(path, MIGRATIONS, advice="restore a backup or move it aside to start fresh")
+        return cls(conn, path)
 
     @property
     def schema_version(self) -> int:
@@ -171,8 +204,8 @@ class Store:
 
     # -- transactions ------------------------------------------------------------------------------
 
-    def _tx(self) -> "_Tx":
-        return _Tx(self)
+    def _tx(self) -> contextlib.AbstractContextManager[sqlite3.Connection]:
+        return transaction(self._conn, self._lock)
 
     # -- tags --------------------------------------------------------------------------------------
 
@@ -224,14 +257,14 @@ class Store:
 
     # -- assignments -------------------------------------------------------------------------------
 
-    def assignments(self) -> list[AssignmentRecord]:
+    def assignments(self) -> list[TagAssignment]:
         with self._lock:
             rows = self._conn.execute(
                 "SELECT eui, short_id, slot, period_slots, rate_hz, epoch FROM assignments ORDER BY slot"
             ).fetchall()
-        return [AssignmentRecord(r[0], int(r[1]), int(r[2]), int(r[3]), float(r[4]), int(r[5])) for r in rows]
+        return [TagAssignment(r[0], int(r[1]), int(r[2]), int(r[3]), float(r[4]), int(r[5])) for r in rows]
 
-    def save_assignment(self, a: AssignmentRecord, *, default_rate_hz: float | None = None) -> None:
+    def save_assignment(self, a: TagAssignment, *, default_rate_hz: float | None = None) -> None:
         """Record a tag's slot (creating a joined, unregistered tag row if needed); replaces the old one.
 
         A short id held by another tag is released: the MAC just gave it to this one.
@@ -291,41 +324,6 @@ class Store:
                 raise KeyError(cid)
             c.execute("UPDATE calibrations SET active = 0 WHERE active = 1")
             c.execute("UPDATE calibrations SET active = 1 WHERE id = ?", (cid,))
-
-
-class _Tx:
-    """``BEGIN IMMEDIATE`` .. ``COMMIT`` under the store lock; rollback on any exception."""
-
-    def __init__(self, store: Store) -> None:
-        self._store = store
-
-    def __enter__(self) -> "_Tx":
-        self._store._lock.acquire()
-        try:
-            self._store._conn.execute("BEGIN IMMEDIATE")
-        except BaseException:
-            self._store._lock.release()
-            raise
-        return self
-
-    def execute(self, sql: str, params: Iterable[Any] = ()) -> sqlite3.Cursor:
-        return self._store._conn.execute(sql, tuple(params))
-
-    def executescript_in_tx(self, script: str) -> None:
-        # executescript() would COMMIT first; split so the migration and its version bump are atomic
-        for stmt in (s.strip() for s in script.split(";")):
-            if stmt:
-                self._store._conn.execute(stmt)
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        conn = self._store._conn
-        try:
-            if exc_type is None:
-                conn.execute("COMMIT")
-            else:
-                conn.execute("ROLLBACK")
-        finally:
-            self._store._lock.release()
 
 
 def _tag(r: tuple) -> TagRecord:

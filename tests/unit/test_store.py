@@ -8,7 +8,9 @@ import textwrap
 
 import pytest
 
-from server.store import DB_NAME, MIGRATIONS, AssignmentRecord, Store, StoreError
+from server.mac import TagAssignment
+from server.calibration_session import SessionStore
+from server.store import DB_NAME, MIGRATIONS, Store, StoreError, open_database
 
 
 @pytest.fixture
@@ -47,12 +49,12 @@ def test_tags_round_trip_and_reopen(tmp_path):
 
 
 def test_assignment_creates_joined_tag_and_follows_deletes(store):
-    store.save_assignment(AssignmentRecord("00000000000000aa", 3, 7, 10, 100.0, 1))
+    store.save_assignment(TagAssignment("00000000000000aa", 3, 7, 10, 100.0, 1))
     [t] = store.tags()
     assert t.eui == "00000000000000aa" and not t.registered and t.rate_hz == 100.0
     # a re-slot replaces; the short id moving to another tag releases it from the first
-    store.save_assignment(AssignmentRecord("00000000000000aa", 3, 8, 10, 100.0, 2))
-    store.save_assignment(AssignmentRecord("00000000000000bb", 3, 9, 10, 100.0, 2))
+    store.save_assignment(TagAssignment("00000000000000aa", 3, 8, 10, 100.0, 2))
+    store.save_assignment(TagAssignment("00000000000000bb", 3, 9, 10, 100.0, 2))
     assert [(a.eui, a.slot) for a in store.assignments()] == [("00000000000000bb", 9)]
     assert store.delete_tag("00000000000000bb")
     assert store.assignments() == []
@@ -96,6 +98,44 @@ def test_failed_transaction_leaves_nothing(store):
             c.execute("INSERT INTO tags VALUES ('0000000000000002', '', 1.0, 1, 1, 0, 0)")
             c.execute("INSERT INTO tags VALUES ('0000000000000003', NULL, 1.0, 1, 1, 0, 0)")
     assert [t.eui for t in store.tags()] == ["0000000000000001"]
+
+
+def test_failed_migration_keeps_the_previous_version(tmp_path):
+    # migration 2 breaks after its first statement: neither that statement nor the version bump stay
+    path = str(tmp_path / "x.sqlite3")
+    steps = ("CREATE TABLE a (x INTEGER)", "CREATE TABLE b (x INTEGER); CREATE TABLE a (y INTEGER)")
+    with pytest.raises(sqlite3.OperationalError, match="already exists"):
+        open_database(path, steps, advice="move it aside")
+    conn = sqlite3.connect(path)
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == 1
+    assert {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")} == {"a"}
+    conn.close()
+    fixed = open_database(path, (steps[0], "CREATE TABLE b (x INTEGER)"), advice="move it aside")
+    assert fixed.execute("PRAGMA user_version").fetchone()[0] == 2
+    assert fixed.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    assert fixed.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
+    fixed.close()
+
+
+def test_both_databases_share_a_state_dir_and_reopen(tmp_path):
+    s, c = Store.open(str(tmp_path)), SessionStore.open(str(tmp_path))
+    s.add_tag("0000000000000001", rate_hz=10.0)
+    sid = c.create_session("desk", "fp1", 50).id
+    s.close()
+    c.close()
+    assert {"xrloc.sqlite3", "calibration.sqlite3"} <= set(os.listdir(tmp_path))  # names existing dirs use
+    s, c = Store.open(str(tmp_path)), SessionStore.open(str(tmp_path))
+    assert [t.eui for t in s.tags()] == ["0000000000000001"]
+    assert c.session(sid).name == "desk"
+    s.close()
+    c.close()
+
+
+def test_garbage_sessions_file_is_refused_with_advice(tmp_path):
+    (tmp_path / "calibration.sqlite3").write_bytes(b"not sqlite" * 100)
+    with pytest.raises(StoreError, match="move it aside to start without the stored calibration sessions"):
+        SessionStore.open(str(tmp_path))
+    Store.open(str(tmp_path)).close()  # the state database beside it is unaffected
 
 
 def test_acknowledged_writes_survive_kill_9(tmp_path):
