@@ -349,17 +349,19 @@ async def test_the_drifting_tag_not_its_victim_is_corrected_on_collisions(mac):
 
 
 async def test_a_silent_tag_times_out():
+    # MAC time jumps ahead of the wall clock; the margins dwarf the real time the test takes on a
+    # loaded machine, so only the jumps decide who times out
     skipped = [0.0]
-    mac = make_mac(silence_timeout_s=1.0, clock=lambda: time.monotonic() + skipped[0])
+    mac = make_mac(silence_timeout_s=10.0, clock=lambda: time.monotonic() + skipped[0])
     await mac.start()
     try:
         b = await joined(mac, 2)
         quiet, loud = b.assignments()
-        skipped[0] += 0.6  # both silent for 0.6 s of MAC time: inside the timeout
+        skipped[0] += 6.0  # both silent for 6 s of MAC time: inside the timeout, with seconds to spare
         b.superframe(skip=lambda sid, k: sid == quiet.short_id)
         await asyncio.sleep(5 * FAST["tick_s"])
         assert mac.events["removed"] == [] and mac.gateway.of(Leave) == []
-        skipped[0] += 0.6  # the quiet tag has now been silent for 1.2 s, the loud one for 0.6 s
+        skipped[0] += 6.0  # the quiet tag has now been silent for 12 s, the loud one for 6 s
         b.superframe(skip=lambda sid, k: sid == quiet.short_id)
         await until(lambda: mac.events["removed"])
         assert mac.events["removed"] == [quiet.eui]
