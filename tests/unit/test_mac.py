@@ -366,8 +366,9 @@ async def test_a_silent_tag_times_out():
         await until(lambda: mac.events["removed"])
         assert mac.events["removed"] == [quiet.eui]
         assert mac.eui_for(quiet.short_id) is None and mac.assignment(loud.eui) is not None
+        await until(lambda: mac.gateway.of(Leave))  # the downlink goes out from the sender task
         leave = mac.gateway.of(Leave)
-        assert leave and leave[-1].short_id == quiet.short_id and leave[-1].reason == LeaveReason.TIMEOUT
+        assert leave[-1].short_id == quiet.short_id and leave[-1].reason == LeaveReason.TIMEOUT
         assert mac.status()["used_slots"] == 100
     finally:
         await mac.stop()
