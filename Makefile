@@ -5,6 +5,8 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 # The numba cache lives in the checkout so a second run starts warm (docs/filter.md).
 export NUMBA_CACHE_DIR ?= $(CURDIR)/.venv/numba-cache
+# Debian packages are installed as root, or through sudo for a normal user.
+APT    := $(shell [ "$$(id -u)" = 0 ] || echo sudo) apt-get
 
 .PHONY: demo test venv clean
 
@@ -15,7 +17,7 @@ $(STAMP): pyproject.toml
 	  { echo "xrloc needs Python 3.11 or newer (found $$($(PYTHON) --version))"; exit 1; }
 	@$(PYTHON) -m venv $(VENV) 2>/dev/null || { \
 	  echo "python venv module missing: installing python3-venv"; \
-	  apt-get update -qq && apt-get install -y -qq python3-venv && $(PYTHON) -m venv $(VENV); }
+	  $(APT) update -qq && $(APT) install -y -qq python3-venv && $(PYTHON) -m venv $(VENV); }
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[test]'
 	@touch $@
@@ -26,7 +28,7 @@ demo: $(STAMP)
 test: $(STAMP)
 	@command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1 || { \
 	  echo "headless Chromium missing (viewer tests): installing Debian's chromium"; \
-	  apt-get update -qq && apt-get install -y -qq chromium; }
+	  $(APT) update -qq && $(APT) install -y -qq chromium; }
 	$(BIN)/python -m pytest -q
 
 clean:
