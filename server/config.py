@@ -43,6 +43,7 @@ from typing import Any, Mapping
 
 from xrloc_core.errors import ConfigError
 from xrloc_core.geometry import Setup, load_toml, setup_from_mapping
+from xrloc_core.tables import reject_unknown, table
 
 DEFAULT_CONFIG_PATH = "/etc/xrloc/xrloc.toml"
 TOKEN_ENV = "XRLOC_API_TOKEN"
@@ -125,19 +126,6 @@ class DaemonConfig:
 
 # -- validation helpers ----------------------------------------------------------------------------
 
-def _table(doc: Mapping[str, Any], name: str, path: str | None) -> Mapping[str, Any]:
-    value = doc.get(name, {})
-    if not isinstance(value, Mapping):
-        raise ConfigError(path, name, f"[{name}] must be a table")
-    return value
-
-
-def _unknown(table: Mapping[str, Any], allowed: set[str], prefix: str, path: str | None) -> None:
-    for k in table:
-        if k not in allowed:
-            raise ConfigError(path, f"{prefix}.{k}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
-
-
 def _str(value: Any, path: str | None, key: str, *, empty: bool = False) -> str:
     if not isinstance(value, str) or (not empty and not value.strip()):
         raise ConfigError(path, key, f"expected a {'string' if empty else 'non-empty string'}, got {value!r}")
@@ -166,14 +154,14 @@ def _choice(value: Any, path: str | None, key: str, choices: tuple[str, ...]) ->
     return value
 
 
-def _port(table: Any, path: str | None, prefix: str, default_baud: int) -> PortConfig:
-    if not isinstance(table, Mapping):
+def _port(tbl: Any, path: str | None, prefix: str, default_baud: int) -> PortConfig:
+    if not isinstance(tbl, Mapping):
         raise ConfigError(path, prefix, "must be a table with a 'port' key")
-    _unknown(table, {"port", "baudrate"}, prefix, path)
-    if "port" not in table:
+    reject_unknown(tbl, {"port", "baudrate"}, prefix, path)
+    if "port" not in tbl:
         raise ConfigError(path, f"{prefix}.port", "missing serial device path")
-    port = _str(table["port"], path, f"{prefix}.port")
-    baud = _int(table.get("baudrate", default_baud), path, f"{prefix}.baudrate", 1200, 16_000_000)
+    port = _str(tbl["port"], path, f"{prefix}.port")
+    baud = _int(tbl.get("baudrate", default_baud), path, f"{prefix}.baudrate", 1200, 16_000_000)
     return PortConfig(port, baud)
 
 
@@ -218,8 +206,8 @@ def config_from_mapping(doc: Mapping[str, Any], path: str | None = None,
         if gateway.port in seen:
             raise ConfigError(path, "gateway.port", f"same device as receivers[{seen[gateway.port]}]")
 
-    srv = _table(doc, "server", path)
-    _unknown(srv, {"host", "port", "state_dir", "api_token", "dispatch", "pool_workers"}, "server", path)
+    srv = table(doc, "server", path)
+    reject_unknown(srv, {"host", "port", "state_dir", "api_token", "dispatch", "pool_workers"}, "server", path)
     d = ServerConfig()
     token = _str(srv.get("api_token", d.api_token), path, "server.api_token", empty=True)
     if env.get(TOKEN_ENV):
@@ -234,19 +222,19 @@ def config_from_mapping(doc: Mapping[str, Any], path: str | None = None,
                           MAX_POOL_WORKERS),
     )
 
-    asm = _table(doc, "assembly", path)
-    _unknown(asm, {"timeout_s"}, "assembly", path)
+    asm = table(doc, "assembly", path)
+    reject_unknown(asm, {"timeout_s"}, "assembly", path)
     timeout = _float(asm.get("timeout_s", DEFAULT_ASSEMBLY_TIMEOUT_S), path, "assembly.timeout_s", 1e-4, 1.0)
 
-    mac_t = _table(doc, "mac", path)
+    mac_t = table(doc, "mac", path)
     join = _choice(mac_t.get("join", "open"), path, "mac.join", ("open", "registered"))
     options = {k: v for k, v in mac_t.items() if k != "join"}
     if "sync_period_s" in options:
         _float(options["sync_period_s"], path, "mac.sync_period_s", 1.0, 3600.0)
     _check_mac(options, join, path)
 
-    cal = _table(doc, "calibration", path)
-    _unknown(cal, {"file"}, "calibration", path)
+    cal = table(doc, "calibration", path)
+    reject_unknown(cal, {"file"}, "calibration", path)
     cal_file = _str(cal["file"], path, "calibration.file") if "file" in cal else None
     if cal_file is not None and path is not None and not os.path.isabs(cal_file):
         cal_file = os.path.join(os.path.dirname(os.path.abspath(path)), cal_file)

@@ -31,6 +31,7 @@ import numpy as np
 
 from .constants import C_M_S, UWB_CHANNEL_CENTRE_HZ
 from .errors import ConfigError
+from .tables import reject_unknown, table
 
 DEFAULT_SIGMA_TDOA_PS = 150.0
 """Paper, section 4.1: the TDoA noise (pair difference) that the design assumes."""
@@ -151,31 +152,14 @@ def _vector(value: Any, n: int, path: str | None, key: str) -> tuple[float, ...]
     return tuple(_number(v, path, f"{key}[{i}]") for i, v in enumerate(value))
 
 
-def _table(doc: Mapping[str, Any], name: str, path: str | None, required: bool) -> Mapping[str, Any]:
-    value = doc.get(name)
-    if value is None:
-        if required:
-            raise ConfigError(path, name, f"missing table [{name}]")
-        return {}
-    if not isinstance(value, Mapping):
-        raise ConfigError(path, name, f"[{name}] must be a table")
-    return value
-
-
-def _reject_unknown(table: Mapping[str, Any], allowed: set[str], prefix: str, path: str | None) -> None:
-    for k in table:
-        if k not in allowed:
-            raise ConfigError(path, f"{prefix}.{k}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
-
-
 def setup_from_mapping(doc: Mapping[str, Any], path: str | None = None) -> Setup:
     """Validate the ``[array]``, ``[room]`` and ``[noise]`` tables of a parsed TOML document.
 
     Other top-level tables are left to their owners; unknown keys inside these three are errors.
     Raises :class:`ConfigError` naming the file and key.
     """
-    arr = _table(doc, "array", path, True)
-    _reject_unknown(arr, {"frequency_hz", "channel", "antennas"}, "array", path)
+    arr = table(doc, "array", path, True)
+    reject_unknown(arr, {"frequency_hz", "channel", "antennas"}, "array", path)
     if "frequency_hz" in arr and "channel" in arr:
         raise ConfigError(path, "array.channel", "give either frequency_hz or channel, not both")
     if "channel" in arr:
@@ -197,8 +181,8 @@ def setup_from_mapping(doc: Mapping[str, Any], path: str | None = None) -> Setup
         raise ConfigError(path, "array.antennas", "two antennas are at the same position")
     array = ArrayGeometry(ants, freq)
 
-    rm = _table(doc, "room", path, True)
-    _reject_unknown(rm, {"min", "max", "tag_z"}, "room", path)
+    rm = table(doc, "room", path, True)
+    reject_unknown(rm, {"min", "max", "tag_z"}, "room", path)
     if "min" not in rm or "max" not in rm:
         raise ConfigError(path, "room.min" if "min" not in rm else "room.max", "missing room corner")
     lo = _vector(rm["min"], 2, path, "room.min")
@@ -208,8 +192,8 @@ def setup_from_mapping(doc: Mapping[str, Any], path: str | None = None) -> Setup
     tag_z = _number(rm["tag_z"], path, "room.tag_z") if "tag_z" in rm else float(np.mean(ants[:, 2]))
     room = Room(lo, hi, tag_z)
 
-    nz = _table(doc, "noise", path, False)
-    _reject_unknown(nz, {"sigma_tdoa_ps", "sigma_pdoa_deg"}, "noise", path)
+    nz = table(doc, "noise", path, False)
+    reject_unknown(nz, {"sigma_tdoa_ps", "sigma_pdoa_deg"}, "noise", path)
     st = _number(nz.get("sigma_tdoa_ps", DEFAULT_SIGMA_TDOA_PS), path, "noise.sigma_tdoa_ps", positive=True)
     sp = _number(nz.get("sigma_pdoa_deg", DEFAULT_SIGMA_PDOA_DEG), path, "noise.sigma_pdoa_deg", positive=True)
     return Setup(array, room, NoiseModel(st * 1e-12, math.radians(sp)))
