@@ -306,3 +306,39 @@ def test_transport_frames_of_any_application_id_are_delivered_with_it():
         got, _ = rx.received(_data(seq, b"p", app), 0.0)
         assert got[0].app_id == app
     assert _frames([encode_frame(0x85, b"p", seq=0)])[0].app_id == 5
+
+
+# -- byte-exact against the reference MCU ---------------------------------------------------------
+# Recorded once from the MIN reference implementation (target/min.c, built with gcc and driven through
+# its callbacks with a millisecond clock, polled 20 times per step), for this script of inputs. The
+# reference MCU also repeats an ACK of rn = 0 during its first second after boot (its "last frame
+# received" time starts at 0 ms); that frame is left out below: it carries nothing and the host ignores it.
+_REF_SCRIPT = [
+    (0, "queue", bytes(range(13)), "aaaaaa85000d000102030405060708090a0b0c946f0bd655"),
+    (0, "queue", bytes(range(1, 14)), "aaaaaa85010d0102030405060708090a0b0c0d7c4aff0b55"),
+    (0, "queue", bytes(range(2, 15)), "aaaaaa85020d02030405060708090a0b0c0d0e3fd33fb255"),
+    (10, "in", encode_ack(1), ""),
+    (20, "in", encode_nack(1, 3), "aaaaaa85010d0102030405060708090a0b0c0d7c4aff0b55"
+                                  "aaaaaa85020d02030405060708090a0b0c0d0e3fd33fb255"),
+    (75, "poll", b"", "aaaaaa85010d0102030405060708090a0b0c0d7c4aff0b55"
+                      "aaaaaa85020d02030405060708090a0b0c0d0e3fd33fb255"),
+    (80, "in", encode_ack(3), ""),
+    (90, "queue", b"\xaa\xaa\xaa\x00", "aaaaaa850304aaaa55aa009687bbf155"),
+    (95, "in", encode_reset(), ""),
+    (100, "queue", b"z", "aaaaaa8500017a5208307655"),
+]
+
+
+def test_mcu_side_matches_the_reference_byte_for_byte():
+    mcu = Transport(stash=False)
+    mcu.open(0.0)
+    for ms, action, arg, expected in _REF_SCRIPT:
+        t = ms / 1000
+        out = b""
+        if action == "queue":
+            assert mcu.send(0x05, arg)
+        elif action == "in":
+            for f in MinDecoder().feed(arg):
+                out += b"".join(mcu.received(f, t)[1])
+        out += b"".join(mcu.tick(t))
+        assert out.hex() == expected, (ms, action)
