@@ -89,7 +89,8 @@ def test_full_round_trip_is_byte_exact_apart_from_reserved_bits():
     assert r.to_compact() == CompactReport(r.tag, r.seq, 16, r.rx_stamp, 100, 100)
 
 
-@pytest.mark.parametrize("payload", [b"", b"\x00" * 12, b"\x00" * 14, b"\x01" + b"\x00" * 12,
+@pytest.mark.parametrize("payload", [b"", b"\x00" * 12, b"\x00" * 15, b"\x01" + b"\x00" * 12,
+                                     b"\x02" + b"\x00" * 13,
                                      b"\x00" * 182, b"\x07" + b"\x00" * 182])
 def test_bad_reports_raise_frame_error(payload):
     with pytest.raises(FrameError) as err:
@@ -202,14 +203,27 @@ def test_unwrapper_many_wraps_stays_monotone():
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.sampled_from([13, 183, 0, 12, 14, 100]).flatmap(lambda n: st.binary(min_size=n, max_size=n)))
+@given(st.sampled_from([13, 14, 183, 0, 12, 15, 100]).flatmap(lambda n: st.binary(min_size=n, max_size=n)))
 def test_random_report_payloads_decode_or_raise_frame_error(payload):
     try:
         r = decode_report(payload)
     except FrameError:
-        assert len(payload) not in (13, 183) or payload[0] != 0
+        assert len(payload) not in (13, 14, 183) or payload[0] != 0
     else:
         assert payload[0] == 0
         assert isinstance(r.phase, float)
         if isinstance(r, CompactReport):
-            assert r.encode()[:3] == payload[:3] and r.encode()[4:] == payload[4:]
+            enc = r.encode(extended=len(payload) == 14)
+            k = len(payload) - 10  # the RCPHASE byte (its top bit is not kept)
+            assert enc[:k] == payload[:k] and enc[k + 1:] == payload[k + 1:]
+
+
+def test_extended_report_golden():
+    # tag 0x0307 (775), seq 254, RCPHASE 32, RX_STAMP 0x0123456789, I = 1000, Q = -2
+    wire = bytes.fromhex("00 0703 FE 20 8967452301 E803 FEFF")
+    r = decode_report(wire)
+    assert r == CompactReport(775, 254, 32, 0x0123456789, 1000, -2)
+    assert r.encode(extended=True) == wire
+    with pytest.raises(ValueError):
+        r.encode()  # 775 does not fit the 13-byte report's tag byte
+    assert decode_report(CompactReport(7, 1, 2, 3, 4, 5).encode(extended=True)).tag == 7

@@ -115,6 +115,19 @@ def test_trailing_0xaa_junk_does_not_swallow_the_next_header(junk):
     assert d.stats.bytes_skipped == len(junk)
 
 
+@pytest.mark.parametrize("seq", [0x01, 0xAA])
+@pytest.mark.parametrize("junk", [b"", b"\xaa", b"\x00", b"\xaa\xaa\xaa\xaa"])
+def test_transport_id_42_is_id_control_0xaa_and_decoded(seq, junk):
+    # The reference sends transport id 42 as ID/control 0xAA: four (five, with seq 0xAA) 0xAA in a row
+    f = MinFrame(0xAA, b"\x00" * 13, seq)
+    wire = encode_frame(0xAA, f.payload, seq=seq)
+    assert wire.startswith(b"\xaa" * (4 if seq == 1 else 5))
+    for chunks in ([junk + wire + GOLDEN[0][1]], [bytes([b]) for b in junk + wire + GOLDEN[0][1]]):
+        d = MinDecoder()
+        assert [x for c in chunks for x in d.feed(c)] == [f, GOLDEN[0][0]]
+        assert d.stats.bytes_skipped == len(junk)
+
+
 def test_length_limit():
     d = MinDecoder(max_payload=20)
     out = d.feed(encode_frame(3, bytes(21)) + GOLDEN[0][1])
@@ -128,8 +141,6 @@ def test_encoder_rejects_bad_arguments():
         encode_frame(0x81, b"x")  # transport frame without seq
     with pytest.raises(ValueError):
         encode_frame(0x01, b"x", seq=1)
-    with pytest.raises(ValueError):
-        encode_frame(0xAA, b"x", seq=1)
     with pytest.raises(ValueError):
         encode_frame(256, b"")
 

@@ -1,9 +1,11 @@
 """DW1000 receiver reports (MIN payloads from the XRLoc receiver firmware) and what they measure.
 
-Two reports share payload type 0 and are told apart by their length (docs/protocols.md):
+Three reports share payload type 0 and are told apart by their length (docs/protocols.md):
 
 * compact, 13 B: ``type u8 | tag u8 | seq u8 | RCPHASE u8 | RX_STAMP 5 B LE | FP I int16 LE |
   FP Q int16 LE`` - what the receivers stream at full rate;
+* extended compact, 14 B: the same with a 16-bit tag address (``tag u16 LE``), for more than 254
+  tags (the MAC's short ids are 16 bits; an 8-bit report carries only their low byte);
 * full diagnostic, 183 B: ``type u8 | seq u8 | SYS_STATUS 5 | RX_FINFO 4 | RX_FQUAL 8 | RX_TTCKI 4 |
   RX_TTCKO 5 | RX_TIME 14 | DRX_CAR_INT 3 | RXPACC_NOSAT 2 | LDE_THRESH 2 | LDE_PPINDX 2 | LDE_PPAMPL 2 |
   TC_SARL 2`` (55 B) then 32 CIR taps ``int16 I, int16 Q`` (128 B).
@@ -35,6 +37,8 @@ REPORT_MIN_ID = 0x00
 """MIN application id of receiver reports (xrloc convention; ids 1..63 are free for commands)."""
 
 COMPACT_REPORT_B = 13
+EXTENDED_REPORT_B = 14
+"""The compact report with a 16-bit tag address; one byte more, so 1000 tags can be told apart."""
 FULL_REPORT_B = 183
 FULL_HEADER_B = 55
 CIR_TAPS = 32
@@ -68,9 +72,12 @@ NLOS_MIN_DB = 10.0
 
 _ROT = tuple(cmath.exp(-2j * math.pi * k / RCPHASE_STEPS) for k in range(RCPHASE_STEPS))
 _COMPACT = struct.Struct("<BBBBIBhh")
+_EXTENDED = struct.Struct("<BHBBIBhh")
 _FULL = struct.Struct("<BB IB I HHHH I IB IBHHIB HB HHHHH 64h")
 _unpack_compact = _COMPACT.unpack
+_unpack_extended = _EXTENDED.unpack
 assert _COMPACT.size == COMPACT_REPORT_B and _FULL.size == FULL_REPORT_B
+assert _EXTENDED.size == EXTENDED_REPORT_B
 
 
 def carrier_phase(i: int, q: int, rcphase: int) -> float:
@@ -126,7 +133,9 @@ def los_indicator(rx_dbm: float, fp_dbm: float) -> str:
 
 @dataclass(frozen=True, slots=True)
 class CompactReport:
-    """One receiver's compact report of one blink. ``rx_stamp`` in ticks (40 bits), I/Q int16."""
+    """One receiver's compact report of one blink. ``rx_stamp`` in ticks (40 bits), I/Q int16.
+
+    ``tag`` is the address the report carried: 8 bits in the 13-byte report, 16 in the extended one."""
 
     tag: int
     seq: int
@@ -140,16 +149,18 @@ class CompactReport:
         """Carrier phase (rad), see :func:`carrier_phase`."""
         return carrier_phase(self.fp_i, self.fp_q, self.rcphase)
 
-    def encode(self) -> bytes:
-        """The 13-byte payload; raises ``ValueError`` when a field is out of range."""
-        _check("tag", self.tag, 0, 255)
+    def encode(self, extended: bool = False) -> bytes:
+        """The 13-byte payload (``extended``: the 14-byte one with a 16-bit tag address); raises
+        ``ValueError`` when a field is out of range."""
+        _check("tag", self.tag, 0, 0xFFFF if extended else 255)
         _check("seq", self.seq, 0, 255)
         _check("rcphase", self.rcphase, 0, 127)
         _check("rx_stamp", self.rx_stamp, 0, STAMP_MASK)
         _check("fp_i", self.fp_i, -32768, 32767)
         _check("fp_q", self.fp_q, -32768, 32767)
-        return _COMPACT.pack(REPORT_TYPE, self.tag, self.seq, self.rcphase, self.rx_stamp & 0xFFFFFFFF,
-                             self.rx_stamp >> 32, self.fp_i, self.fp_q)
+        fmt = _EXTENDED if extended else _COMPACT
+        return fmt.pack(REPORT_TYPE, self.tag, self.seq, self.rcphase, self.rx_stamp & 0xFFFFFFFF,
+                        self.rx_stamp >> 32, self.fp_i, self.fp_q)
 
 
 @dataclass(frozen=True, slots=True)
@@ -289,6 +300,15 @@ def decode_compact(payload: bytes) -> CompactReport:
     return CompactReport(tag, seq, rcp & 0x7F, lo | hi << 32, i, q)
 
 
+def decode_extended(payload: bytes) -> CompactReport:
+    """Decode a 14-byte extended compact report (16-bit tag address); raises :class:`FrameError`."""
+    if len(payload) != EXTENDED_REPORT_B or payload[0] != REPORT_TYPE:
+        raise FrameError(f"not an extended report ({len(payload)} B, type {payload[:1].hex() or '-'})",
+                         payload)
+    _, tag, seq, rcp, lo, hi, i, q = _EXTENDED.unpack(payload)
+    return CompactReport(tag, seq, rcp & 0x7F, lo | hi << 32, i, q)
+
+
 def decode_full(payload: bytes, diag_tag: int = DIAG_TAG_DEFAULT) -> FullReport:
     """Decode a 183-byte full diagnostic report (tag address ``diag_tag``); raises :class:`FrameError`."""
     if len(payload) != FULL_REPORT_B or payload[0] != REPORT_TYPE:
@@ -307,17 +327,22 @@ def decode_full(payload: bytes, diag_tag: int = DIAG_TAG_DEFAULT) -> FullReport:
 
 
 def decode_report(payload: bytes, diag_tag: int = DIAG_TAG_DEFAULT) -> CompactReport | FullReport:
-    """Either report, told apart by length; raises :class:`FrameError` for anything else."""
+    """Any report, told apart by length; raises :class:`FrameError` for anything else."""
     n = len(payload)
     if n == COMPACT_REPORT_B:
         if payload[0] == REPORT_TYPE:  # the full-rate path, inlined
             _, tag, seq, rcp, lo, hi, i, q = _unpack_compact(payload)
             return CompactReport(tag, seq, rcp & 0x7F, lo | hi << 32, i, q)
         return decode_compact(payload)
+    if n == EXTENDED_REPORT_B:
+        if payload[0] == REPORT_TYPE:
+            _, tag, seq, rcp, lo, hi, i, q = _unpack_extended(payload)
+            return CompactReport(tag, seq, rcp & 0x7F, lo | hi << 32, i, q)
+        return decode_extended(payload)
     if n == FULL_REPORT_B:
         return decode_full(payload, diag_tag)
-    raise FrameError(f"receiver report of {n} B: expected {COMPACT_REPORT_B} (compact) or "
-                     f"{FULL_REPORT_B} (full diagnostic)", payload)
+    raise FrameError(f"receiver report of {n} B: expected {COMPACT_REPORT_B} (compact), "
+                     f"{EXTENDED_REPORT_B} (extended) or {FULL_REPORT_B} (full diagnostic)", payload)
 
 
 class StampUnwrapper:

@@ -9,7 +9,8 @@ A frame on the wire (byte offsets before stuffing)::
                          |<----------------- body: stuffed --------------------------->|
 
     ID/ctrl  bit 7 set: transport frame, a sequence byte follows; bits 5..0: application id.
-             0xFF is the transport ACK, 0xFE the transport RESET; 0xAA is never used.
+             0xFF is the transport ACK, 0xFE the transport RESET; 0xAA (transport id 42) is
+             told from junk before a header by its CRC.
     CRC-32   zlib polynomial (0xEDB88320 reflected), over ID/ctrl, [seq], length and payload,
              sent most significant byte first.
     Stuffing after any two consecutive 0xAA inside the body the sender inserts 0x55, which the
@@ -38,10 +39,11 @@ ID_MASK = 0x3F
 ACK_ID = 0xFF
 RESET_ID = 0xFE
 
-RESERVED_ID = 0xAA
-"""Not sent by xrloc (it would be transport id 0x2A): since no ID/control byte is 0xAA, a run of
-more than three 0xAA is junk followed by a header, and a frame cut off after an 0xAA (a receiver
-reset mid-frame) cannot swallow the header of the next one."""
+AA_ID = 0xAA
+"""ID/control 0xAA is transport id 42, which the reference sends like any other. After a header it
+makes a run of four (five, with seq 0xAA) 0xAA, which junk before a header can make too: the
+decoder takes the run as this ID only when that frame's CRC checks, so a frame cut off after an 0xAA
+(a receiver reset mid-frame) still cannot swallow the header of the next one."""
 
 MAX_PAYLOAD_B = 255
 """The length byte is 8 bits; a smaller limit can be given to the decoder to reject junk early."""
@@ -127,8 +129,6 @@ def encode_frame(min_id: int, payload: bytes = b"", seq: int | None = None) -> b
     """
     if not 0 <= min_id <= 0xFF:
         raise ValueError(f"min_id must be 0..255, got {min_id}")
-    if min_id == RESERVED_ID:
-        raise ValueError("min_id 0xAA is reserved: receivers read 0xAA after a header as junk")
     payload = bytes(payload)
     if len(payload) > MAX_PAYLOAD_B:
         raise ValueError(f"MIN payload is at most {MAX_PAYLOAD_B} bytes, got {len(payload)}")
@@ -195,11 +195,43 @@ class MinDecoder:
             st.bytes_skipped += h - pos
             s = h + 3
             if s < n and buf[s] == HEADER_BYTE:
-                # a run of more than three 0xAA: the last three are the header (see RESERVED_ID)
-                while s < n and buf[s] == HEADER_BYTE:
-                    s += 1
-                st.bytes_skipped += s - 3 - h
-                h = s - 3
+                # A run of more than three 0xAA: either ID/control 0xAA (transport id 42: one or, with
+                # seq 0xAA, two 0xAA after the header, the pair then stuffed) or junk before a header.
+                # The first reading stands only if its CRC checks; otherwise the last three are the header.
+                e = s
+                while e < n and buf[e] == HEADER_BYTE:
+                    e += 1
+                if e >= n:
+                    keep = max(h, n - 5)  # the run may go on, or be an 0xAA frame: hold its end
+                    st.bytes_skipped += keep - h
+                    h = keep
+                    break
+                # the body can begin with 0xAA 0xAA (then a stuff byte follows) or with one 0xAA
+                cands = ([e - 2] if e - s >= 2 and buf[e] == STUFF_BYTE else []) + [e - 1]
+                status = _BAD
+                for c in cands:
+                    status, frame, end = _parse_at(buf, c, max_len)
+                    if status != _BAD:
+                        break
+                if status == _NEED:
+                    # complete the other reading if it is a whole valid frame already; else wait
+                    other, frame, end = _parse_at(buf, e, max_len)
+                    if other == _OK:
+                        st.bytes_skipped += e - 3 - h
+                        self._deliver(out, frame.min_id, frame.payload, frame.seq)
+                        pos = end
+                        continue
+                    st.bytes_skipped += c - 3 - h
+                    h = c - 3
+                    break
+                if status == _OK:
+                    st.bytes_skipped += c - 3 - h
+                    self._deliver(out, frame.min_id, frame.payload, frame.seq)
+                    pos = end
+                    continue
+                st.bytes_skipped += e - 3 - h
+                h = e - 3
+                s = e
             if s + 2 > n:
                 break
             idc = buf[s]
@@ -324,6 +356,54 @@ class MinDecoder:
         hl = 2 if raw[0] & 0x80 else 1
         self._deliver(out, raw[0], raw[hl + 1:-4], raw[1] if hl == 2 else None)
         return i + 1
+
+
+_OK, _NEED, _BAD = range(3)
+
+
+def _parse_at(buf: bytes, s: int, max_len: int) -> tuple[int, MinFrame | None, int]:
+    """Unstuff and check one frame whose body starts at ``s``, changing nothing: ``(_OK, frame, index
+    after its EOF)``, ``(_NEED, None, 0)`` when ``buf`` ends first, ``(_BAD, None, 0)`` otherwise."""
+    n = len(buf)
+    body = bytearray()
+    need = -1
+    run = 0
+    i = s
+    while True:
+        if i >= n:
+            return _NEED, None, 0
+        b = buf[i]
+        i += 1
+        if run == 2:
+            run = 0
+            if b == STUFF_BYTE:
+                continue
+            return _BAD, None, 0
+        run = run + 1 if b == HEADER_BYTE else 0
+        body.append(b)
+        if need < 0:
+            hl = 2 if body[0] & 0x80 else 1
+            if len(body) == hl + 1:
+                if body[hl] > max_len:
+                    return _BAD, None, 0
+                need = hl + 1 + body[hl] + 4
+        elif len(body) == need:
+            break
+    if run == 2:
+        if i >= n:
+            return _NEED, None, 0
+        if buf[i] != STUFF_BYTE:
+            return _BAD, None, 0
+        i += 1
+    if i >= n:
+        return _NEED, None, 0
+    if buf[i] != EOF_BYTE:
+        return _BAD, None, 0
+    raw = bytes(body)
+    if zlib.crc32(raw[:-4]) != int.from_bytes(raw[-4:], "big"):
+        return _BAD, None, 0
+    hl = 2 if raw[0] & 0x80 else 1
+    return _OK, MinFrame(raw[0], raw[hl + 1:-4], raw[1] if hl == 2 else None), i + 1
 
 
 def _before_aa_run(buf: bytes, s: int, i: int) -> int:

@@ -159,6 +159,9 @@ class Transport:
         self.resync_after = resync_after
         self.keepalive_s = keepalive_s if stash else None
         self.stats = TransportStats()
+        self.dropped: str | None = None
+        """Why the last frame given to :meth:`received` was dropped (``"duplicate"``,
+        ``"out_of_window"``), else ``None``."""
         self._reset_state(0.0)
 
     # -- state ----------------------------------------------------------------------------------
@@ -213,6 +216,7 @@ class Transport:
         Works for every frame a :class:`~xrloc_core.wire.min.MinDecoder` yields: plain frames come
         straight back, ACK and RESET frames are consumed, transport frames come back in order."""
         self._last_heard = now
+        self.dropped = None
         idc = frame.min_id
         if not idc & TRANSPORT_BIT:
             self.stats.plain += 1
@@ -268,9 +272,11 @@ class Transport:
         if 0 < behind <= self.rx_window:
             # Already delivered: our ACK was lost and the peer resent it. Tell it at once.
             st.duplicates += 1
+            self.dropped = "duplicate"
             self._stale_run = 0
             return [], ([self._ack(now)] if self.stash else [])
         st.out_of_window += 1
+        self.dropped = "out_of_window"
         self._stale_run += 1
         if (self.stash and self._stale_run >= self.resync_after
                 and now - self._last_resync >= RESYNC_HOLDOFF_S):
