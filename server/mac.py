@@ -48,8 +48,8 @@ from xrloc_core.schedule import (
     SlotEvent,
     SlotMonitor,
 )
+from xrloc_core.wire.mac import SHORT_ID_MAX_COMPACT as SHORT_ID_MAX  # the 13-byte report's 8-bit address
 from xrloc_core.wire.mac import (
-    SHORT_ID_MAX,
     SHORT_ID_MIN,
     JoinRequest,
     Leave,

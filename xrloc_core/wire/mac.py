@@ -7,10 +7,17 @@ hop, and any LoRa node on the channel passes it; 16 bits are enough on top of it
 bits, 1 - 2^-16 of the rest) and cost two bytes where every byte is air time (about one LoRa symbol
 per half byte at SF7). Multi-byte fields are big endian (network order; EUI-64s are written that way).
 
-Short ids are 8 bits (1..254) because the UWB compact report carries an 8-bit tag address: the short
-id *is* that address. 0 means "not assigned" and 255 addresses all tags. A superframe is
-:data:`SLOTS_PER_SUPERFRAME` slots of :data:`SLOT_US`; superframes are numbered from the gateway's
-start. Byte layouts: docs/protocols.md.
+Short ids are 16 bits (version 2): the short id *is* the tag address the UWB reports carry, 16 bits
+in the extended compact report (14 B), its low byte in the 13-byte one. 1..65534 are assignable,
+0 means "not assigned" and 65535 addresses all tags. Receivers that send only 13-byte reports can
+tell apart ids 1..254 (:data:`SHORT_ID_MAX_COMPACT`), so a MAC serving them hands out no others.
+A superframe is :data:`SLOTS_PER_SUPERFRAME` slots of :data:`SLOT_US`; superframes are numbered from
+the gateway's start.
+
+Onboarding many tags quickly (docs/mac.md) uses two variable-length messages: JOIN_SLOTS opens a
+round of join slots right after itself (tags the receivers already hear, by their factory address,
+get a slot each; others contend for the open ones) and JOIN_ACCEPT answers up to 15 joins in one
+packet, carrying the time as a sync does. Byte layouts: docs/protocols.md.
 """
 
 from __future__ import annotations
@@ -24,14 +31,24 @@ from typing import ClassVar, Union
 
 from ..errors import FrameError
 
-MAC_VERSION = 1
+MAC_VERSION = 2
+"""Version 2: 16-bit short ids, JOIN_ACCEPT and JOIN_SLOTS (version 1 had 8-bit ids)."""
 SLOT_US = 1000
 """TDMA slot: 1 ms, the paper's MAC (a 0.17 ms blink plus guard time for clock drift)."""
 SLOTS_PER_SUPERFRAME = 1000
 """1000 slots: a 1 s superframe, 1000 location updates per second in total."""
 SHORT_ID_UNASSIGNED = 0
-SHORT_ID_BROADCAST = 0xFF
-SHORT_ID_MIN, SHORT_ID_MAX = 1, 254
+SHORT_ID_BROADCAST = 0xFFFF
+SHORT_ID_MIN, SHORT_ID_MAX = 1, 0xFFFE
+SHORT_ID_MAX_COMPACT = 254
+"""Largest short id a 13-byte compact report (8-bit tag address, 255 unused) can carry."""
+ACCEPT_MAX = 15
+"""JOIN_ACCEPT entries at most: 25 + 14 x 15 = 235 B, within the gateway's 245-byte TX_AT packet."""
+POLL_MAX = 100
+"""JOIN_SLOTS polled addresses at most: 19 + 2 x 100 = 219 B, within the 245-byte TX_AT packet."""
+JOIN_SLOTS_FLAG_8BIT = 0x01
+"""JOIN_SLOTS flag: polled addresses are 8-bit (a tag matches on its address's low byte), for
+receivers that report only 13-byte compact reports."""
 RATE_STEPS_PER_HZ = 10
 """JOIN_REQUEST rate resolution: 0.1 Hz, up to 6553.5 Hz in a u16."""
 
@@ -108,7 +125,7 @@ class SlotAssignment(_Mac):
     """Gateway -> tag ``eui``: its short id and slots ``offset + k * period`` from superframe ``epoch``."""
 
     TYPE: ClassVar[int] = 0x02
-    _FMT: ClassVar[struct.Struct] = struct.Struct(">QBHHI")
+    _FMT: ClassVar[struct.Struct] = struct.Struct(">QHHHI")
     eui: int
     short_id: int
     slot_offset: int
@@ -152,7 +169,7 @@ class Reslot(_Mac):
     """Gateway -> tag ``short_id``: move to ``offset + k * period`` from superframe ``effective``."""
 
     TYPE: ClassVar[int] = 0x04
-    _FMT: ClassVar[struct.Struct] = struct.Struct(">BHHI")
+    _FMT: ClassVar[struct.Struct] = struct.Struct(">HHHI")
     short_id: int
     slot_offset: int
     period_slots: int
@@ -169,10 +186,10 @@ class Reslot(_Mac):
 
 @dataclass(frozen=True, slots=True)
 class Leave(_Mac):
-    """Either way: ``short_id`` leaves (tag request) or is removed (gateway); 255 = all tags."""
+    """Either way: ``short_id`` leaves (tag request) or is removed (gateway); 65535 = all tags."""
 
     TYPE: ClassVar[int] = 0x05
-    _FMT: ClassVar[struct.Struct] = struct.Struct(">BB")
+    _FMT: ClassVar[struct.Struct] = struct.Struct(">HB")
     short_id: int
     reason: int = LeaveReason.TAG_REQUEST
 
@@ -184,8 +201,139 @@ class Leave(_Mac):
         return self.short_id, self.reason
 
 
-MacMessage = Union[JoinRequest, SlotAssignment, TimeSync, Reslot, Leave]
-_TYPES = {c.TYPE: c for c in (JoinRequest, SlotAssignment, TimeSync, Reslot, Leave)}
+@dataclass(frozen=True, slots=True)
+class AcceptEntry:
+    """One tag's assignment inside a :class:`JoinAccept`."""
+
+    eui: int
+    short_id: int
+    slot_offset: int
+    period_slots: int
+
+
+_ENTRY = struct.Struct(">QHHH")
+_ACCEPT_HEAD = struct.Struct(">QIHHI")
+_SLOTS_HEAD = struct.Struct(">QIBBB")
+
+
+@dataclass(frozen=True, slots=True)
+class JoinAccept(_Mac):
+    """Gateway -> tags: up to :data:`ACCEPT_MAX` assignments from superframe ``epoch``, and the time.
+
+    The time fields are those of :class:`TimeSync` (gateway time at the start of this packet's
+    transmission, its superframe, the slot layout): a tag can blink in its slot as soon as it has
+    heard its entry, without waiting for a separate sync.
+    """
+
+    TYPE: ClassVar[int] = 0x06
+    gateway_time_us: int
+    superframe: int
+    epoch: int
+    entries: tuple[AcceptEntry, ...]
+    slot_us: int = SLOT_US
+    slots_per_superframe: int = SLOTS_PER_SUPERFRAME
+
+    def _check(self) -> None:
+        _range("gateway_time_us", self.gateway_time_us, 0, (1 << 64) - 1)
+        _range("superframe", self.superframe, 0, 0xFFFFFFFF)
+        _range("epoch", self.epoch, 0, 0xFFFFFFFF)
+        _range("slot_us", self.slot_us, 1, 0xFFFF)
+        _range("slots_per_superframe", self.slots_per_superframe, 1, 0xFFFF)
+        if not 1 <= len(self.entries) <= ACCEPT_MAX:
+            raise ValueError(f"JOIN_ACCEPT carries 1..{ACCEPT_MAX} entries, got {len(self.entries)}")
+        for e in self.entries:
+            _range("eui", e.eui, 0, (1 << 64) - 1)
+            _short("short_id", e.short_id)
+            _slots(e.slot_offset, e.period_slots)
+
+    def _fields(self) -> tuple[int, ...]:  # pragma: no cover - encode is overridden
+        raise NotImplementedError
+
+    def encode(self) -> bytes:
+        self._check()
+        body = _HEAD.pack(MAC_VERSION, self.TYPE) + _ACCEPT_HEAD.pack(
+            self.gateway_time_us, self.superframe, self.slot_us, self.slots_per_superframe, self.epoch)
+        body += b"".join(_ENTRY.pack(e.eui, e.short_id, e.slot_offset, e.period_slots) for e in self.entries)
+        return body + binascii.crc_hqx(body, 0xFFFF).to_bytes(2, "big")
+
+    @classmethod
+    def _decode(cls, body: bytes) -> "JoinAccept":
+        n, rest = divmod(len(body) - _ACCEPT_HEAD.size, _ENTRY.size)
+        if len(body) < _ACCEPT_HEAD.size + _ENTRY.size or rest:
+            raise ValueError(f"body is {len(body)} B, expected {_ACCEPT_HEAD.size} + 14 per entry")
+        t, sf, slot_us, slots, epoch = _ACCEPT_HEAD.unpack_from(body)
+        entries = tuple(AcceptEntry(*_ENTRY.unpack_from(body, _ACCEPT_HEAD.size + i * _ENTRY.size))
+                        for i in range(n))
+        return cls(t, sf, epoch, entries, slot_us, slots)
+
+    def entry_for(self, eui: int) -> AcceptEntry | None:
+        return next((e for e in self.entries if e.eui == eui), None)
+
+
+@dataclass(frozen=True, slots=True)
+class JoinSlots(_Mac):
+    """Gateway -> all: a round of join slots of ``slot_ms`` each begins 1 ms after this packet ends.
+
+    Slot ``i < len(polled)`` belongs to the unjoined tag whose factory address is ``polled[i]`` (its
+    low byte, with :data:`JOIN_SLOTS_FLAG_8BIT`): the receivers already hear it blinking. The
+    ``open_slots`` slots after them are for any other unjoined tag, one picked at random. The time
+    fields are those of :class:`TimeSync`.
+    """
+
+    TYPE: ClassVar[int] = 0x07
+    gateway_time_us: int
+    superframe: int
+    slot_ms: int
+    open_slots: int
+    polled: tuple[int, ...] = ()
+    flags: int = 0
+
+    def _check(self) -> None:
+        _range("gateway_time_us", self.gateway_time_us, 0, (1 << 64) - 1)
+        _range("superframe", self.superframe, 0, 0xFFFFFFFF)
+        _range("slot_ms", self.slot_ms, 1, 255)
+        _range("open_slots", self.open_slots, 0, 255)
+        _range("flags", self.flags, 0, 255)
+        if len(self.polled) > POLL_MAX:
+            raise ValueError(f"JOIN_SLOTS polls at most {POLL_MAX} addresses, got {len(self.polled)}")
+        if not self.polled and not self.open_slots:
+            raise ValueError("JOIN_SLOTS needs polled addresses or open slots")
+        for a in self.polled:
+            _range("polled address", a, 0, 0xFFFF)
+
+    def _fields(self) -> tuple[int, ...]:  # pragma: no cover - encode is overridden
+        raise NotImplementedError
+
+    def encode(self) -> bytes:
+        self._check()
+        body = _HEAD.pack(MAC_VERSION, self.TYPE) + _SLOTS_HEAD.pack(
+            self.gateway_time_us, self.superframe, self.slot_ms, self.open_slots, self.flags)
+        body += b"".join(a.to_bytes(2, "big") for a in self.polled)
+        return body + binascii.crc_hqx(body, 0xFFFF).to_bytes(2, "big")
+
+    @classmethod
+    def _decode(cls, body: bytes) -> "JoinSlots":
+        if len(body) < _SLOTS_HEAD.size or (len(body) - _SLOTS_HEAD.size) % 2:
+            raise ValueError(f"body is {len(body)} B, expected {_SLOTS_HEAD.size} + 2 per polled address")
+        t, sf, slot_ms, open_slots, flags = _SLOTS_HEAD.unpack_from(body)
+        polled = tuple(int.from_bytes(body[i:i + 2], "big") for i in range(_SLOTS_HEAD.size, len(body), 2))
+        return cls(t, sf, slot_ms, open_slots, polled, flags)
+
+    @property
+    def slots(self) -> int:
+        return len(self.polled) + self.open_slots
+
+    def slot_for(self, address: int) -> int | None:
+        """The polled slot of a tag with this factory address, or ``None``."""
+        a = address & 0xFF if self.flags & JOIN_SLOTS_FLAG_8BIT else address & 0xFFFF
+        try:
+            return self.polled.index(a)
+        except ValueError:
+            return None
+
+
+MacMessage = Union[JoinRequest, SlotAssignment, TimeSync, Reslot, Leave, JoinAccept, JoinSlots]
+_TYPES = {c.TYPE: c for c in (JoinRequest, SlotAssignment, TimeSync, Reslot, Leave, JoinAccept, JoinSlots)}
 
 
 def decode_mac(packet: bytes) -> MacMessage:
@@ -202,11 +350,14 @@ def decode_mac(packet: bytes) -> MacMessage:
     if cls is None:
         raise FrameError(f"unknown MAC message type 0x{kind:02X}", packet)
     body = packet[2:-2]
-    if len(body) != cls._FMT.size:
-        raise FrameError(f"MAC {cls.__name__} body is {len(body)} B, expected {cls._FMT.size}", packet)
-    v = cls._FMT.unpack(body)
-    msg = cls(v[0], v[1] / RATE_STEPS_PER_HZ, v[2]) if cls is JoinRequest else cls(*v)
     try:
+        if cls in (JoinAccept, JoinSlots):
+            msg = cls._decode(body)
+        else:
+            if len(body) != cls._FMT.size:
+                raise ValueError(f"body is {len(body)} B, expected {cls._FMT.size}")
+            v = cls._FMT.unpack(body)
+            msg = cls(v[0], v[1] / RATE_STEPS_PER_HZ, v[2]) if cls is JoinRequest else cls(*v)
         msg._check()
     except ValueError as exc:
         raise FrameError(f"MAC {cls.__name__}: {exc}", packet) from None
