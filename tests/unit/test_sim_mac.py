@@ -133,7 +133,8 @@ def _joins(cfg, seed, duration_s, busy_gateway=False):
 
 
 def test_the_gateway_hears_nothing_while_it_transmits():
-    cfg = RoomConfig(SETUP, _tags(3, seed=1), mac=True, reports=False)
+    # without back-off (unanswered requests repeat every 2 s on average): the channel model alone
+    cfg = RoomConfig(SETUP, _tags(3, seed=1), mac=True, reports=False, join_backoff_max_s=2.0)
     quiet, c_quiet = _joins(cfg, 2, 40.0)
     busy, c_busy = _joins(cfg, 2, 40.0, busy_gateway=True)
     assert c_quiet.uplinks_sent > 40 and quiet > 0.7 * c_quiet.uplinks_sent  # ALOHA at G = 0.07: 87 %
@@ -142,12 +143,14 @@ def test_the_gateway_hears_nothing_while_it_transmits():
 
 
 def test_lora_loss_and_uplink_collisions_are_counted():
-    lossy = RoomConfig(SETUP, _tags(2, seed=1), mac=True, reports=False, lora_loss_prob=1.0)
+    lossy = RoomConfig(SETUP, _tags(2, seed=1), mac=True, reports=False, lora_loss_prob=1.0,
+                       join_backoff_max_s=2.0)
     heard, c = _joins(lossy, 3, 10.0)
     assert heard == 0 and c.uplinks_sent > 5
     # Joins at random intervals are pure ALOHA: success exp(-2 G) at offered load G.
     for seed in (3, 4):
-        crowded = RoomConfig(SETUP, _tags(10, seed=seed), mac=True, reports=False, join_interval_s=1.0)
+        crowded = RoomConfig(SETUP, _tags(10, seed=seed), mac=True, reports=False, join_interval_s=1.0,
+                             join_backoff_max_s=1.0)
         heard, c = _joins(crowded, seed, 30.0)
         g = c.uplinks_sent * crowded.lora_airtime(16) / 30.0
         assert 0.3 < g < 0.6
@@ -189,7 +192,7 @@ def test_a_released_tag_rejoins_and_gets_its_slot_back():
             ctl.step(outs)
     assert any(b.slot is None for b in after)          # unscheduled while released
     assert sim.counters.uplinks_sent > sent            # asked to join again
-    assert after[-1].slot is not None and after[-1].address == 1
+    assert after[-1].slot is not None and after[-1].address == 0x44  # it keeps its factory address
 
 
 @pytest.mark.parametrize("capture_db", [None, 6.0])

@@ -22,6 +22,7 @@ LoRa packet is also lost with probability ``lora_loss_prob`` on each link.
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import itertools
 import math
@@ -35,9 +36,9 @@ from ..model import HardwareBias, wrap_pi
 from ..wire.airtime import BLINK_FRAME_B, lora_airtime_s, uwb_frame_s
 from .channel import RX_LEVEL_1M_DBM, ChannelModel, Observation, observe
 from .clock import TAG_DRIFT_PPM_PER_SQRT_S, TAG_PPM_MAX, Crystal, tag_crystal
-from .messages import JoinRequest, Message, TimeSync, default_size
+from .messages import JoinAccept, JoinRequest, JoinSlots, Message, TimeSync, default_size
 from .receiver import RawReport, reports
-from .tag import JOIN_INTERVAL_S, SYNC_TIMEOUT_S, SimTag, TagSpec
+from .tag import JOIN_BACKOFF_MAX_S, JOIN_INTERVAL_S, SYNC_TIMEOUT_S, SimTag, TagSpec
 
 BLINK_AIRTIME_S = uwb_frame_s(BLINK_FRAME_B, data_rate_bps=6_800_000, preamble=128, prf_mhz=64)
 """The paper's radio settings: a 12-byte blink at 6.8 Mb/s, 128-symbol preamble, 64 MHz PRF (0.17 ms)."""
@@ -90,6 +91,8 @@ class RoomConfig:
     sizer: Callable[[Message], int] = default_size
     sync_timeout_s: float = SYNC_TIMEOUT_S
     join_interval_s: float = JOIN_INTERVAL_S
+    join_backoff_max_s: float = JOIN_BACKOFF_MAX_S
+    address_bits: int = 8
     usb_latency_s: tuple[float, float] = USB_LATENCY_S
     reports: bool = True
     full_reports: bool = False
@@ -97,8 +100,12 @@ class RoomConfig:
     def __post_init__(self) -> None:
         if not self.tags:
             raise ValueError("a room needs at least one tag")
-        if len({t.address for t in self.tags}) != len(self.tags):
-            raise ValueError("tag EUIs must differ in their low byte (the receivers report only that byte)")
+        if self.address_bits not in (8, 16):
+            raise ValueError("address_bits must be 8 (13-byte reports) or 16 (extended reports)")
+        mask = (1 << self.address_bits) - 1
+        if len({t.eui & mask for t in self.tags}) != len(self.tags):
+            what = "low byte" if self.address_bits == 8 else "low 16 bits"
+            raise ValueError(f"tag EUIs must differ in their {what} (the receivers report only that)")
         if self.bias is not None and self.bias.n != self.setup.array.n:
             raise ValueError(f"bias has {self.bias.n} receivers, the array {self.setup.array.n}")
         if not 0 < self.blink_airtime_s < 1e-2:
@@ -189,7 +196,7 @@ class _Uplink:
 
 
 # Event kinds; events at equal times run in the order they were scheduled.
-_BLINK, _JOIN, _GW_TX, _DOWNLINK_END, _UPLINK_END, _BLINK_END = range(6)
+_BLINK, _JOIN, _GW_TX, _DOWNLINK_END, _UPLINK_END, _BLINK_END, _JOIN_SLOT = range(7)
 
 
 @dataclass
@@ -226,7 +233,9 @@ class RoomSimulation:
                 clock = Crystal(spec.ppm, drift_ppm_per_sqrt_s=config.tag_drift_ppm_per_sqrt_s,
                                 offset_s=clock.offset_s, rng=np.random.default_rng(rng.integers(1 << 63)))
             self.tags.append(SimTag(spec, clock, rng, mac=config.mac, blink_airtime_s=config.blink_airtime_s,
-                                    sync_timeout_s=config.sync_timeout_s, join_interval_s=config.join_interval_s))
+                                    sync_timeout_s=config.sync_timeout_s, join_interval_s=config.join_interval_s,
+                                    join_backoff_max_s=config.join_backoff_max_s,
+                                    address_bits=config.address_bits))
         self.lora_airtime = config.lora_airtime   # replaced when the host changes the LoRa settings
         self.counters = Counters()
         self._events: list[tuple[float, int, int, object]] = []
@@ -288,6 +297,10 @@ class RoomSimulation:
         self._push(start, _GW_TX, (message, size))
         return "sent", start
 
+    def gateway_busy_until(self) -> float:
+        """True time at which the gateway's queued and ongoing downlinks end (``now`` or earlier: idle)."""
+        return max((e for _, e in self._gw_booked), default=-math.inf)
+
     @property
     def pending_outputs(self) -> int:
         return len(self._outputs)
@@ -317,6 +330,8 @@ class RoomSimulation:
             self._downlink_end(*arg)
         elif kind == _UPLINK_END:
             self._uplink_end(arg)
+        elif kind == _JOIN_SLOT:
+            self._join_slot(arg)
 
     def _blink(self, i: int, generation: int, slot: int | None) -> None:
         tag = self.tags[i]
@@ -390,8 +405,18 @@ class RoomSimulation:
         if nxt is None:
             return
         self._push(nxt, _JOIN, i)
-        if not tag.wants_join(self.now):
+        if not tag.asks_unsolicited(self.now):
             return
+        tag.unanswered += 1
+        self._send_join(i)
+
+    def _join_slot(self, i: int) -> None:
+        """A join request in the slot a join round gave the tag."""
+        if self.tags[i].wants_join(self.now):
+            self._send_join(i)
+
+    def _send_join(self, i: int) -> None:
+        tag = self.tags[i]
         msg = JoinRequest(tag.spec.eui, tag.spec.rate_hz)
         size = self.config.sizer(msg)
         air = self.lora_airtime(size)
@@ -423,8 +448,8 @@ class RoomSimulation:
     def _gw_tx_start(self, message: Message, size: int) -> None:
         air = self.lora_airtime(size)
         started = self.gateway_time()
-        if isinstance(message, TimeSync) and message.gateway_time_s is None:
-            message = TimeSync(started)
+        if isinstance(message, (TimeSync, JoinAccept, JoinSlots)) and message.gateway_time_s is None:
+            message = dataclasses.replace(message, gateway_time_s=started)
         self._gw_tx.append((self.now, self.now + air))
         self.counters.downlinks_sent += 1
         self._push(self.now + air, _DOWNLINK_END, (message, air, started))
@@ -439,4 +464,7 @@ class RoomSimulation:
             changed = [tag.message_received(m, self.now, air) for m in parts]
             if any(changed):
                 self._schedule_blink(i, self.now)
+            if tag.solicited is not None:
+                self._push(max(tag.solicited, self.now), _JOIN_SLOT, i)
+                tag.solicited = None
         self._emit(self.now, TxDoneOutput(self.now, message, self.gateway_time(), started))

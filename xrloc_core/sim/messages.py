@@ -48,8 +48,8 @@ class SlotAssign:
             raise ValueError(f"offset_slots must be in 0..period_slots-1, got {self.offset_slots}")
         if self.epoch < 0:
             raise ValueError(f"epoch must be >= 0, got {self.epoch}")
-        if self.short_id is not None and not 0 <= self.short_id <= 0xFF:
-            raise ValueError(f"short_id must be a byte, got {self.short_id}")
+        if self.short_id is not None and not 0 <= self.short_id <= 0xFFFF:
+            raise ValueError(f"short_id must be 16 bits, got {self.short_id}")
 
 
 @dataclass(frozen=True)
@@ -70,7 +70,34 @@ class Release:
     eui: int
 
 
-Message = JoinRequest | SlotAssign | TimeSync | Release
+@dataclass(frozen=True)
+class JoinAccept:
+    """Downlink broadcast: assignments for several tags at once, and the time (as :class:`TimeSync`;
+    ``None``: stamped by the gateway when it goes on air)."""
+
+    assignments: tuple[SlotAssign, ...]
+    gateway_time_s: float | None = None
+
+
+@dataclass(frozen=True)
+class JoinSlots:
+    """Downlink broadcast: a join round. ``slot_s``-long join slots start 1 ms after the packet ends;
+    slot ``i < len(polled)`` is for the unjoined tag whose factory address (its low ``address_bits``
+    bits of EUI) is ``polled[i]``; ``open_slots`` follow for anyone else. Carries the time like a sync."""
+
+    polled: tuple[int, ...]
+    open_slots: int
+    slot_s: float
+    address_bits: int = 16
+    gateway_time_s: float | None = None
+
+    def slot_for(self, address: int) -> int | None:
+        """The polled slot of the tag with this factory address, or ``None``."""
+        a = address & ((1 << self.address_bits) - 1)
+        return self.polled.index(a) if a in self.polled else None
+
+
+Message = JoinRequest | SlotAssign | TimeSync | Release | JoinAccept | JoinSlots
 
 DEFAULT_SIZE_BYTES = {
     JoinRequest: len(wire_mac.JoinRequest(1, 1.0, 0).encode()),
@@ -81,6 +108,14 @@ DEFAULT_SIZE_BYTES = {
 """LoRa payload sizes (bytes) of the air messages, as :mod:`xrloc_core.wire.mac` encodes them."""
 
 
+_ACCEPT_HEAD_B = len(wire_mac.JoinAccept(0, 0, 0, (wire_mac.AcceptEntry(1, 1, 0, 1),)).encode()) - 14
+_SLOTS_HEAD_B = len(wire_mac.JoinSlots(0, 0, 1, 1).encode())
+
+
 def default_size(message: Message) -> int:
     """Payload length (bytes) of ``message`` on the LoRa air."""
+    if isinstance(message, JoinAccept):
+        return _ACCEPT_HEAD_B + 14 * len(message.assignments)
+    if isinstance(message, JoinSlots):
+        return _SLOTS_HEAD_B + 2 * len(message.polled)
     return DEFAULT_SIZE_BYTES[type(message)]

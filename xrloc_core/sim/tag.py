@@ -5,8 +5,11 @@ Without a slot (MAC off, or no controller has answered yet) a tag blinks *unsche
 clocks differ by a few ppm slide past each other slowly and collide in long bursts, which is what
 the paper measured (10 tags at 100 Hz: 76 % mean success, 56-87 % per tag).
 
-With the MAC on, the tag sends join requests over LoRa until it is assigned a slot (and again if it
-loses it, or hears no sync for ``sync_timeout_s``), then listens for time syncs. Each sync gives a pair (own clock L_k, gateway clock G_k); the tag maps its clock to the
+With the MAC on, the tag joins over LoRa: in its slot of a join round (JOIN_SLOTS) when the gateway
+polls its factory address, or in an open slot of a round that polled everyone else; without rounds
+it asks unsolicited, at random intervals that double after each unanswered request (binary
+exponential back-off, from ``join_interval_s`` up to ``join_backoff_max_s``). It asks again when it
+loses its slot or hears no sync for ``sync_timeout_s``. Then it listens for time syncs. Each sync gives a pair (own clock L_k, gateway clock G_k); the tag maps its clock to the
 gateway's by ``G = G_k + b (L - L_k)`` with the rate ``b`` estimated from successive syncs, so a tag and
 a gateway that are 20 ppm apart still agree within microseconds after 100 s. Without a sync for
 ``sync_timeout_s`` the tag gives up its slot timing and blinks unscheduled again.
@@ -20,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .clock import Crystal
-from .messages import SLOT_S, SLOTS_PER_SUPERFRAME, Release, SlotAssign, TimeSync
+from .messages import SLOT_S, SLOTS_PER_SUPERFRAME, JoinAccept, JoinSlots, Release, SlotAssign, TimeSync
 from .trajectory import Path
 
 SYNC_TIMEOUT_S = 350.0
@@ -30,7 +33,24 @@ RATE_BASELINE_MAX_S = 1000.0
 """Older sync pairs are not used for the rate estimate: crystal wander makes them misleading."""
 
 JOIN_INTERVAL_S = 2.0
-"""Mean gap between join requests; randomised +-50 % so that tags switched on together spread out."""
+"""Mean gap before the first unsolicited join request; randomised +-50 % so that tags switched on
+together spread out. It doubles after each unanswered request, up to :data:`JOIN_BACKOFF_MAX_S`."""
+
+JOIN_BACKOFF_MAX_S = 32.0
+"""Longest mean gap between unsolicited requests: 1000 tags asking every 32 s load the channel with
+G = 1000 x 51.5 ms / 32 s = 1.6 (mostly collisions) - unsolicited joins are the fallback for tags the
+receivers do not hear; join rounds serve the rest."""
+
+ROUND_HOLD_S = 30.0
+"""A tag that heard a join round keeps quiet (no unsolicited request) this long: rounds are running
+and the gateway will poll it or offer open slots; unsolicited requests would only collide with them."""
+
+UNSCHEDULED_DITHER = 0.1
+"""A MAC tag without a slot blinks every period x (1 +- 10 %, uniform): the same mean rate, but its
+blink moves by up to a tenth of a period each time, never stuck in another tag's slot."""
+
+JOIN_GAP_S = 0.001
+"""A join round's first slot starts this long after the JOIN_SLOTS packet ends (radio turnaround)."""
 
 RATE_BASELINE_MIN_S = 2.0
 """Shortest sync pair used for a rate estimate: 2 us of jitter over 2 s is a 1.4 ppm error at worst."""
@@ -68,7 +88,8 @@ class SimTag:
 
     def __init__(self, spec: TagSpec, clock: Crystal, rng: np.random.Generator, *, mac: bool,
                  blink_airtime_s: float, sync_timeout_s: float = SYNC_TIMEOUT_S,
-                 join_interval_s: float = JOIN_INTERVAL_S) -> None:
+                 join_interval_s: float = JOIN_INTERVAL_S, join_backoff_max_s: float = JOIN_BACKOFF_MAX_S,
+                 address_bits: int = 8) -> None:
         self.spec = spec
         self.clock = clock
         self.mac = mac
@@ -76,6 +97,15 @@ class SimTag:
         self.blink_airtime_s = blink_airtime_s
         self.sync_timeout_s = sync_timeout_s
         self.join_interval_s = join_interval_s
+        self.join_backoff_max_s = max(join_backoff_max_s, join_interval_s)
+        self.address_bits = address_bits
+        self.unanswered = 0
+        """Unsolicited join requests since the last assignment (the back-off exponent)."""
+        self.open_attempts = 0
+        """Requests in open join slots since the last assignment (their back-off exponent)."""
+        self.round_heard_local = -math.inf
+        self.solicited: float | None = None
+        """True time of a join request a round asked for, until the engine has scheduled it."""
         self.seq = int(rng.integers(256))
         self.assignment: SlotAssign | None = None
         self._assigned_local = 0.0
@@ -86,10 +116,15 @@ class SimTag:
         self.generation = 0   # bumped when the blink schedule changes: pending blink events go stale
 
     @property
+    def factory_address(self) -> int:
+        """The address it blinks with before joining: the low ``address_bits`` bits of its EUI."""
+        return self.spec.eui & ((1 << self.address_bits) - 1)
+
+    @property
     def address(self) -> int:
-        """The address byte its blinks carry: the assigned short id, else the factory address."""
+        """The address its blinks carry: the assigned short id, else the factory address."""
         a = self.assignment
-        return a.short_id if a is not None and a.short_id is not None else self.spec.address
+        return a.short_id if a is not None and a.short_id is not None else self.factory_address
 
     # -- MAC ------------------------------------------------------------------------------------------
 
@@ -109,10 +144,15 @@ class SimTag:
         return self.clock.local(t) - last >= self.sync_timeout_s
 
     def next_join(self, t: float) -> float | None:
-        """True time of the next join opportunity after ``t`` (``None``: MAC off)."""
+        """True time of the next unsolicited join opportunity after ``t`` (``None``: MAC off)."""
         if not self.mac:
             return None
-        return t + self.join_interval_s * float(self.rng.uniform(0.5, 1.5))
+        mean = min(self.join_interval_s * 2.0 ** min(self.unanswered, 30), self.join_backoff_max_s)
+        return t + mean * float(self.rng.uniform(0.5, 1.5))
+
+    def asks_unsolicited(self, t: float) -> bool:
+        """Whether to send an unsolicited request now: it wants to join and hears no join rounds."""
+        return self.wants_join(t) and self.clock.local(t) - self.round_heard_local >= ROUND_HOLD_S
 
     def message_received(self, message: object, t: float, airtime_s: float) -> bool:
         """Handle a downlink that ended at true time ``t``; returns True if the blink schedule changed."""
@@ -121,24 +161,58 @@ class SimTag:
         if isinstance(message, SlotAssign) and message.eui == self.spec.eui:
             self.assignment = message
             self._assigned_local = self.clock.local(t)
+            self.unanswered = self.open_attempts = 0
             self.generation += 1
             return True
+        if isinstance(message, JoinAccept):
+            mine = next((a for a in message.assignments if a.eui == self.spec.eui), None)
+            changed = False
+            if mine is not None and mine != self.assignment:
+                self.assignment = mine
+                self._assigned_local = self.clock.local(t)
+                self.unanswered = self.open_attempts = 0
+                changed = True
+            return self._synced(message.gateway_time_s, t, airtime_s) or changed
+        if isinstance(message, JoinSlots):
+            self.round_heard_local = self.clock.local(t)
+            if self.wants_join(t):
+                k = message.slot_for(self.factory_address)
+                if k is None and message.open_slots:
+                    # open slots: binary exponential back-off across rounds (probability halves with
+                    # each attempt that brought no assignment)
+                    if self.rng.random() < 0.5 ** min(self.open_attempts, 10):
+                        self.open_attempts += 1
+                        k = len(message.polled) + int(self.rng.integers(message.open_slots))
+                if k is not None:
+                    start_local = self.clock.local(t) + JOIN_GAP_S + k * message.slot_s
+                    self.solicited = self.clock.true(start_local)
+            return self._synced(message.gateway_time_s, t, airtime_s)
         if isinstance(message, Release) and message.eui == self.spec.eui:
             self.assignment = None
+            # told to leave: it may ask again at once, whether rounds are running or not
+            self.round_heard_local = -math.inf
+            self.unanswered = self.open_attempts = 0
             self.generation += 1
             return True
-        if isinstance(message, TimeSync) and message.gateway_time_s is not None:
-            local = self.clock.local(t) + float(self.rng.normal(0.0, SYNC_RX_JITTER_S))
-            gateway = message.gateway_time_s + airtime_s
-            self._syncs = [s for s in self._syncs if local - s[0] < RATE_BASELINE_MAX_S]
-            # The rate comes from the longest baseline available: the sync jitter divided by it is the error.
-            if self._syncs and local - self._syncs[0][0] >= RATE_BASELINE_MIN_S:
-                l0, g0 = self._syncs[0]
-                self._rate = (gateway - g0) / (local - l0)
-            self._syncs = self._syncs[:1] + [(local, gateway)]
-            if self.assignment is not None:
-                self.generation += 1
-                return True
+        if isinstance(message, TimeSync):
+            return self._synced(message.gateway_time_s, t, airtime_s)
+        return False
+
+    def _synced(self, gateway_time_s: float | None, t: float, airtime_s: float) -> bool:
+        """A packet that went on air at gateway time ``gateway_time_s`` ended at true time ``t``."""
+        if gateway_time_s is None:
+            return False
+        local = self.clock.local(t) + float(self.rng.normal(0.0, SYNC_RX_JITTER_S))
+        gateway = gateway_time_s + airtime_s
+        self._syncs = [s for s in self._syncs if local - s[0] < RATE_BASELINE_MAX_S]
+        # The rate comes from the longest baseline available: the sync jitter divided by it is the error.
+        if self._syncs and local - self._syncs[0][0] >= RATE_BASELINE_MIN_S:
+            l0, g0 = self._syncs[0]
+            self._rate = (gateway - g0) / (local - l0)
+        self._syncs = self._syncs[:1] + [(local, gateway)]
+        if self.assignment is not None:
+            self.generation += 1
+            return True
         return False
 
     def gateway_time(self, local: float) -> float:
@@ -165,9 +239,13 @@ class SimTag:
             # Keep the unscheduled phase continuous if the tag later loses its slot.
             self._next_local = self.clock.local(t_next) + 1.0 / self.spec.rate_hz
             return max(t_next, t + 1e-9), int(slot)
+        period = 1.0 / self.spec.rate_hz
         while True:
             t_next = self.clock.true(self._next_local)
-            self._next_local += 1.0 / self.spec.rate_hz
+            # A MAC tag waiting for its slot dithers its blinks: strictly periodic, it could sit in a
+            # slotted tag's blinks for minutes (clocks a few ppm apart slide slowly) and never be heard.
+            self._next_local += period * (1.0 + UNSCHEDULED_DITHER * float(self.rng.uniform(-1.0, 1.0))
+                                          if self.mac else 1.0)
             if t_next > t:
                 return t_next, None
 
