@@ -20,7 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "emulate": ("server.emulator.cli", "run the hardware emulator on pseudo-terminals"),
     "serve": ("server.daemon", "run the localization daemon"),
     "demo": ("server.demo", "run the whole system on the emulator, with a web viewer"),
-    "bench": ("server.bench", "measure speed: core, wire, e2e"),
+    "bench": ("server.bench", "measure speed and capacity: core, wire, e2e, mac"),
 }
 
 

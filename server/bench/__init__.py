@@ -1,4 +1,4 @@
-"""``xrloc bench core|wire|e2e``: speed measurements that print figures (never assertions).
+"""``xrloc bench core|wire|e2e|mac``: speed measurements that print figures (never assertions).
 
 Each benchmark is a module of this package with ``configure(parser)`` and ``run(args) -> int``;
 one that is not part of this build is left out of the choices.
@@ -13,6 +13,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "core": ("server.bench.core", "particle filter: update latency, numpy reference, throughput, memory"),
     "wire": ("server.bench.wire", "MIN and report decoding, blink assembly throughput"),
     "e2e": ("server.bench.e2e", "end to end on the emulator: blink to WebSocket latency"),
+    "mac": ("server.bench.mac", "MAC simulation: blink success and onboarding, with and without the MAC"),
 }
 
 
