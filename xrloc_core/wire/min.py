@@ -215,15 +215,12 @@ class MinDecoder:
                         break
                 if status == _NEED:
                     # complete the other reading if it is a whole valid frame already; else wait
-                    other, frame, end = _parse_at(buf, e, max_len)
-                    if other == _OK:
-                        st.bytes_skipped += e - 3 - h
-                        self._deliver(out, frame.min_id, frame.payload, frame.seq)
-                        pos = end
-                        continue
-                    st.bytes_skipped += c - 3 - h
-                    h = c - 3
-                    break
+                    status, frame, end = _parse_at(buf, e, max_len)
+                    if status != _OK:
+                        st.bytes_skipped += c - 3 - h
+                        h = c - 3
+                        break
+                    c = e
                 if status == _OK:
                     st.bytes_skipped += c - 3 - h
                     self._deliver(out, frame.min_id, frame.payload, frame.seq)
