@@ -9,6 +9,7 @@ import pytest
 from xrloc_core.wire.dw1000 import CompactReport, decode_report
 from xrloc_core.wire.min import MinDecoder, MinFrame, encode_frame
 from xrloc_core.wire.receive import (
+    GatewayChannel,
     Ignored,
     IgnoredFrames,
     ReceiverChannel,
@@ -118,3 +119,20 @@ def test_full_reports_get_the_diagnosis_tag():
     got, _ = ch.feed(encode_frame(3, _full_payload()), 0.0)
     assert got[0].tag == 42 and got[0] == decode_report(_full_payload(), 42)
     assert ch.kinds["full"] == 1
+
+
+def test_gateway_channel_decodes_messages_plain_or_transport_and_counts_the_rest():
+    from xrloc_core.wire.gateway import TimeReply, TimeQuery, TxResult
+    ch = GatewayChannel("gw")
+    assert ch.open(0.0) == [encode_reset()]
+    reply = TimeReply(5, 1234).frame()
+    as_transport = encode_frame(0x80 | 0x21, TxResult(6, 0, 99).encode(), seq=0)
+    echoed = TimeQuery(7).frame()                              # a host command heard back
+    broken = encode_frame(0x22, b"\x01")                       # RX_PACKET far too short
+    msgs, send = ch.feed(reply + as_transport + echoed + broken, 0.0)
+    assert msgs == [TimeReply(5, 1234), TxResult(6, 0, 99)]
+    assert send == [encode_ack(1)]
+    assert ch.ignored.by_reason == {"unexpected_id": 1, "bad_message": 1}
+    warnings = ch.take_warnings()
+    assert warnings[0].startswith("gw: 1 frame with MIN id 3 ignored: not a gateway message")
+    assert ch.status()["messages"] == 2

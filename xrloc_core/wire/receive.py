@@ -20,6 +20,7 @@ happens on the port, e.g. ``rx2: frame with MIN id 5 ignored: not a receiver rep
 :class:`ReceiverChannel` strings the layers of one receiver port together - MIN decoder, T-MIN
 transport (ACKs, NACKs, reordering), classification, report decoding - so that the daemon's serial
 protocol object only buffers bytes, calls :meth:`ReceiverChannel.feed` and writes what it returns.
+:class:`GatewayChannel` does the same for the gateway port (its messages, by MIN id).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from typing import Any
 from ..errors import FrameError
 from . import dw1000
 from .dw1000 import COMPACT_REPORT_B, EXTENDED_REPORT_B, FULL_REPORT_B, REPORT_TYPE, CompactReport, FullReport
+from .gateway import decode_message
 from .min import MAX_PAYLOAD_B, TRANSPORT_BIT, MinDecoder, MinFrame
 from .transport import Transport
 
@@ -213,3 +215,61 @@ class ReceiverChannel:
         return {"decoder": self.decoder.stats.as_dict(), "transport": self.transport.stats.as_dict(),
                 "reports": dict(self.kinds),
                 "ignored": self.ignored.as_dict()}
+
+
+_GATEWAY_TO_HOST = frozenset((0x21, 0x22, 0x23, 0x24, 0x25))
+"""MIN ids of the gateway's messages to the host (TX_RESULT .. ERROR, section 4 of docs/protocols.md)."""
+
+
+class GatewayChannel:
+    """The gateway port session, receive side: bytes in, gateway messages and frames to write out.
+
+    Like :class:`ReceiverChannel`: any framing (plain or transport, ACKed through :attr:`transport`),
+    and nothing dropped silently: a MIN id that is no gateway-to-host message is ``unexpected_id``
+    (e.g. a command echoed back), a message that does not decode ``bad_message``.
+    """
+
+    def __init__(self, name: str = "gateway", *, transport: Transport | None = None) -> None:
+        self.name = name
+        self.decoder = MinDecoder(max_payload=MAX_PAYLOAD_B)
+        self.transport = transport if transport is not None else Transport()
+        self.ignored = IgnoredFrames(name)
+        self.messages = 0
+
+    def open(self, now: float) -> list[bytes]:
+        self.decoder.reset()
+        return self.transport.open(now)
+
+    def feed(self, data: bytes, now: float) -> tuple[list[Any], list[bytes]]:
+        msgs: list[Any] = []
+        send: list[bytes] = []
+        tr = self.transport
+        for frame in self.decoder.feed(data):
+            got, out = tr.received(frame, now)
+            send += out
+            if tr.dropped is not None:
+                self.ignored.add(Ignored(tr.dropped), frame, f"seq {frame.seq}, next wanted {tr.rn}")
+            for f in got:
+                if f.app_id not in _GATEWAY_TO_HOST:
+                    self.ignored.add(Ignored.UNEXPECTED_ID, f, f"{len(f.payload)} B")
+                    continue
+                try:
+                    msgs.append(decode_message(f.app_id, f.payload))
+                except FrameError as exc:
+                    self.ignored.add(Ignored.BAD_MESSAGE, f, str(exc))
+                    continue
+                self.messages += 1
+        return msgs, send
+
+    def tick(self, now: float) -> list[bytes]:
+        return self.transport.tick(now)
+
+    def next_deadline(self) -> float | None:
+        return self.transport.next_deadline()
+
+    def take_warnings(self) -> list[str]:
+        return self.ignored.take_warnings()
+
+    def status(self) -> dict[str, Any]:
+        return {"decoder": self.decoder.stats.as_dict(), "transport": self.transport.stats.as_dict(),
+                "messages": self.messages, "ignored": self.ignored.as_dict()}
