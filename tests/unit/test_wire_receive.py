@@ -5,6 +5,8 @@ from __future__ import annotations
 import random
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from xrloc_core.wire.dw1000 import CompactReport, decode_report
 from xrloc_core.wire.min import MinDecoder, MinFrame, encode_frame
@@ -136,3 +138,40 @@ def test_gateway_channel_decodes_messages_plain_or_transport_and_counts_the_rest
     warnings = ch.take_warnings()
     assert warnings[0].startswith("gw: 1 frame with MIN id 3 ignored: not a gateway message")
     assert ch.status()["messages"] == 2
+
+_reports = st.builds(CompactReport, st.integers(0, 0xFFFF), st.integers(0, 255), st.integers(0, 127),
+                     st.integers(0, (1 << 40) - 1), st.integers(-32768, 32767), st.integers(-32768, 32767))
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.tuples(_reports, st.integers(0, 63), st.booleans(),
+                          st.sampled_from(["none", "log", "short", "noise"])), min_size=1, max_size=30),
+       st.lists(st.integers(1, 60), min_size=1, max_size=20))
+def test_any_mix_of_ids_framings_and_junk_yields_every_report_in_order(items, cuts):
+    ch = ReceiverChannel("rx")
+    ch.open(0.0)
+    wire, expected, ignored, seq = bytearray(), [], 0, 0
+    for rep, app_id, transport, junk in items:
+        payload = rep.encode(extended=rep.tag > 255)
+        if transport:
+            wire += encode_frame(0x80 | app_id, payload, seq=seq & 0xFF)
+            seq += 1
+        else:
+            wire += encode_frame(app_id, payload)
+        expected.append(rep)
+        if junk == "log":
+            wire += encode_frame(app_id, b"\x09log")
+            ignored += 1
+        elif junk == "short":
+            wire += encode_frame(app_id, bytes(7))
+            ignored += 1
+        elif junk == "noise":
+            wire += b"\x00\x13\x55"
+    data, got, i, k = bytes(wire), [], 0, 0
+    while i < len(data):
+        n = cuts[k % len(cuts)]
+        got += ch.feed(data[i:i + n], i * 1e-6)[0]
+        i, k = i + n, k + 1
+    assert got == expected
+    assert ch.ignored.total == ignored
+    assert ch.transport.rn == seq & 0xFF
