@@ -142,3 +142,13 @@ def test_bench_mac_prints_one_json_object_last(capsys):
     assert doc["with"]["joined"] == 4 and doc["with"]["success_pct"] > 99.0
     assert set(doc["with"]) >= {"success_pct", "joined", "join_s_p95"} and "success_pct" in doc["without"]
     assert bench_mac.run(parser.parse_args(["--tags", "0"])) == 2
+
+
+def test_the_superframe_holds_exactly_1000_tags_at_1_hz_with_16_bit_ids():
+    ob = _ob(address_bits=16)
+    for i in range(1000):
+        assert ob.join_heard(EUI + 0x100 + i, 1.0, 0.0) is not None
+    assert len({g.alloc.slot for g in ob.tags.values()}) == 1000
+    assert len({g.short_id for g in ob.tags.values()}) == 1000
+    assert max(g.short_id for g in ob.tags.values()) > SHORT_ID_MAX_COMPACT   # beyond the 8-bit report
+    assert ob.join_heard(EUI + 5000, 1.0, 0.0) is None and ob.counters.refused == 1

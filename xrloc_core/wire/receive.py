@@ -178,14 +178,19 @@ class ReceiverChannel:
         reports: list[CompactReport | FullReport] = []
         send: list[bytes] = []
         tr = self.transport
+        plain = 0
         for frame in self.decoder.feed(data):
+            if not frame.min_id & TRANSPORT_BIT:
+                plain += 1
+                self._report(frame, reports)
+                continue
             got, out = tr.received(frame, now)
-            if frame.min_id & TRANSPORT_BIT:
-                send += out
-                if tr.dropped is not None:
-                    self.ignored.add(Ignored(tr.dropped), frame, f"seq {frame.seq}, next wanted {tr.rn}")
+            send += out
+            if tr.dropped is not None:
+                self.ignored.add(Ignored(tr.dropped), frame, f"seq {frame.seq}, next wanted {tr.rn}")
             for f in got:
                 self._report(f, reports)
+        tr.plain_received(plain, now)
         return reports, send
 
     def _report(self, f: MinFrame, reports: list) -> None:

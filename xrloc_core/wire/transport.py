@@ -230,6 +230,14 @@ class Transport:
             return [], []
         return self._data_received(frame, now)
 
+    def plain_received(self, n: int, now: float) -> None:
+        """``n`` plain frames arrived (a caller that passes plain frames by itself, on its fast path,
+        reports them here: they count, and show the peer speaks plain MIN)."""
+        if n:
+            self.stats.plain += n
+            self._plain_seen = True
+            self._last_heard = now
+
     def _data_received(self, frame: MinFrame, now: float) -> tuple[list[MinFrame], list[bytes]]:
         st = self.stats
         self._last_frame = now
