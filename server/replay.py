@@ -3,19 +3,25 @@
     xrloc replay --array ARRAY.toml [--calibration CAL.toml] --input MEAS.jsonl --output FIXES.jsonl
 
 ``-`` stands for stdin / stdout. An output file is written to a temporary name beside it and renamed
-into place when the run succeeds, so a failed run never leaves a half-written FIXES.jsonl. Each tag in the input gets its own filter, created in order of first
+into place when the run succeeds, so a failed run never leaves a half-written FIXES.jsonl; a FIFO or a
+device (``/dev/null``) is written in place, and a symlink's target is what gets written
+(:mod:`xrloc_core.files`). Each tag in the input gets its own filter, created in order of first
 appearance and seeded from ``--seed`` and that order, so a replay is reproducible. A malformed line stops
 the run with its line number and the reason (exit status 2) unless ``--skip-bad`` is given, in which
 case bad lines are counted, reported on stderr, and skipped.
+
+The filter (numba) is imported inside :func:`run`, so that ``--help`` and usage errors answer at once.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import os
 import sys
 from typing import IO, Iterator
+
+from xrloc_core.errors import XrlocError
+from xrloc_core.files import open_output
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -29,31 +35,19 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 @contextlib.contextmanager
 def _open(path: str, mode: str) -> Iterator[IO[str]]:
-    """``path`` for reading, or for writing atomically (temporary file, fsync, rename on success)."""
-    from xrloc_core.errors import XrlocError
-
-    if path == "-":
-        yield sys.stdin if "r" in mode else sys.stdout
+    """``path`` for reading, or for writing through :func:`xrloc_core.files.open_output` (atomic for a
+    regular or new file, in place for a FIFO or a device); ``-`` is stdin / stdout."""
+    if path == "-" and "r" in mode:
+        yield sys.stdin
         return
-    target = path if "r" in mode else f"{path}.tmp-{os.getpid()}"
     try:
-        fh = open(target, mode, encoding="utf-8")
+        cm = open(path, "r", encoding="utf-8") if "r" in mode else open_output(path)
+        fh = cm.__enter__()
     except OSError as exc:
         raise XrlocError(f"cannot open {path}: {exc.strerror}") from None
-    if "r" in mode:
-        with fh:
-            yield fh
-        return
-    try:
-        with fh:
-            yield fh
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(target, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(target)
-        raise
+    with contextlib.ExitStack() as stack:
+        stack.push(cm.__exit__)
+        yield fh
 
 
 def tag_seed(base: int, order: int) -> int:
@@ -79,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     bad: list[MeasurementError] = []
     n_in = n_out = 0
     with _open(args.input, "r") as src, _open(args.output, "w") as dst:
-        line_flush = dst is sys.stdout
+        line_flush = dst is sys.stdout or not dst.seekable()  # a pipe's reader wants each fix as it comes
         for m in read_measurements(src, setup.array.n, skip_bad=args.skip_bad, errors=bad):
             n_in += 1
             f = filters.get(m.tag)

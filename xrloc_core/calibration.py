@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 import tomllib
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -48,6 +47,7 @@ import numpy as np
 
 from .constants import C_M_S
 from .errors import CalibrationError
+from .files import write_text
 from .geometry import ArrayGeometry, Setup
 from .measurement import Measurement
 from .model import TWO_PI, HardwareBias, wrap_pi
@@ -896,31 +896,9 @@ def calibration_from_toml(text: str, array: ArrayGeometry, source: str | None = 
 
 
 def save_calibration(path: str | os.PathLike[str], cal: Calibration) -> None:
-    """Write the calibration file atomically: a temporary file beside it, fsync, rename."""
-    path = os.fspath(path)
-    text = calibration_to_toml(cal)
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".calibration-", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    try:
-        dfd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return  # some file systems cannot open directories; the rename itself is still atomic
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
+    """Write the calibration file (:func:`xrloc_core.files.write_text`: atomically when ``path`` is a
+    regular file or new, in place when it is a FIFO or a device, through a symlink to its target)."""
+    write_text(path, calibration_to_toml(cal), newline="\n")
 
 
 def read_calibration(path: str | os.PathLike[str], array: ArrayGeometry) -> Calibration:

@@ -29,6 +29,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 
 from xrloc_core.errors import FrameError
+from xrloc_core.files import write_text
 from xrloc_core.geometry import setup_to_toml
 from xrloc_core.sim.engine import (BlinkTruth, ReceiverOutput, RoomConfig, RoomSimulation, TxDoneOutput,
                                    UplinkOutput)
@@ -105,15 +106,6 @@ def daemon_config_toml(setup_text: str, receivers: list[str], gateway: str | Non
     return "\n".join(lines)
 
 
-def _write_atomic(path: str, text: str) -> None:
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w", encoding="utf-8") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
 class Emulator:
     """Run with ``async with Emulator(options) as emu: ...`` or :meth:`start` / :meth:`stop`.
 
@@ -165,16 +157,20 @@ class Emulator:
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
         self._loop = loop
-        for p in self.receivers:
-            p.open(loop)
-        self.gateway.open(loop)
+        try:
+            for p in [*self.receivers, self.gateway]:
+                p.open(loop)
+        except BaseException:
+            for p in [*self.receivers, self.gateway]:
+                p.close()
+            raise
         if self.options.truth_port is not None:
             self.truth_port = await self.truth.serve_tcp("127.0.0.1", self.options.truth_port)
         state = self.options.state_dir or os.path.join(self.run_dir, "state")
-        _write_atomic(self.config_path, daemon_config_toml(
+        write_text(self.config_path, daemon_config_toml(
             setup_to_toml(self.room.setup), self.receiver_links, self.gateway_link if self.room.mac else None,
             self.options.server_host, self.options.server_port, state))
-        _write_atomic(os.path.join(self.run_dir, "emulator.json"), json.dumps(self.describe(), indent=2) + "\n")
+        write_text(os.path.join(self.run_dir, "emulator.json"), json.dumps(self.describe(), indent=2) + "\n")
         self._t0 = loop.time()
         self._task = loop.create_task(self._play(), name="emulator-play")
 

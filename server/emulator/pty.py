@@ -21,6 +21,8 @@ import tty
 from dataclasses import dataclass
 from typing import Callable
 
+from xrloc_core.errors import XrlocError
+
 log = logging.getLogger(__name__)
 
 OUT_BUFFER_MAX_B = 64 * 1024
@@ -61,6 +63,10 @@ class PtyPort:
 
     def open(self, loop: asyncio.AbstractEventLoop) -> str:
         """Create the terminal in raw mode and point the symlink at it; returns the slave path."""
+        if os.path.lexists(self.link) and not os.path.islink(self.link):
+            # only a symlink is ever replaced here: a file of that name in the run directory is someone's
+            raise XrlocError(f"{self.link} exists and is not a symlink: the emulator replaces only its own "
+                             f"links; choose another run directory (--dir)")
         self._loop = loop
         master, slave = os.openpty()
         tty.setraw(slave)  # no echo, no line editing, no CR/LF translation: a byte pipe like USB CDC
@@ -92,7 +98,7 @@ class PtyPort:
             except OSError:
                 pass
         self.master = self.slave = None
-        if unlink and os.path.lexists(self.link):
+        if unlink and os.path.islink(self.link):
             os.unlink(self.link)
 
     def reopen(self) -> str:

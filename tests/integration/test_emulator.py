@@ -270,6 +270,24 @@ async def test_truth_is_served_as_json_lines_over_tcp(tmp_path):
     assert not os.path.lexists(tmp_path / "rx0")  # links go with the emulator
 
 
+async def test_run_dir_files_are_never_replaced_by_links_and_the_config_follows_a_symlink(tmp_path):
+    from xrloc_core.errors import XrlocError
+
+    sc = Scenario(n_tags=1, rate_hz=20.0, trajectory="static", mac=False, seed=4)
+    (tmp_path / "rx3").write_text("someone's notes\n", encoding="utf-8")
+    with pytest.raises(XrlocError, match="rx3 exists and is not a symlink"):
+        await Emulator(EmulatorOptions(sc, run_dir=str(tmp_path), truth_port=None)).start()
+    assert (tmp_path / "rx3").read_text(encoding="utf-8") == "someone's notes\n"
+    assert sorted(os.listdir(tmp_path)) == ["rx3"]  # the links it had made are gone again
+    (tmp_path / "rx3").unlink()
+    (tmp_path / "configs").mkdir()
+    (tmp_path / "xrloc.toml").symlink_to(tmp_path / "configs" / "emulated.toml")
+    async with Emulator(EmulatorOptions(sc, run_dir=str(tmp_path), truth_port=None)) as emu:
+        assert (tmp_path / "xrloc.toml").is_symlink()
+        cfg = load_config(emu.config_path, env={})
+        assert [p.port for p in cfg.receivers] == emu.receiver_links
+
+
 def test_fault_specs_parse_and_refuse_nonsense():
     f = parse_fault("vanish:2@5+3")
     assert (f.kind, f.rx, f.start_s, f.duration_s) == ("vanish", 2, 5.0, 3.0)

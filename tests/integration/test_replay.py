@@ -83,11 +83,36 @@ def test_malformed_line_stops_with_its_number_or_is_skipped(recording):
     (d / "in.jsonl").write_text(text, encoding="utf-8")
     r = run("--array", str(d / "array.toml"), "--input", str(d / "in.jsonl"), "--output", str(d / "out.jsonl"))
     assert r.returncode == 2
-    assert not (d / "out.jsonl").exists() and not list(d.glob("out.jsonl.tmp-*"))
+    assert not [p.name for p in d.iterdir() if "out.jsonl" in p.name]
     r = run("--array", str(d / "array.toml"), "--input", "-", "--output", "-", "--skip-bad", stdin=text)
     assert r.returncode == 0
     assert "skipped 1 malformed line" in r.stderr
     assert len(read_fixes(r.stdout)) >= 55
+
+
+def test_output_to_a_fifo_is_written_in_place_and_a_symlink_followed(recording, tmp_path):
+    import stat
+    import threading
+
+    d, merged, _ = recording
+    fifo = tmp_path / "fixes.fifo"
+    os.mkfifo(fifo)
+    link = tmp_path / "out.jsonl"
+    link.symlink_to(fifo)
+    got: list[str] = []
+
+    def read():
+        with open(fifo, encoding="utf-8") as fh:
+            got.append(fh.read())
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    r = run("--array", str(d / "array.toml"), "--input", str(d / "meas.jsonl"), "--output", str(link))
+    reader.join(30)
+    assert r.returncode == 0, r.stderr
+    assert stat.S_ISFIFO(os.lstat(fifo).st_mode) and link.is_symlink()  # neither replaced by a file
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fixes.fifo", "out.jsonl"]
+    assert len(read_fixes(got[0])) >= 0.99 * len(merged)
 
 
 def test_bad_array_file_names_the_key(tmp_path):
