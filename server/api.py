@@ -1,33 +1,36 @@
-"""The REST API and the WebSocket endpoint (FastAPI; OpenAPI at /openapi.json, docs at /docs).
+"""The HTTP layer: REST routes and the WebSocket endpoint (FastAPI; OpenAPI at /openapi.json, docs at /docs).
 
 All routes live under ``/v1`` except ``/metrics`` (Prometheus) and the viewer at ``/``. Reads are
 open; writes need ``Authorization: Bearer <token>`` when a token is configured. Every error is a
 JSON object ``{"error": <code>, "message": <what is wrong, what to do>}`` (validation errors add
 ``detail``, FastAPI's list of offending fields). See docs/api.md.
+
+The routes reach the daemon only through the service interfaces of :mod:`server.services`; the
+services raise the domain errors of :mod:`server.errors`, which this module alone turns into HTTP
+status codes (:data:`ERROR_STATUS`).
 """
 
 from __future__ import annotations
 
-import asyncio
 import hmac
 import logging
 import os
 import re
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import Annotated, Any
 
 from fastapi import Depends, FastAPI, HTTPException, Path, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, RedirectResponse
+from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from xrloc_core import __version__
 
+from .calibration_api import calibration_router
+from .errors import CalibrationError, Conflict, Invalid, NotFound, ServiceError, XrlocError
+from .services import Services
 from .stream import Client
-
-if TYPE_CHECKING:
-    from .daemon import Daemon
 
 log = logging.getLogger(__name__)
 
@@ -111,14 +114,24 @@ class TagOut(BaseModel):
     live: dict[str, Any] | None
 
 
-class ApiError(Exception):
-    """Raised by the daemon's tag operations; turned into a JSON error response."""
+ERROR_STATUS: tuple[tuple[type[XrlocError], int, str], ...] = (
+    (NotFound, 404, "not_found"),
+    (Conflict, 409, "conflict"),
+    (Invalid, 422, "invalid_request"),
+    (CalibrationError, 422, "calibration_refused"),
+    (XrlocError, 503, "unavailable"),
+)
+"""Domain error -> (HTTP status, default error code), first match wins. A :class:`ServiceError`
+names its own code (``busy``, ``capacity``); any other xrloc error is the server being unable to
+serve the request now (a database that cannot be opened or written): 503."""
 
-    def __init__(self, status: int, code: str, message: str) -> None:
-        self.status = status
-        self.code = code
-        self.message = message
-        super().__init__(message)
+
+def error_status(exc: XrlocError) -> tuple[int, str]:
+    """The HTTP status and the JSON ``error`` code of a domain error."""
+    for cls, status, code in ERROR_STATUS:
+        if isinstance(exc, cls):
+            return status, exc.code if isinstance(exc, ServiceError) else code
+    raise AssertionError("XrlocError is the last entry")  # pragma: no cover
 
 
 def _error(status: int, code: str, message: str, **extra: Any) -> JSONResponse:
@@ -136,14 +149,16 @@ def _validation_message(errors: list[dict[str, Any]]) -> str:
     return "; ".join(parts)
 
 
-def create_app(daemon: "Daemon") -> FastAPI:
-    """The ASGI app serving ``daemon``."""
+def create_app(services: Services) -> FastAPI:
+    """The ASGI app serving ``services``."""
     app = FastAPI(title="xrloc", version=__version__,
                   description="Real-time UWB localization server (XRLoc): tags, status, location stream.")
+    tags, status_, stream = services.tags, services.status, services.stream
 
-    @app.exception_handler(ApiError)
-    async def _api_error(_: Request, exc: ApiError) -> JSONResponse:
-        return _error(exc.status, exc.code, exc.message)
+    @app.exception_handler(XrlocError)
+    async def _domain_error(_: Request, exc: XrlocError) -> JSONResponse:
+        status, code = error_status(exc)
+        return _error(status, code, str(exc))
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(_: Request, exc: StarletteHTTPException) -> JSONResponse:
@@ -160,7 +175,7 @@ def create_app(daemon: "Daemon") -> FastAPI:
         return _error(422, "invalid_request", _validation_message(errors), detail=detail)
 
     def require_token(request: Request) -> None:
-        token = daemon.config.server.api_token
+        token = services.server.api_token
         if not token:
             return
         auth = request.headers.get("authorization", "")
@@ -175,80 +190,64 @@ def create_app(daemon: "Daemon") -> FastAPI:
         try:
             return normalise_eui(value)
         except ValueError as exc:
-            raise ApiError(422, "invalid_request", str(exc)) from None
+            raise Invalid(str(exc)) from None
 
     @app.get("/v1/status", tags=["status"])
     async def status() -> dict[str, Any]:
         """Ports, rates, error counters, event-loop lag, MAC occupancy and filter counts."""
-        return daemon.status()
+        return status_.report()
 
     @app.get("/v1/array", tags=["status"])
     async def array() -> dict[str, Any]:
         """The receiver array and room the daemon localizes in (metres, Hz)."""
-        return daemon.array_info()
+        return status_.array()
 
     @app.get("/v1/config", tags=["status"])
     async def config() -> dict[str, Any]:
         """The running configuration with secrets redacted."""
-        return daemon.config.redacted()
+        return status_.config()
 
     @app.get("/v1/tags", tags=["tags"], response_model=list[TagOut])
     async def list_tags() -> list[dict[str, Any]]:
-        return await daemon.list_tags()
+        return await tags.list_tags()
 
     @app.post("/v1/tags", tags=["tags"], status_code=201, response_model=TagOut,
               dependencies=[Auth], responses={409: {"description": "exists, or no MAC capacity left"}})
     async def create_tag(body: TagCreate) -> dict[str, Any]:
         """Register a tag; with the MAC on, slots are reserved for its rate (409 when full)."""
-        return await daemon.create_tag(body.id, name=body.name, rate_hz=body.rate_hz, enabled=body.enabled)
+        return await tags.create_tag(body.id, name=body.name, rate_hz=body.rate_hz, enabled=body.enabled)
 
     @app.get("/v1/tags/{eui}", tags=["tags"], response_model=TagOut)
     async def get_tag(eui: TagId) -> dict[str, Any]:
-        return await daemon.get_tag(tag_id(eui))
+        return await tags.get_tag(tag_id(eui))
 
     @app.patch("/v1/tags/{eui}", tags=["tags"], response_model=TagOut, dependencies=[Auth],
                responses={409: {"description": "no MAC capacity for the new rate"}})
     async def patch_tag(eui: TagId, body: TagPatch) -> dict[str, Any]:
         """Rename, enable/disable, or change the rate (which re-slots the tag)."""
-        return await daemon.update_tag(tag_id(eui), **body.model_dump(exclude_none=True))
+        return await tags.update_tag(tag_id(eui), **body.model_dump(exclude_none=True))
 
     @app.delete("/v1/tags/{eui}", tags=["tags"], status_code=204, dependencies=[Auth])
     async def delete_tag(eui: TagId) -> None:
         """Forget a tag: it is told to leave and its slots are freed."""
-        await daemon.delete_tag(tag_id(eui))
+        await tags.delete_tag(tag_id(eui))
 
-    @app.get("/metrics", tags=["status"], response_class=PlainTextResponse)
-    async def metrics() -> PlainTextResponse:
+    @app.get("/metrics", tags=["status"], response_class=Response)
+    async def metrics() -> Response:
         """Prometheus text exposition."""
-        return PlainTextResponse(daemon.metrics_text(), media_type="text/plain; version=0.0.4; charset=utf-8")
+        return Response(status_.metrics(), media_type=status_.content_type)
 
     @app.websocket("/v1/stream")
-    async def stream(ws: WebSocket, truth: Annotated[int, Query(ge=0, le=1)] = 0) -> None:
+    async def stream_(ws: WebSocket, truth: Annotated[int, Query(ge=0, le=1)] = 0) -> None:
         """Location stream: a hello, then location (and, in demo mode with ?truth=1, truth) messages."""
         await ws.accept()
-        want_truth = bool(truth) and daemon.truth_available
+        want_truth = bool(truth) and stream.offers("truth")
         client = Client(ws.send_text, truth=want_truth, peer=f"{ws.client.host}:{ws.client.port}"
                         if ws.client else "?")
-        await ws.send_text(daemon.hello_text(truth=want_truth))
-        daemon.hub.add(client)
-        cid = daemon.next_client_id()
-        sender = daemon.tasks.spawn(f"ws{cid}:send", _send(client))
-        receiver = daemon.tasks.spawn(f"ws{cid}:recv", _drain(ws))
-        try:
-            await asyncio.wait({sender, receiver}, return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            daemon.hub.remove(client)
-            for t in (sender, receiver):
-                t.cancel()
-            await asyncio.gather(sender, receiver, return_exceptions=True)
+        await ws.send_text(stream.hello_text(truth=want_truth))
+        await stream.serve(client, _send(client), _drain(ws))
 
-    try:
-        from .calibration_api import calibration_router
-    except ImportError as exc:
-        if exc.name != "server.calibration_api":
-            raise
-    else:
-        app.include_router(calibration_router(daemon, Auth))
+    app.include_router(calibration_router(services.calibration, Auth))
 
     if os.path.isdir(STATIC_DIR):
         app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")

@@ -5,7 +5,8 @@
 ``CAL.jsonl`` holds measurement lines as ``xrloc replay`` reads them, each with an extra
 ``"point": "<name>"`` naming where the tag was held; ``POINTS.toml`` is a ``[points]`` table of
 ``name = [x, y, z]`` in metres (array frame). The residuals and the expected accuracy go to stdout,
-the calibration to ``--output`` (written atomically). Unusable input stops with a message saying what
+the calibration to ``--output`` (:mod:`xrloc_core.files`: atomically for a regular or new file, in
+place for a FIFO or a device, through a symlink to its target). Unusable input stops with a message saying what
 to change (exit status 2); nothing is written then.
 """
 
@@ -13,6 +14,12 @@ from __future__ import annotations
 
 import argparse
 import sys
+
+from xrloc_core.calibration import (SURVEY_SIGMA_M, calibration_report, points_from_mapping, samples_from_measurements,
+                                    save_calibration, solve_calibration)
+from xrloc_core.errors import XrlocError
+from xrloc_core.geometry import load_setup, load_toml
+from xrloc_core.measurement import MeasurementError, read_measurements
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -29,12 +36,6 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from xrloc_core.calibration import (SURVEY_SIGMA_M, calibration_report, points_from_mapping,
-                                        samples_from_measurements, save_calibration, solve_calibration)
-    from xrloc_core.errors import XrlocError
-    from xrloc_core.geometry import load_setup, load_toml
-    from xrloc_core.measurement import MeasurementError, read_measurements
-
     setup = load_setup(args.array)
     points = points_from_mapping(load_toml(args.points), setup.room.tag_z, args.points)
     bad: list[MeasurementError] = []

@@ -13,26 +13,23 @@
     GET    /v1/calibration/versions/{version}             one version, with its TOML text
     PUT    /v1/calibration/active                         {"version": n}: roll back (or forward)
 
-Writes need the API's bearer token when one is configured. Errors use the API's JSON error shape;
-see docs/api.md and docs/calibration.md.
+Writes need the API's bearer token when one is configured. The routes see only the
+:class:`~server.services.CalibrationApi` interface; its refusals (domain errors) become the API's
+JSON errors in :mod:`server.api`. See docs/api.md and docs/calibration.md.
 """
 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Path
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from xrloc_core.calibration import MIN_BLINKS
-from xrloc_core.errors import CalibrationError, XrlocError
 
-from .api import ApiError
-from .calibration_session import DEFAULT_BLINKS, MAX_BLINKS, CalibrationService, SessionError
-
-if TYPE_CHECKING:
-    from .daemon import Daemon
+from .calibration_service import DEFAULT_BLINKS, MAX_BLINKS
+from .services import CalibrationApi
 
 MAX_SESSION_NAME_LEN = 64
 MAX_CALIBRATION_TEXT = 1 << 20
@@ -100,73 +97,62 @@ class ActiveVersion(BaseModel):
     version: int = Field(ge=1, le=ROW_ID_MAX)
 
 
-def calibration_router(daemon: "Daemon", auth: Any) -> APIRouter:
-    """The routes, bound to ``daemon``; ``auth`` is the API's bearer-token dependency for writes."""
-    service = CalibrationService(daemon)
+def calibration_router(service: CalibrationApi, auth: Any) -> APIRouter:
+    """The routes, bound to ``service``; ``auth`` is the API's bearer-token dependency for writes."""
     router = APIRouter(prefix="/v1/calibration", tags=["calibration"])
-
-    async def call(coro: Any) -> Any:
-        try:
-            return await coro
-        except SessionError as exc:
-            raise ApiError(exc.status, exc.code, exc.message) from None
-        except CalibrationError as exc:
-            raise ApiError(422, "calibration_refused", str(exc)) from None
-        except XrlocError as exc:  # the sessions database cannot be opened or written
-            raise ApiError(503, "unavailable", str(exc)) from None
 
     @router.get("")
     async def overview() -> dict[str, Any]:
         """The running calibration (``source`` file, store or none; ``active`` version) and every
         stored version with its predicted accuracy and whether it fits this array."""
-        return await call(service.overview())
+        return await service.overview()
 
     @router.post("/versions", status_code=201, dependencies=[auth],
                  responses={422: {"description": "not a calibration of this array (message says why)"}})
     async def upload(body: VersionUpload) -> dict[str, Any]:
         """Store a calibration file (``xrloc calibrate`` output) as a new version; ``activate`` uses it now."""
-        return await call(service.upload(body.toml, body.name, body.activate))
+        return await service.upload(body.toml, body.name, body.activate)
 
     @router.get("/versions/{version}")
     async def version(version: VersionId) -> dict[str, Any]:
-        return await call(service.version(version))
+        return await service.version(version)
 
     @router.put("/active", dependencies=[auth],
                 responses={404: {"description": "no such version"},
                            422: {"description": "made for another array, or unreadable"}})
     async def set_active(body: ActiveVersion) -> dict[str, Any]:
         """Use a stored version from now on (rollback); the running filters switch at their next blink."""
-        return await call(service.activate(body.version))
+        return await service.activate(body.version)
 
     @router.post("/sessions", status_code=201, dependencies=[auth])
     async def create_session(body: Annotated[SessionCreate | None, Body()] = None) -> dict[str, Any]:
         """Start a session (persisted); returns it with its ``id``."""
         b = body or SessionCreate()
-        return await call(service.create_session(b.name, b.blinks))
+        return await service.create_session(b.name, b.blinks)
 
     @router.get("/sessions")
     async def list_sessions() -> list[dict[str, Any]]:
-        return await call(service.list_sessions())
+        return await service.list_sessions()
 
     @router.get("/sessions/{sid}")
     async def get_session(sid: SessionId) -> dict[str, Any]:
         """A session: each point's ``captured`` / ``required`` blinks and ``state``, and the result once solved."""
-        return await call(service.get_session(sid))
+        return await service.get_session(sid)
 
     @router.delete("/sessions/{sid}", status_code=204, dependencies=[auth])
     async def delete_session(sid: SessionId) -> None:
-        await call(service.delete_session(sid))
+        await service.delete_session(sid)
 
     @router.post("/sessions/{sid}/points", status_code=202, dependencies=[auth],
                  responses={409: {"description": "the tag is busy at another point, or the point exists elsewhere"}})
     async def capture_point(sid: SessionId, body: PointCapture) -> dict[str, Any]:
         """Capture ``blinks`` blinks of ``tag`` held still at ``position``. Answers at once; watch the
         progress with GET. Posting an incomplete point again resumes it."""
-        return await call(service.capture_point(sid, body.name, body.position, body.tag, body.blinks))
+        return await service.capture_point(sid, body.name, body.position, body.tag, body.blinks)
 
     @router.delete("/sessions/{sid}/points/{name}", status_code=204, dependencies=[auth])
     async def delete_point(sid: SessionId, name: Annotated[str, Path(max_length=32)]) -> None:
-        await call(service.delete_point(sid, name))
+        await service.delete_point(sid, name)
 
     @router.post("/sessions/{sid}/solve", dependencies=[auth],
                  responses={409: {"description": "a point is still capturing"},
@@ -175,13 +161,13 @@ def calibration_router(daemon: "Daemon", auth: Any) -> APIRouter:
         """Fit the receivers' biases: per-point and per-receiver residuals, predicted accuracy, warnings."""
         o = body or SolveOptions()
         sigma = None if o.survey_sigma_mm is None else o.survey_sigma_mm * 1e-3
-        return await call(service.solve(sid, reference=o.reference, survey_sigma_m=sigma))
+        return await service.solve(sid, reference=o.reference, survey_sigma_m=sigma)
 
     @router.post("/sessions/{sid}/apply", dependencies=[auth],
                  responses={409: {"description": "not solved, or applied already"},
                             422: {"description": "made for another array"}})
     async def apply(sid: SessionId) -> dict[str, Any]:
         """Store the solved calibration as a new version and make it active now."""
-        return await call(service.apply(sid))
+        return await service.apply(sid)
 
     return router

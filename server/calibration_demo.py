@@ -20,18 +20,17 @@ import time
 import urllib.error
 import urllib.request
 from dataclasses import replace
-from typing import TYPE_CHECKING, Any, Callable
+from typing import Any, Callable
 
 import numpy as np
 
+from xrloc_core.sim.engine import BlinkTruth, RoomConfig
+from xrloc_core.sim.scenario import Scenario, room_config
 from xrloc_core.sim.trajectory import Path, scripted
 
-if TYPE_CHECKING:
-    from xrloc_core.sim.engine import BlinkTruth, RoomConfig
-    from xrloc_core.sim.scenario import Scenario
-
-    from .daemon import Daemon
-    from .emulator import Emulator
+from .daemon import Daemon
+from .emulator import Emulator
+from .stream import plain_message
 
 log = logging.getLogger(__name__)
 
@@ -137,11 +136,9 @@ def points_for_room(room: Any) -> dict[str, tuple[float, float]]:
     return {k: (room.min[0] + x * sx, room.min[1] + y * sy) for k, (x, y) in CALIBRATION_POINTS_M.items()}
 
 
-def realistic_room(scenario: "Scenario", *, carry_speed_m_s: float = CARRY_SPEED_M_S
-                   ) -> tuple["RoomConfig", HeldPath]:
+def realistic_room(scenario: Scenario, *, carry_speed_m_s: float = CARRY_SPEED_M_S
+                   ) -> tuple[RoomConfig, HeldPath]:
     """The scenario's room with hardware biases on and its first tag under the walkthrough's control."""
-    from xrloc_core.sim.scenario import room_config
-
     cfg = room_config(replace(scenario, bias=True))
     first = cfg.tags[0]
     held = HeldPath(first.path, carry_speed_m_s)
@@ -161,7 +158,7 @@ class AccuracyProbe:
         self._last: dict[str, int] = {}
         self.errors_m: list[float] = []
 
-    def truth_received(self, truth: "BlinkTruth") -> None:
+    def truth_received(self, truth: BlinkTruth) -> None:
         p = truth.position
         self._truth.setdefault(f"{truth.eui:016x}", {})[truth.seq & 0xFF] = (truth.t, float(p[0]), float(p[1]))
 
@@ -239,7 +236,7 @@ class WalkthroughError(Exception):
 class Walkthrough:
     """The three-point calibration an operator would do, run against a demo daemon and emulator."""
 
-    def __init__(self, daemon: "Daemon", emu: "Emulator", held: HeldPath, *,
+    def __init__(self, daemon: Daemon, emu: Emulator, held: HeldPath, *,
                  out: Callable[[str], None] = lambda s: print(s, flush=True),
                  measure_s: float = MEASURE_S, blinks: int | None = None, settle_s: float = SETTLE_S,
                  reconverge_s: float = RECONVERGE_S) -> None:
@@ -268,8 +265,6 @@ class Walkthrough:
         self._show()
 
     def _show(self) -> None:
-        from .stream import plain_message
-
         if self._banner and len(self.daemon.hub):
             self.daemon.hub.publish("calibration", "demo", plain_message(
                 {"type": "calibration", "topic": "demo", "state": "demo", "text": self._banner}))
@@ -343,7 +338,7 @@ class Walkthrough:
                  f"(before: {accuracy_text(self.before)})")
 
 
-def start_walkthrough(daemon: "Daemon", emu: "Emulator", held: HeldPath, **kw: Any) -> Walkthrough:
+def start_walkthrough(daemon: Daemon, emu: Emulator, held: HeldPath, **kw: Any) -> Walkthrough:
     """Run the walkthrough as a daemon task (stopped with the daemon)."""
     w = Walkthrough(daemon, emu, held, **kw)
     daemon.tasks.spawn("calibration-demo", w.run())

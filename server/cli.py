@@ -1,6 +1,6 @@
 """The ``xrloc`` command line. Each subcommand lives in its own module exposing
-``configure(parser)`` and ``run(args) -> int``; modules import their heavy dependencies inside
-``run`` so that ``xrloc replay`` starts without loading the web stack.
+``configure(parser)`` and ``run(args) -> int``, and only the chosen one is imported: ``xrloc replay``
+never loads the web stack, ``xrloc serve`` never loads the emulator or the benches.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("server.replay", "localize recorded measurements (JSONL in, fixes JSONL out)"),
     "calibrate": ("server.calibrate", "fit hardware biases from blinks at surveyed points"),
     "emulate": ("server.emulator.cli", "run the hardware emulator on pseudo-terminals"),
-    "serve": ("server.daemon", "run the localization daemon"),
+    "serve": ("server.serve", "run the localization daemon"),
     "demo": ("server.demo", "run the whole system on the emulator, with a web viewer"),
     "bench": ("server.bench", "measure speed and capacity: core, wire, e2e, mac"),
 }

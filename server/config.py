@@ -45,6 +45,8 @@ from xrloc_core.errors import ConfigError
 from xrloc_core.geometry import Setup, load_toml, setup_from_mapping
 from xrloc_core.tables import reject_unknown, table
 
+from .mac import config_from_options
+
 DEFAULT_CONFIG_PATH = "/etc/xrloc/xrloc.toml"
 TOKEN_ENV = "XRLOC_API_TOKEN"
 DEFAULT_RECEIVER_BAUD = 921600
@@ -167,8 +169,6 @@ def _port(tbl: Any, path: str | None, prefix: str, default_baud: int) -> PortCon
 
 def _check_mac(options: Mapping[str, Any], join: str, path: str | None) -> None:
     """Let the MAC controller validate its own keys; its errors get this file's path."""
-    from server.mac import config_from_options
-
     try:
         config_from_options(dict(options), join)
     except ConfigError as exc:

@@ -2,7 +2,9 @@
 
 The emulator creates the six receivers and the gateway on pseudo-terminals and writes a daemon config
 for them; the daemon runs on that config exactly as ``xrloc serve`` would (MAC, ports, filters, REST,
-stream), plus the emulator's ground truth on the stream (``?truth=1``, the viewer asks for it).
+stream). The demo wiring lives here, beside the daemon rather than inside it: the emulator's ground
+truth on the stream (:func:`serve_truth`: the ``truth`` feature, ``?truth=1``, which the viewer asks
+for) and, with ``--realistic``, the calibration walkthrough (:mod:`server.calibration_demo`).
 State goes to a temporary directory unless ``--state-dir`` is given. Ctrl-C stops both cleanly.
 """
 
@@ -11,13 +13,30 @@ from __future__ import annotations
 import argparse
 import asyncio
 import dataclasses
+import errno
 import logging
 import os
 import shutil
+import socket
 import sys
 import tempfile
+from typing import Callable
+
+from xrloc_core.errors import XrlocError
+from xrloc_core.sim.engine import BlinkTruth
+from xrloc_core.sim.scenario import Scenario
+
+from .calibration_demo import realistic_room, start_walkthrough
+from .config import TOKEN_ENV, load_config
+from .daemon import Daemon
+from .emulator import Emulator, EmulatorOptions
+from .serve import run_until_signalled
+from .stream import truth_message
 
 log = logging.getLogger(__name__)
+
+TRUTH_PERIOD_S = 0.02
+"""Truth is sampled at 50 Hz for the viewer: smoother than the eye needs, cheap beside 1000 fixes/s."""
 
 DEFAULT_TAGS = 4
 DEFAULT_RATE_HZ = 50.0
@@ -42,8 +61,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def _check(args: argparse.Namespace) -> None:
-    from xrloc_core.errors import XrlocError
-
     if not 1 <= args.tags <= 254:
         raise XrlocError(f"--tags must be 1..254 (one-byte tag addresses), got {args.tags}")
     if not 0 < args.rate <= 1000 or args.tags * args.rate > 1000:
@@ -54,9 +71,6 @@ def _check(args: argparse.Namespace) -> None:
 
 def _port(args: argparse.Namespace) -> int:
     """The asked port; without ``--port``, 8000 unless something already listens there."""
-    import errno
-    import socket
-
     if args.port is not None:
         return args.port
     with socket.socket() as s:
@@ -70,13 +84,17 @@ def _port(args: argparse.Namespace) -> int:
     return DEFAULT_PORT
 
 
+TruthSource = Callable[[], list[tuple[str, tuple[float, float, float]]]]
+"""``source() -> [(tag, (x, y, z)), ...]``: where each tag really is now (metres)."""
+
+
 class TruthCache:
-    """Latest true position per tag (EUI-64 text), fed by the emulator's truth hub."""
+    """Latest true position per tag (EUI-64 text), fed by the emulator's truth hub; a TruthSource."""
 
     def __init__(self) -> None:
         self.latest: dict[str, tuple[float, float, float]] = {}
 
-    def record(self, truth) -> None:
+    def record(self, truth: BlinkTruth) -> None:
         p = truth.position
         self.latest[f"{truth.eui:016x}"] = (float(p[0]), float(p[1]), float(p[2]))
 
@@ -84,21 +102,29 @@ class TruthCache:
         return list(self.latest.items())
 
 
+def serve_truth(daemon: Daemon, source: TruthSource, period_s: float = TRUTH_PERIOD_S) -> None:
+    """Offer ground truth on ``daemon``'s stream: the ``truth`` feature, and ``truth`` messages from
+    ``source`` every ``period_s`` to the clients that asked for them (``?truth=1``). Call before
+    :meth:`Daemon.start`; the loop is one of the daemon's (a failing step is counted, it carries on)."""
+    daemon.stream.features.append("truth")
+
+    def publish() -> None:
+        if not daemon.hub.wants_truth:
+            return
+        t_us = daemon.pipeline.server_time_us()
+        for tag, pos in source():
+            daemon.hub.publish("truth", tag, truth_message(tag, t_us, pos))
+
+    daemon.every("truth-stream", period_s, publish)
+
+
 async def demo(args: argparse.Namespace, on_ready=None, stop: asyncio.Event | None = None) -> None:
     """Run the demo until SIGINT/SIGTERM (or ``stop``); ``on_ready(daemon, emulator)`` once serving."""
-    from xrloc_core.sim.scenario import Scenario
-
-    from .config import TOKEN_ENV, load_config
-    from .daemon import Daemon, run_until_signalled
-    from .emulator import Emulator, EmulatorOptions
-
     run_dir = tempfile.mkdtemp(prefix="xrloc-demo-")
     state_dir = args.state_dir or os.path.join(run_dir, "state")
     scenario = Scenario(n_tags=args.tags, rate_hz=args.rate, trajectory=args.trajectory, seed=args.seed)
     room = held = None
     if getattr(args, "realistic", False):
-        from .calibration_demo import realistic_room
-
         room, held = realistic_room(scenario)
     emu = Emulator(EmulatorOptions(scenario=scenario, run_dir=run_dir, truth_port=None,
                                    server_host=args.host, server_port=_port(args), state_dir=state_dir),
@@ -110,7 +136,8 @@ async def demo(args: argparse.Namespace, on_ready=None, stop: asyncio.Event | No
         config = load_config(emu.config_path)  # XRLOC_API_TOKEN applies here as in serve
         if args.dispatch:
             config = dataclasses.replace(config, server=dataclasses.replace(config.server, dispatch=args.dispatch))
-        daemon = Daemon(config, truth=truth, seed=args.seed)
+        daemon = Daemon(config, seed=args.seed)
+        serve_truth(daemon, truth)
         print("xrloc demo: starting (a first run compiles the filter kernels: up to a minute)", flush=True)
 
         def ready(d: Daemon) -> None:
@@ -119,8 +146,6 @@ async def demo(args: argparse.Namespace, on_ready=None, stop: asyncio.Event | No
                   f"  viewer   {d.url}\n  API docs {d.url}docs\n  stream   {d.url.replace('http', 'ws')}v1/stream"
                   f"{token}\nCtrl-C to stop.", flush=True)
             if held is not None:
-                from .calibration_demo import start_walkthrough
-
                 start_walkthrough(d, emu, held)
             if on_ready is not None:
                 on_ready(d, emu)

@@ -31,6 +31,8 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, Callable
 
+import serial_asyncio
+
 from xrloc_core.errors import XrlocError
 from xrloc_core.wire.airtime import lora_airtime_s
 from xrloc_core.wire.gateway import (
@@ -401,8 +403,6 @@ class GatewayClient:
         if self._open_connection is not None:
             transport, proto = await self._open_connection(protocol_factory)
         else:
-            import serial_asyncio  # pyserial-asyncio, only when a real port is opened
-
             loop = asyncio.get_running_loop()
             transport, proto = await serial_asyncio.create_serial_connection(
                 loop, protocol_factory, self.port, baudrate=self.baudrate)

@@ -62,6 +62,7 @@ from xrloc_core.wire.mac import (
 
 from .gateway import GatewayUnavailable
 from .ports import LogOnce
+from .records import TagAssignment
 from .tasks import TaskSet
 
 __all__ = ["CapacityError", "MacConfig", "MacController", "TagAssignment"]
@@ -103,19 +104,6 @@ MIN_SUPERFRAME_S = 0.1
 """TIME_SYNC numbers superframes in 32 bits: at 0.1 s or longer that lasts 13.6 years of gateway uptime."""
 SETTLE_S = 0.05
 """After the sync that gives a tag its time reference, blinks older than this were unscheduled."""
-
-
-@dataclass(frozen=True)
-class TagAssignment:
-    """A tag's place in the schedule: ``slot`` in [0, period_slots), ``rate_hz`` as granted, ``epoch``
-    the superframe from which it holds. Also the stored form (:meth:`server.store.Store.assignments`)."""
-
-    eui: str
-    short_id: int
-    slot: int
-    period_slots: int
-    rate_hz: float
-    epoch: int
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,11 @@
-"""Counters, gauges and latency summaries, rendered as Prometheus text (exposition format 0.0.4).
+"""The daemon's own counters, gauges and latency summaries, as the hot path updates them.
 
-Hand-written on purpose: the daemon has a few dozen series, all owned by one event loop, so plain
-integers beat a client library's locks. Rates per second are computed over a sliding window for
-/v1/status. :class:`LoopLagMonitor` measures how late the event loop wakes a sleeping task.
+Plain Python numbers, owned by the one event loop: an increment costs about 100 ns, against about
+400 ns for a prometheus-client counter (whose lock guards against threads the loop does not have;
+measured on the reference machine with ``timeit`` over 10^6 calls, see docs/daemon.md), and the
+pipeline counts some 7000 times a second. Counters also give rates per second over a sliding window
+for /v1/status. :mod:`server.exposition` reads them at scrape time for ``/metrics``.
+:class:`LoopLagMonitor` measures how late the event loop wakes a sleeping task.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Callable, Iterable
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -110,62 +113,22 @@ class Metrics:
             s = self._summaries[key] = Summary()
         return s
 
-    def render(self, extra_gauges: Iterable[tuple[str, dict[str, str], float]] = (),
-               extra_counters: Iterable[tuple[str, dict[str, str], float]] = ()) -> str:
-        """Prometheus text format; ``extra_gauges`` and ``extra_counters`` (counts that only grow,
-        named ``*_total``) are computed at scrape time. A series nobody described gets its name as
-        its help, so every series has a ``# HELP`` line."""
-        lines: list[str] = []
-        typed: set[str] = set()
+    def help(self, name: str) -> str:
+        """The description of ``name``; a series nobody described is described by its name."""
+        return self._help.get(name, name.replace("_", " "))
 
-        def head(name: str, kind: str) -> None:
-            if name not in typed:
-                typed.add(name)
-                help_text = self._help.get(name, name.replace("_", " "))
-                lines.append(f"# HELP {name} {_escape_help(help_text)}")
-                lines.append(f"# TYPE {name} {kind}")
+    def counters(self) -> Iterator[tuple[str, dict[str, str], Counter]]:
+        """``(name, labels, counter)`` of every counter, sorted by name and labels."""
+        for (name, labels), c in sorted(self._counters.items(), key=lambda kv: kv[0]):
+            yield name, dict(labels), c
 
-        counters: dict[tuple[str, tuple], float] = {k: c.value for k, c in self._counters.items()}
-        for name, labels, v in extra_counters:
-            counters[(name, tuple(sorted(labels.items())))] = v
-        for (name, labels), v in sorted(counters.items()):
-            head(name, "counter")
-            lines.append(f"{name}{_labels(labels)} {_num(v) if isinstance(v, float) else int(v)}")
-        gauges = dict(self._gauges)
-        for name, labels, v in extra_gauges:
-            gauges[(name, tuple(sorted(labels.items())))] = float(v)
-        for (name, labels), v in sorted(gauges.items()):
-            head(name, "gauge")
-            lines.append(f"{name}{_labels(labels)} {_num(v)}")
-        for (name, labels), s in sorted(self._summaries.items()):
-            head(name, "summary")
-            for q in (0.5, 0.9, 0.99):
-                lines.append(f"{name}{_labels(labels + (('quantile', str(q)),))} {_num(s.quantile(q))}")
-            lines.append(f"{name}_sum{_labels(labels)} {_num(s.total)}")
-            lines.append(f"{name}_count{_labels(labels)} {s.count}")
-        return "\n".join(lines) + "\n"
+    def gauges(self) -> Iterator[tuple[str, dict[str, str], float]]:
+        for (name, labels), v in sorted(self._gauges.items()):
+            yield name, dict(labels), v
 
-
-def _escape(v: str) -> str:
-    return v.replace("\\", "\\\\").replace("\n", "\\n").replace('"', '\\"')
-
-
-def _escape_help(v: str) -> str:
-    return v.replace("\\", "\\\\").replace("\n", "\\n")
-
-
-def _labels(labels: tuple) -> str:
-    if not labels:
-        return ""
-    return "{" + ",".join(f'{k}="{_escape(str(v))}"' for k, v in labels) + "}"
-
-
-def _num(v: float) -> str:
-    if math.isnan(v):
-        return "NaN"
-    if math.isinf(v):
-        return "+Inf" if v > 0 else "-Inf"
-    return repr(float(v))
+    def summaries(self) -> Iterator[tuple[str, dict[str, str], Summary]]:
+        for (name, labels), s in sorted(self._summaries.items(), key=lambda kv: kv[0]):
+            yield name, dict(labels), s
 
 
 class LoopLagMonitor:

@@ -71,7 +71,9 @@ class Pipeline:
     ``assembler`` is a :class:`xrloc_core.wire.assembler.BlinkAssembler`;
     ``filter_factory(tag) -> filter`` makes a per-tag filter with ``update(m) -> Fix | None``;
     ``tag_name(m) -> str | None`` maps an assembled blink to the tag id streamed (``None`` drops it);
-    ``observe(m)`` is told of every assembled blink (the MAC's slot check).
+    ``observe(m)`` is told of every assembled blink (the MAC's slot check). :attr:`bias` is the
+    hardware bias in use (``None``: uncalibrated); ``filter_factory`` reads it for every new filter,
+    :meth:`set_bias` changes it for the running ones too.
     """
 
     def __init__(self, setup: Setup, *, assembler: Any, decode_report: Callable[[Any], Any],
@@ -91,6 +93,7 @@ class Pipeline:
         self.tag_name = tag_name
         self.observe = observe
         self.tags: dict[str, TagLive] = {}
+        self.bias: Any = None
         self.taps: list[Callable[[str, Measurement], None]] = []
         """Called with (tag, measurement) for every named blink before it is localized (the
         calibration capture listens here); a failing tap is counted and logged, never fatal."""
@@ -156,7 +159,7 @@ class Pipeline:
         # If the loop stalled past a blink's deadline, these bytes may well have been waiting in the
         # kernel since before it; they are assembled as of just before that deadline, so that data
         # never loses a race against its own late reading. Only the timer declares timeouts, after
-        # letting the ports be read (Daemon._assembly_timer).
+        # letting the ports be read (the daemon's assembly timer).
         now_s = read_ns * 1e-9
         deadline = self.assembler.next_deadline()
         if deadline is not None and deadline <= now_s:
@@ -284,8 +287,10 @@ class Pipeline:
         self.tags.pop(tag, None)
 
     def set_bias(self, bias: Any) -> None:
-        """Give every running filter the hardware bias ``bias``: now when it is idle, else as soon as
-        its update in the pool returns (before its next one)."""
+        """Use the hardware bias ``bias`` from now on: for every filter made later, and for every
+        running one now when it is idle, else as soon as its update in the pool returns (before its
+        next one)."""
+        self.bias = bias
         for live in self.tags.values():
             if hasattr(live.filter, "set_bias"):
                 live.pending_bias = (bias,)

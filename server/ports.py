@@ -16,6 +16,8 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
+import serial_asyncio
+
 log = logging.getLogger(__name__)
 
 BACKOFF_BASE_S = 0.25
@@ -140,8 +142,6 @@ class PortSupervisor:
     async def _open(self, protocol_factory: Callable[[], FrameProtocol]):
         if self._open_connection is not None:
             return await self._open_connection(protocol_factory)
-        import serial_asyncio  # pyserial-asyncio; imported here so the pure tests need no serial stack
-
         loop = asyncio.get_running_loop()
         return await serial_asyncio.create_serial_connection(
             loop, protocol_factory, self.stats.device, baudrate=self._baudrate)

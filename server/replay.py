@@ -17,11 +17,15 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import sys
 from typing import IO, Iterator
 
+from xrloc_core.calibration import load_calibration
 from xrloc_core.errors import XrlocError
 from xrloc_core.files import open_output
+from xrloc_core.geometry import load_setup
+from xrloc_core.measurement import MeasurementError, read_measurements
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -56,17 +60,11 @@ def tag_seed(base: int, order: int) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-
-    from xrloc_core.filter import TagFilter
-    from xrloc_core.geometry import load_setup
-    from xrloc_core.measurement import MeasurementError, read_measurements
+    from xrloc_core.filter import TagFilter  # numba: loaded only to localize (see the module docstring)
 
     setup = load_setup(args.array)
     bias = None
     if args.calibration:
-        from xrloc_core.calibration import load_calibration
-
         bias = load_calibration(args.calibration, setup.array)
 
     filters: dict[str, TagFilter] = {}

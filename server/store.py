@@ -17,18 +17,20 @@ Tables::
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
+import functools
 import os
 import sqlite3
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
-from typing import Any, Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any, Callable, Iterator, Sequence
 
-from xrloc_core.errors import XrlocError
+from .errors import StoreError
+from .records import CalibrationRecord, TagAssignment, TagRecord
 
-from .mac import TagAssignment
+__all__ = ["DB_NAME", "MIGRATIONS", "Store", "StoreError", "open_database", "transaction"]
 
 DB_NAME = "xrloc.sqlite3"
 BUSY_TIMEOUT_S = 5.0
@@ -66,10 +68,6 @@ MIGRATIONS: tuple[str, ...] = (
     CREATE UNIQUE INDEX calibrations_one_active ON calibrations(active) WHERE active = 1;
     """,
 )
-
-
-class StoreError(XrlocError):
-    """An xrloc database is unusable (corrupt, newer schema, unwritable directory)."""
 
 
 def open_database(path: str, migrations: Sequence[str], *, advice: str) -> sqlite3.Connection:
@@ -141,31 +139,6 @@ def transaction(conn: sqlite3.Connection, lock: threading.Lock) -> Iterator[sqli
             raise
 
 
-@dataclass(frozen=True)
-class TagRecord:
-    """A tag as stored: ``eui`` 16 hex digits, requested ``rate_hz``, API-``registered`` or joined."""
-
-    eui: str
-    name: str
-    rate_hz: float
-    enabled: bool
-    registered: bool
-    created_s: float
-    updated_s: float
-
-
-@dataclass(frozen=True)
-class CalibrationRecord:
-    """A stored calibration: the TOML text as uploaded, for the array with ``fingerprint``."""
-
-    id: int
-    created_s: float
-    name: str
-    fingerprint: str
-    toml: str
-    active: bool
-
-
 class Store:
     """The daemon's database. Open with :meth:`open`; thread-safe, one connection, one writer."""
 
@@ -194,6 +167,14 @@ class Store:
         if self._executor is None:
             self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="xrloc-store")
         return self._executor
+
+    async def call(self, fn: Callable[..., Any], *args: Any, **kw: Any) -> Any:
+        """``fn(*args, **kw)`` (a method of this store) on the store's thread; the loop never waits on an fsync."""
+        return await asyncio.get_running_loop().run_in_executor(self.executor(), functools.partial(fn, *args, **kw))
+
+    def submit(self, fn: Callable[..., Any], *args: Any) -> Future:
+        """Queue ``fn(*args)`` on the store's thread without waiting (writes run in submission order)."""
+        return self.executor().submit(fn, *args)
 
     def close(self) -> None:
         if self._executor is not None:

@@ -30,9 +30,11 @@ import json
 import logging
 import time
 from dataclasses import dataclass
-from typing import Any, Awaitable, Callable
+from typing import Any, Awaitable, Callable, Coroutine
 
 from xrloc_core.measurement import Fix
+
+from .tasks import TaskSet
 
 log = logging.getLogger(__name__)
 
@@ -164,3 +166,45 @@ class StreamHub:
             "published": self.published,
             "skipped_for_slow_clients": self.dropped_total + sum(c.skipped for c in self._clients),
         }
+
+
+class StreamService:
+    """The stream as its endpoint serves it: the hello, the features on offer, and the life of each
+    client (in the hub, with its sender and reader as named tasks of the daemon).
+
+    ``hello()`` gives the server's part of the hello (version, clock, array, tags). ``features``
+    lists what the stream carries; ``"truth"`` is added by the demo wiring, which feeds it.
+    """
+
+    def __init__(self, hub: StreamHub, tasks: TaskSet, hello: Callable[[], dict[str, Any]]) -> None:
+        self.hub = hub
+        self.tasks = tasks
+        self._hello = hello
+        self.features: list[str] = ["location", "status"]
+        self._client_ids = 0
+
+    def offers(self, feature: str) -> bool:
+        return feature in self.features
+
+    def hello_text(self, *, truth: bool) -> str:
+        """The first message to a client; ``truth``: the client gets ground truth messages."""
+        doc = {"type": "hello", "protocol": PROTOCOL_VERSION, **self._hello(), "truth": truth,
+               "features": [f for f in self.features if f != "truth" or truth]}
+        return plain_message(doc).render(0)
+
+    async def serve(self, client: Client, sender: Coroutine[Any, Any, Any],
+                    receiver: Coroutine[Any, Any, Any]) -> None:
+        """Run one connected client until its ``sender`` (which runs ``client.run()``) or its
+        ``receiver`` (which reads what the client sends) ends; then take it out of the hub."""
+        self.hub.add(client)
+        self._client_ids += 1
+        cid = self._client_ids
+        send = self.tasks.spawn(f"ws{cid}:send", sender)
+        recv = self.tasks.spawn(f"ws{cid}:recv", receiver)
+        try:
+            await asyncio.wait({send, recv}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            self.hub.remove(client)
+            for t in (send, recv):
+                t.cancel()
+            await asyncio.gather(send, recv, return_exceptions=True)

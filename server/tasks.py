@@ -4,13 +4,20 @@
 and an exception in it is reported only when it is garbage-collected. :class:`TaskSet` holds every
 task it starts, names it (visible in ``asyncio.all_tasks()`` and in /v1/status), logs a crash at
 once, and cancels the lot in reverse start order on shutdown.
+
+The daemon's own loops survive a failing step (:func:`every`, :class:`LoopErrors`): a dead assembly
+timer would leave incomplete blinks waiting until the assembler overflows, a dead status stream
+would freeze the viewer's panel.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
-from typing import Any, Coroutine
+from typing import Any, Callable, Coroutine
+
+from .metrics import Counter, Metrics
+from .ports import LogOnce
 
 log = logging.getLogger(__name__)
 
@@ -75,3 +82,35 @@ class TaskSet:
             done, pending = await asyncio.wait([task], timeout=CANCEL_TIMEOUT_S)
             if pending:
                 log.error("task %s ignored cancellation for %.1f s", name, CANCEL_TIMEOUT_S)
+
+
+class LoopErrors:
+    """Failed steps of background loops, by loop name: counted (``/v1/status`` ``loop_errors``,
+    ``xrloc_loop_errors_total{loop}``) and logged, at WARNING the first time and at DEBUG after."""
+
+    def __init__(self, metrics: Metrics) -> None:
+        self._metrics = metrics
+        self._counters: dict[str, Counter] = {}
+        self._warn = LogOnce(log)
+        metrics.describe("xrloc_loop_errors_total", "Failed steps of a background loop (it carries on)")
+
+    def __call__(self, name: str, exc: Exception) -> None:
+        c = self._counters.get(name)
+        if c is None:
+            c = self._counters[name] = self._metrics.counter("xrloc_loop_errors_total", loop=name)
+        c.inc()
+        self._warn(name, "background loop %s failed (continuing): %s", name, exc, exc_info=exc)
+
+    def as_dict(self) -> dict[str, int]:
+        return {name: c.value for name, c in self._counters.items()}
+
+
+async def every(period_s: float, step: Callable[[], Any], failed: Callable[[Exception], None]) -> None:
+    """Call ``step()`` every ``period_s`` for ever; a step that raises is reported to ``failed`` and
+    the loop carries on."""
+    while True:
+        await asyncio.sleep(period_s)
+        try:
+            step()
+        except Exception as exc:
+            failed(exc)

@@ -1,7 +1,13 @@
 """``xrloc bench core|wire|e2e|mac``: speed measurements that print figures (never assertions).
 
 Each benchmark is a module of this package with ``configure(parser)`` and ``run(args) -> int``;
-one that is not part of this build is left out of the choices.
+one that is not part of this build is left out of the choices. ``configure`` imports every bench
+module, so each imports what it measures inside its functions: ``xrloc bench wire`` does not wait
+for numba to load the filter kernels (0.7 s from a warm cache, minutes from a cold one), nor for the
+emulator and the WebSocket client that only ``e2e`` needs.
+
+Nothing of the daemon's production path imports this package (a test checks ``xrloc serve``'s
+modules); ``e2e`` runs the daemon as a separate ``xrloc serve`` process.
 """
 
 from __future__ import annotations

@@ -14,10 +14,16 @@ Faults are scheduled with ``--fault KIND[:RX]@START[+DURATION][=VALUE]`` (second
 from __future__ import annotations
 
 import argparse
+import asyncio
+import json
 import re
+import signal
 from dataclasses import dataclass
 
 from xrloc_core.errors import XrlocError
+from xrloc_core.sim.scenario import Scenario, room_config
+
+from .emulator import Emulator, EmulatorOptions, format_paths
 
 FAULT_KINDS = ("vanish", "silence", "noise", "flips", "gateway")
 _FAULT_RE = re.compile(r"^(?P<kind>[a-z]+)(?::(?P<rx>\d+))?@(?P<start>[0-9.]+)(?:\+(?P<dur>[0-9.]+))?"
@@ -113,14 +119,6 @@ def schedule_faults(emu, faults: list[FaultSpec]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import asyncio
-    import json
-    import signal
-
-    from xrloc_core.sim.scenario import Scenario, room_config
-
-    from .emulator import Emulator, EmulatorOptions, format_paths
-
     faults = []
     for text in args.fault:
         try:

@@ -174,7 +174,7 @@ async def test_restart_keeps_tags_and_slots(tmp_path):
             async with httpx.AsyncClient(base_url=d.url) as c:
                 again = {t["id"]: t["slot"] for t in (await c.get("/v1/tags")).json()}
             assert again == {e: s for e, (s, _) in before.items()}, "tags were re-slotted after the restart"
-            mac = d.status()["mac"]["counters"]
+            mac = d.status.report()["mac"]["counters"]
             assert mac["joins_accepted"] == 0 and mac["moves"] == 0, mac  # nobody had to join again
         finally:
             await d.stop()
@@ -196,10 +196,10 @@ async def test_registered_join_policy(tmp_path):
         await wait_for(lambda: allowed in d.pipeline.tags and d.pipeline.tags[allowed].fixes > 20, TRACK_TIMEOUT_S,
                        "the registered tag localized")
         await asyncio.sleep(2.5)  # at least one more join request of the other tag
-        assert other not in d.pipeline.tags and other not in d._tags
-        mac = d.status()["mac"]["counters"]
+        assert other not in d.pipeline.tags and other not in d.tags
+        mac = d.status.report()["mac"]["counters"]
         assert mac["joins_rejected"] >= 1, mac
-        assert d.status()["pipeline"]["unknown_tag_blinks"] > 0  # it blinks, unscheduled and unnamed
+        assert d.status.report()["pipeline"]["unknown_tag_blinks"] > 0  # it blinks, unscheduled and unnamed
     finally:
         await d.stop()
         await emu.stop()

@@ -108,12 +108,15 @@ class RotatingGap(Feeder):
 async def test_background_loops_survive_a_failing_step(pty_receivers, tmp_path, caplog):
     import httpx
 
+    from server.demo import serve_truth
+
     truth = FailOnce(lambda: [("addr-7", (1.2, 1.6, 0.0))])
-    d = Daemon(daemon_config(pty_receivers.paths, tmp_path / "state"), truth=truth, seed=1)
+    d = Daemon(daemon_config(pty_receivers.paths, tmp_path / "state"), seed=1)
+    serve_truth(d, truth)
     await d.start()
     try:
         d.pipeline.expire = FailOnce(d.pipeline.expire)
-        d.brief_status = FailOnce(d.brief_status)
+        d.status.brief = FailOnce(d.status.brief)
         f = RotatingGap(pty_receivers, {7: (1.2, 1.6)})  # every blink incomplete: only the timer emits it
         feeder = d.tasks.spawn("test-feeder", f.run())
         url = d.url.replace("http", "ws") + "v1/stream?truth=1"
@@ -246,7 +249,7 @@ async def test_metrics_export_counts_as_counters_each_with_help(daemon, feeding)
     assert not [n for n, k in kinds.items() if k != "counter" and n.endswith("_total")]
     assert all(f["help"] for f in fam.values())
     rx0 = [s for s in fam["xrloc_port_bytes_total"]["samples"] if 'port="rx0"' in s]
-    assert len(rx0) == 1 and int(rx0[0].split()[-1]) > 0
+    assert len(rx0) == 1 and float(rx0[0].split()[-1]) > 0
 
 
 # -- start-up line and port messages ---------------------------------------------------------------
@@ -324,9 +327,9 @@ async def test_port_errors_are_short_and_a_lost_port_says_when_it_is_back(pty_re
 async def test_an_assignment_is_committed_before_its_downlink_is_sent(pty_receivers, tmp_path):
     import threading
 
-    from server.daemon import StoreFirstGateway
-    from server.mac import TagAssignment
+    from server.records import TagAssignment
     from server.store import Store
+    from server.tags import StoreFirstGateway
 
     sent: list[tuple[bytes, list]] = []
 
@@ -340,6 +343,7 @@ async def test_an_assignment_is_committed_before_its_downlink_is_sent(pty_receiv
 
     d = Daemon(daemon_config(pty_receivers.paths, tmp_path / "state"))
     store = d.store = await asyncio.to_thread(Store.open, str(tmp_path / "state"))
+    await d.tags.load(store)
     try:
         slow = threading.Event()
         save = store.save_assignment
@@ -350,10 +354,10 @@ async def test_an_assignment_is_committed_before_its_downlink_is_sent(pty_receiv
 
         store.save_assignment = slow_save
         inner = AirGateway()
-        gw = StoreFirstGateway(inner, d._writes_committed)
+        gw = StoreFirstGateway(inner, d.tags.writes_committed)
         gw.on_packet = print
         assert inner.on_packet is print and gw.ready  # the rest is the gateway's own
-        d._assignment_changed(TagAssignment("70b3d5499a1c0001", 1, 3, 20, 50.0, 7))
+        d.tags.assignment_changed(TagAssignment("70b3d5499a1c0001", 1, 3, 20, 50.0, 7))
         tx = asyncio.create_task(gw.transmit(b"assignment", at_us=None))
         await asyncio.sleep(0.05)
         assert not sent and not tx.done()  # held while the write is pending

@@ -81,15 +81,41 @@ def families(text: str) -> dict[str, dict]:
 
 
 def test_render_types_and_describes_every_series():
+    from prometheus_client.parser import text_string_to_metric_families
+
+    from server.exposition import Exporter
+
     m = Metrics(clock=Clock())
     m.counter("a_total", port="rx0").inc(3)
     m.describe("a_total", "Things\nthat happened")
+    m.counter("c_total").inc()  # described by nobody
     m.summary("lat_seconds").observe(0.002)
-    text = m.render([("g_open", {"port": "rx0"}, 1.0)], [("b_total", {"port": 'r"1'}, 7), ("b_total", {}, 2)])
-    fam = families(text)
+
+    def scraped(scrape):  # series another part owns, read at scrape time
+        scrape.gauge("g_open", "1 while open", 1.0, {"port": "rx0"})
+        scrape.counter("b_total", "Bees", 7, {"port": 'r"1'})
+        scrape.counter("b_total", "Bees", 2)
+
+    text = Exporter(m, scraped).render().decode("utf-8")
+    fam = {k: v for k, v in families(text).items() if not k.startswith(("process_", "python_"))}
     assert {k: v["type"] for k, v in fam.items()} == {
-        "a_total": "counter", "b_total": "counter", "g_open": "gauge", "lat_seconds": "summary"}
-    assert fam["a_total"]["help"] == "Things\\nthat happened" and fam["b_total"]["help"] == "b total"
-    assert fam["a_total"]["samples"] == ['a_total{port="rx0"} 3']
-    assert sorted(fam["b_total"]["samples"]) == ['b_total 2', 'b_total{port="r\\"1"} 7']
+        "a_total": "counter", "b_total": "counter", "c_total": "counter", "g_open": "gauge", "lat_seconds": "summary"}
+    assert fam["a_total"]["help"] == "Things\\nthat happened" and fam["c_total"]["help"] == "c total"
+    assert fam["a_total"]["samples"] == ['a_total{port="rx0"} 3.0']
+    assert sorted(fam["b_total"]["samples"]) == ['b_total 2.0', 'b_total{port="r\\"1"} 7.0']
     assert fam["g_open"]["samples"] == ['g_open{port="rx0"} 1.0']
+    assert len(fam["lat_seconds"]["samples"]) == 5  # three quantiles, _sum, _count
+    # and Prometheus' own parser reads it back: values, labels, quantiles
+    parsed = {f.name: f for f in text_string_to_metric_families(text)}
+    assert [(s.labels, s.value) for s in parsed["a"].samples] == [({"port": "rx0"}, 3.0)]
+    assert {s.labels["port"] for s in parsed["b"].samples if s.labels} == {'r"1'}
+    lat = {(s.name, s.labels.get("quantile")): s.value for s in parsed["lat_seconds"].samples}
+    assert lat[("lat_seconds", "0.5")] == pytest.approx(0.002) and lat[("lat_seconds_count", None)] == 1
+    assert "process_resident_memory_bytes" in parsed  # the library's process collector rides along
+
+
+def test_a_counter_must_be_named_total():
+    from server.exposition import Scrape
+
+    with pytest.raises(ValueError, match="_total"):
+        Scrape().counter("fixes", "Fixes", 1)

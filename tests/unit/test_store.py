@@ -8,8 +8,8 @@ import textwrap
 
 import pytest
 
-from server.mac import TagAssignment
-from server.calibration_session import SessionStore
+from server.records import TagAssignment
+from server.calibration_store import SessionStore
 from server.store import DB_NAME, MIGRATIONS, Store, StoreError, open_database
 
 

@@ -2,60 +2,53 @@
 
 A *session* collects K >= 3 *points*. For each point an operator holds a tag still at a surveyed
 position and asks for N blinks of it; the service takes them from the pipeline's assembled blinks
-(the pipeline's measurement tap), persists them, and counts them as captured only once they are
-committed. Solving fits the hardware bias (:func:`xrloc_core.calibration.solve_calibration`, in a
-worker thread); applying stores the result as a new calibration version in the daemon's store and
-hands the bias to every running filter (``Pipeline.set_bias``) and to the filters made later
-(``Daemon.bias``). Any stored version can be made active again (rollback).
-
-Sessions and captured blinks live in their own SQLite file beside the daemon's state database
-(``state_dir/calibration.sqlite3``): captures are bulk data (a three-point session at 200 blinks is
-about 80 kB, and abandoned sessions pile up) that the small state database need not carry or back up.
-The same rules hold as for the state store (both open through :func:`server.store.open_database`):
-WAL, ``synchronous=FULL``, numbered migrations in ``PRAGMA user_version``, an integrity check on
-open, and a single writer thread. Tables::
-
-    sessions(id PK, created_s, name, fingerprint, blinks_default, state, result_toml, error,
-             calibration_id, updated_s)
-    points(session_id -> sessions, name, x, y, z, tag, required, created_s;  PK (session_id, name))
-    blinks(session_id, point -> points, seq, t, toa BLOB, phase BLOB)   float64 (N,) each, NaN = missed
+(the pipeline's measurement tap), persists them (:mod:`server.calibration_store`), and counts them as
+captured only once they are committed. Solving fits the hardware bias
+(:func:`xrloc_core.calibration.solve_calibration`, in a worker thread); applying stores the result as
+a new calibration version in the daemon's state store and hands the bias to the pipeline
+(``Pipeline.set_bias``: the running filters from their next blink, and the filters made later). Any
+stored version can be made active again (rollback).
 
 Session states: ``open`` (collecting points), ``solved`` (a result is ready to apply), ``applied``
 (stored as calibration version ``calibration_id``; the session is closed). Point states:
 ``capturing``, ``complete`` (captured == required) and ``incomplete`` (stopped early: deleted capture
 or a restart; posting the point again resumes it).
+
+Refusals are the domain errors of :mod:`server.errors` (``NotFound``, ``Conflict``, ``Invalid``, and
+``CalibrationError`` from the solver); the API maps them to HTTP.
 """
 
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import math
-import os
 import re
-import sqlite3
-import threading
 import time
 import tomllib
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Callable, Iterable
+from typing import Any, Callable
 
 import numpy as np
 
-from xrloc_core.errors import CalibrationError, XrlocError
+from xrloc_core.calibration import (ROOM_MARGIN_M, SURVEY_SIGMA_M, Calibration, PointSamples,
+                                    calibration_from_toml, calibration_to_mapping, calibration_to_toml,
+                                    solve_calibration)
 from xrloc_core.measurement import Measurement
 
-from .store import open_database, transaction
-
-if TYPE_CHECKING:
-    from xrloc_core.calibration import Calibration
-
-    from .daemon import Daemon
+from .calibration_store import SessionStore
+from .config import DaemonConfig
+from .errors import CalibrationError, Conflict, Invalid, NotFound, StoreError
+from .pipeline import Pipeline
+from .records import CapturedBlink, PointRecord, SessionRecord
+from .store import Store
+from .stream import StreamHub, plain_message
+from .tasks import TaskSet
 
 log = logging.getLogger(__name__)
 
-DB_NAME = "calibration.sqlite3"
 FLUSH_PERIOD_S = 0.2
 """Captured blinks are committed in batches this often: 20 blinks at 100 Hz per fsync, and the
 progress an operator sees lags the tag by no more than this."""
@@ -68,230 +61,6 @@ MAX_POINTS = 16
 """Five points already match the unbiased accuracy; more are almost certainly a mistake."""
 POINT_NAME_RE = re.compile(r"^[A-Za-z0-9_.-]{1,32}$")
 
-MIGRATIONS: tuple[str, ...] = (
-    # 1: sessions, points, captured blinks
-    """
-    CREATE TABLE sessions (
-        id             INTEGER PRIMARY KEY AUTOINCREMENT,
-        created_s      REAL NOT NULL,
-        name           TEXT NOT NULL DEFAULT '',
-        fingerprint    TEXT NOT NULL,
-        blinks_default INTEGER NOT NULL,
-        state          TEXT NOT NULL DEFAULT 'open',
-        result_toml    TEXT,
-        error          TEXT NOT NULL DEFAULT '',
-        calibration_id INTEGER,
-        updated_s      REAL NOT NULL
-    );
-    CREATE TABLE points (
-        session_id INTEGER NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
-        name       TEXT NOT NULL,
-        x          REAL NOT NULL,
-        y          REAL NOT NULL,
-        z          REAL NOT NULL,
-        tag        TEXT NOT NULL,
-        required   INTEGER NOT NULL,
-        created_s  REAL NOT NULL,
-        PRIMARY KEY (session_id, name)
-    );
-    CREATE TABLE blinks (
-        session_id INTEGER NOT NULL,
-        point      TEXT NOT NULL,
-        seq        INTEGER NOT NULL,
-        t          REAL NOT NULL,
-        toa        BLOB NOT NULL,
-        phase      BLOB NOT NULL,
-        FOREIGN KEY (session_id, point) REFERENCES points(session_id, name) ON DELETE CASCADE
-    );
-    CREATE INDEX blinks_by_point ON blinks(session_id, point);
-    """,
-)
-
-SESSION_STATES = ("open", "solved", "applied")
-
-
-class SessionError(XrlocError):
-    """A request the session cannot honour now; ``status`` is the HTTP status it maps to."""
-
-    def __init__(self, status: int, code: str, message: str) -> None:
-        super().__init__(message)
-        self.status = status
-        self.code = code
-        self.message = message
-
-
-# -- records -----------------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class PointRecord:
-    """A surveyed point of a session: ``position`` (x, y, z) metres, the ``tag`` captured there,
-    ``required`` blinks and ``captured`` (committed) blinks."""
-
-    session_id: int
-    name: str
-    position: tuple[float, float, float]
-    tag: str
-    required: int
-    captured: int
-    created_s: float
-
-
-@dataclass(frozen=True)
-class SessionRecord:
-    """A stored session; ``result_toml`` is the last successful solve (``None`` until solved)."""
-
-    id: int
-    created_s: float
-    name: str
-    fingerprint: str
-    blinks_default: int
-    state: str
-    result_toml: str | None
-    error: str
-    calibration_id: int | None
-    updated_s: float
-    points: tuple[PointRecord, ...] = ()
-
-
-@dataclass(frozen=True)
-class CapturedBlink:
-    """One captured blink: ``toa`` (N,) s and ``phase`` (N,) rad as the pipeline assembled them."""
-
-    seq: int
-    t: float
-    toa: np.ndarray
-    phase: np.ndarray
-
-
-# -- persistence -------------------------------------------------------------------------------------
-
-class SessionStore:
-    """The sessions database. Synchronous and short calls; the service runs them on one thread."""
-
-    def __init__(self, conn: sqlite3.Connection, path: str) -> None:
-        self._conn = conn
-        self.path = path
-        self._lock = threading.Lock()
-
-    @classmethod
-    def open(cls, state_dir: str) -> "SessionStore":
-        """Open (creating if needed) ``state_dir/calibration.sqlite3``, check it, migrate it."""
-        path = os.path.join(state_dir, DB_NAME)
-        conn = open_database(path, MIGRATIONS,
-                             advice="move it aside to start without the stored calibration sessions")
-        return cls(conn, path)
-
-    def close(self) -> None:
-        with self._lock:
-            self._conn.close()
-
-    def _write(self, fn: Callable[[sqlite3.Connection], Any]) -> Any:
-        """Run ``fn`` in one ``BEGIN IMMEDIATE`` .. ``COMMIT`` transaction (rolled back on error)."""
-        with transaction(self._conn, self._lock) as c:
-            return fn(c)
-
-    # -- sessions ----------------------------------------------------------------------------------
-
-    def create_session(self, name: str, fingerprint: str, blinks_default: int) -> SessionRecord:
-        now = time.time()
-        sid = self._write(lambda c: c.execute(
-            "INSERT INTO sessions (created_s, name, fingerprint, blinks_default, updated_s) VALUES (?, ?, ?, ?, ?)",
-            (now, name, fingerprint, int(blinks_default), now)).lastrowid)
-        rec = self.session(int(sid))
-        assert rec is not None
-        return rec
-
-    def session(self, sid: int) -> SessionRecord | None:
-        with self._lock:
-            row = self._conn.execute("SELECT * FROM sessions WHERE id = ?", (sid,)).fetchone()
-            if row is None:
-                return None
-            points = self._points(sid)
-        return _session(row, points)
-
-    def sessions(self) -> list[SessionRecord]:
-        with self._lock:
-            rows = self._conn.execute("SELECT * FROM sessions ORDER BY id").fetchall()
-            return [_session(r, self._points(int(r[0]))) for r in rows]
-
-    def _points(self, sid: int) -> tuple[PointRecord, ...]:
-        rows = self._conn.execute(
-            "SELECT p.session_id, p.name, p.x, p.y, p.z, p.tag, p.required, p.created_s, "
-            "(SELECT COUNT(*) FROM blinks b WHERE b.session_id = p.session_id AND b.point = p.name) "
-            "FROM points p WHERE p.session_id = ? ORDER BY p.created_s, p.name", (sid,)).fetchall()
-        return tuple(PointRecord(int(r[0]), r[1], (float(r[2]), float(r[3]), float(r[4])), r[5], int(r[6]),
-                                 int(r[8]), float(r[7])) for r in rows)
-
-    def set_state(self, sid: int, state: str, *, result_toml: str | None = None, error: str = "",
-                  calibration_id: int | None = None) -> None:
-        """Change a session's state; ``result_toml`` is cleared unless given (a changed point set
-        invalidates the last solve)."""
-        if state not in SESSION_STATES:
-            raise ValueError(f"unknown session state {state!r}")
-        self._write(lambda c: c.execute(
-            "UPDATE sessions SET state = ?, result_toml = ?, error = ?, calibration_id = ?, updated_s = ? "
-            "WHERE id = ?", (state, result_toml, error, calibration_id, time.time(), sid)))
-
-    def set_error(self, sid: int, error: str) -> None:
-        self._write(lambda c: c.execute("UPDATE sessions SET error = ?, updated_s = ? WHERE id = ?",
-                                        (error, time.time(), sid)))
-
-    def delete_session(self, sid: int) -> bool:
-        def tx(c: sqlite3.Connection) -> int:
-            c.execute("DELETE FROM blinks WHERE session_id = ?", (sid,))
-            c.execute("DELETE FROM points WHERE session_id = ?", (sid,))
-            return c.execute("DELETE FROM sessions WHERE id = ?", (sid,)).rowcount
-        return self._write(tx) > 0
-
-    # -- points and blinks -------------------------------------------------------------------------
-
-    def upsert_point(self, sid: int, name: str, position: tuple[float, float, float], tag: str,
-                     required: int) -> None:
-        """Add a point, or update the tag and blink count of an existing one (its blinks stay)."""
-        now = time.time()
-
-        def tx(c: sqlite3.Connection) -> None:
-            c.execute("INSERT INTO points VALUES (?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT (session_id, name) "
-                      "DO UPDATE SET tag = excluded.tag, required = excluded.required",
-                      (sid, name, *map(float, position), tag, int(required), now))
-            c.execute("UPDATE sessions SET state = 'open', result_toml = NULL, updated_s = ? WHERE id = ?",
-                      (now, sid))
-        self._write(tx)
-
-    def delete_point(self, sid: int, name: str) -> bool:
-        now = time.time()
-
-        def tx(c: sqlite3.Connection) -> int:
-            c.execute("DELETE FROM blinks WHERE session_id = ? AND point = ?", (sid, name))
-            n = c.execute("DELETE FROM points WHERE session_id = ? AND name = ?", (sid, name)).rowcount
-            if n:
-                c.execute("UPDATE sessions SET state = 'open', result_toml = NULL, updated_s = ? WHERE id = ?",
-                          (now, sid))
-            return n
-        return self._write(tx) > 0
-
-    def add_blinks(self, sid: int, point: str, blinks: Iterable[CapturedBlink]) -> int:
-        """Append captured blinks to a point; returns how many were committed."""
-        rows = [(sid, point, int(b.seq), float(b.t), np.ascontiguousarray(b.toa, dtype="<f8").tobytes(),
-                 np.ascontiguousarray(b.phase, dtype="<f8").tobytes()) for b in blinks]
-        if rows:
-            self._write(lambda c: c.executemany("INSERT INTO blinks VALUES (?, ?, ?, ?, ?, ?)", rows))
-        return len(rows)
-
-    def blinks(self, sid: int, point: str) -> list[CapturedBlink]:
-        with self._lock:
-            rows = self._conn.execute("SELECT seq, t, toa, phase FROM blinks WHERE session_id = ? AND point = ? "
-                                      "ORDER BY rowid", (sid, point)).fetchall()
-        return [CapturedBlink(int(r[0]), float(r[1]), np.frombuffer(r[2], dtype="<f8"),
-                              np.frombuffer(r[3], dtype="<f8")) for r in rows]
-
-
-def _session(r: tuple, points: tuple[PointRecord, ...]) -> SessionRecord:
-    return SessionRecord(int(r[0]), float(r[1]), r[2], r[3], int(r[4]), r[5], r[6], r[7],
-                         None if r[8] is None else int(r[8]), float(r[9]), points)
-
-
-# -- the live service --------------------------------------------------------------------------------
 
 @dataclass(eq=False)
 class _Capture:
@@ -335,14 +104,12 @@ def _nan_to_none(v: Any) -> Any:
     return v
 
 
-def calibration_view(cal: "Calibration") -> dict[str, Any]:
+def calibration_view(cal: Calibration) -> dict[str, Any]:
     """A JSON-able summary of a solved calibration: per receiver, per point, accuracy, warnings.
 
     Degrees and the released code's units as in the calibration file; ``null`` for the reference
     receiver's residuals and for receivers missing at a point.
     """
-    from xrloc_core.calibration import calibration_to_mapping
-
     doc = _nan_to_none(calibration_to_mapping(cal))
     rx = doc["receivers"]
     n = len(rx["alpha_deg"])
@@ -355,14 +122,22 @@ def calibration_view(cal: "Calibration") -> dict[str, Any]:
 
 
 class CalibrationService:
-    """The REST workflow's state on a running :class:`~server.daemon.Daemon`.
+    """The calibration workflow of a running daemon, on the parts it needs: the configuration, the
+    pipeline (its measurement taps and its bias), the stream hub (the viewer's banner), the daemon's
+    task set and the state store (given by :meth:`start`, where calibration versions live).
 
     Opened lazily by the first request (:meth:`ready`): that opens the sessions database, registers
     the pipeline tap and starts the flush task (a daemon task, stopped with the daemon).
     """
 
-    def __init__(self, daemon: "Daemon") -> None:
-        self.daemon = daemon
+    def __init__(self, config: DaemonConfig, pipeline: Pipeline, hub: StreamHub, tasks: TaskSet) -> None:
+        self.setup = config.setup
+        self._state_dir = config.server.state_dir
+        self._calibration_file = config.calibration_file
+        self.pipeline = pipeline
+        self.hub = hub
+        self.tasks = tasks
+        self.store: Store | None = None
         self.db: SessionStore | None = None
         self._executor: ThreadPoolExecutor | None = None
         self._ready = asyncio.Lock()
@@ -376,9 +151,9 @@ class CalibrationService:
 
     # -- lifecycle ---------------------------------------------------------------------------------
 
-    @property
-    def setup(self) -> Any:
-        return self.daemon.config.setup
+    def start(self, store: Store) -> None:
+        """The daemon's state store is open: calibration versions are read and written there."""
+        self.store = store
 
     @property
     def fingerprint(self) -> str:
@@ -389,31 +164,32 @@ class CalibrationService:
         async with self._ready:
             if self.db is not None:
                 return
-            d = self.daemon
             self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="xrloc-calsessions")
             loop = asyncio.get_running_loop()
             try:
-                self.db = await loop.run_in_executor(self._executor, SessionStore.open, d.config.server.state_dir)
+                self.db = await loop.run_in_executor(self._executor, SessionStore.open, self._state_dir)
             except BaseException:
                 self._executor.shutdown(wait=False)
                 self._executor = None
                 raise
-            if d.config.calibration_file is not None:
+            if self._calibration_file is not None:
                 self.running_source = "file"
-            elif d.bias is not None:
-                rec = await self._main_db(d.store.active_calibration, self.fingerprint)
+            elif self.pipeline.bias is not None:
+                rec = await self._state.call(self._state.active_calibration, self.fingerprint)
                 if rec is not None:
                     self.running_source, self.running_version = "store", rec.id
-            d.pipeline.taps.append(self.measurement_received)
-            d.tasks.spawn("calibration-capture", self._flush_loop())
+            self.pipeline.taps.append(self.measurement_received)
+            self.tasks.spawn("calibration-capture", self._flush_loop())
 
     async def _db(self, fn: Callable[..., Any], *args: Any, **kw: Any) -> Any:
         loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self._executor, lambda: fn(*args, **kw))
+        return await loop.run_in_executor(self._executor, functools.partial(fn, *args, **kw))
 
-    async def _main_db(self, fn: Callable[..., Any], *args: Any, **kw: Any) -> Any:
-        loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self.daemon.store.executor(), lambda: fn(*args, **kw))
+    @property
+    def _state(self) -> Store:
+        if self.store is None:
+            raise StoreError("the state store is not open (the daemon is starting or stopping)")
+        return self.store
 
     # -- the tap -----------------------------------------------------------------------------------
 
@@ -453,7 +229,7 @@ class CalibrationService:
             if self.db is not None:
                 self.db.close()
                 self.db = None
-            taps = self.daemon.pipeline.taps if self.daemon.pipeline is not None else []
+            taps = self.pipeline.taps
             if self.measurement_received in taps:
                 taps.remove(self.measurement_received)
 
@@ -483,10 +259,8 @@ class CalibrationService:
     def announce(self, state: str, text: str, **extra: Any) -> None:
         """Show ``text`` on every viewer: a ``calibration`` stream message. During a capture one
         follows every flush, so a viewer that connects then catches up within 0.2 s."""
-        from .stream import plain_message
-
-        if len(self.daemon.hub):
-            self.daemon.hub.publish("calibration", "", plain_message(
+        if len(self.hub):
+            self.hub.publish("calibration", "", plain_message(
                 {"type": "calibration", "state": state, "text": text, **extra}))
 
     # -- views -------------------------------------------------------------------------------------
@@ -510,7 +284,6 @@ class CalibrationService:
         if with_result:
             out["result"] = None
             if s.result_toml is not None:
-                from xrloc_core.calibration import calibration_from_toml
                 try:
                     out["result"] = calibration_view(calibration_from_toml(s.result_toml, self.setup.array,
                                                                            f"session {s.id}"))
@@ -521,8 +294,8 @@ class CalibrationService:
     async def _session(self, sid: int) -> SessionRecord:
         rec = await self._db(self.db.session, sid)
         if rec is None:
-            raise SessionError(404, "not_found", f"no calibration session {sid}; GET /v1/calibration/sessions "
-                                                 f"lists them, POST creates one")
+            raise NotFound(f"no calibration session {sid}; GET /v1/calibration/sessions "
+                           f"lists them, POST creates one")
         return rec
 
     # -- sessions ----------------------------------------------------------------------------------
@@ -555,11 +328,11 @@ class CalibrationService:
 
     def _check_open(self, s: SessionRecord) -> None:
         if s.state == "applied":
-            raise SessionError(409, "conflict", f"session {s.id} was applied as calibration version "
-                                                f"{s.calibration_id} and is closed; start a new session")
+            raise Conflict(f"session {s.id} was applied as calibration version "
+                           f"{s.calibration_id} and is closed; start a new session")
         if s.fingerprint != self.fingerprint:
-            raise SessionError(422, "wrong_array", f"session {s.id} was started for array {s.fingerprint}, but "
-                                                   f"this daemon runs array {self.fingerprint}; start a new session")
+            raise Invalid(f"session {s.id} was started for array {s.fingerprint}, but "
+                          f"this daemon runs array {self.fingerprint}; start a new session", code="wrong_array")
 
     # -- points ------------------------------------------------------------------------------------
 
@@ -572,45 +345,43 @@ class CalibrationService:
 
     async def _capture_point(self, sid: int, name: str, position: list[float], tag: str,
                              blinks: int | None) -> dict[str, Any]:
-        from xrloc_core.calibration import ROOM_MARGIN_M
-
         s = await self._session(sid)
         self._check_open(s)
         if not POINT_NAME_RE.match(name):
-            raise SessionError(422, "invalid_request", f"point name must be 1 to 32 letters, digits, '_', '.' or "
-                                                       f"'-', got {name!r}")
+            raise Invalid(f"point name must be 1 to 32 letters, digits, '_', '.' or "
+                          f"'-', got {name!r}")
         try:
             tag = tag_id(tag)
         except ValueError as exc:
-            raise SessionError(422, "invalid_request", str(exc)) from None
+            raise Invalid(str(exc)) from None
         room = self.setup.room
         pos = [float(v) for v in position] + ([room.tag_z] if len(position) == 2 else [])
         if len(pos) != 3 or not all(math.isfinite(v) for v in pos):
-            raise SessionError(422, "invalid_request", f"position must be [x, y] or [x, y, z] in metres, "
-                                                       f"got {position!r}")
+            raise Invalid(f"position must be [x, y] or [x, y, z] in metres, "
+                          f"got {position!r}")
         lo, hi = room.min, room.max
         if not (lo[0] - ROOM_MARGIN_M <= pos[0] <= hi[0] + ROOM_MARGIN_M
                 and lo[1] - ROOM_MARGIN_M <= pos[1] <= hi[1] + ROOM_MARGIN_M):
-            raise SessionError(422, "invalid_request", f"point {name!r} at ({pos[0]:.3f}, {pos[1]:.3f}) m is outside "
-                                                       f"the room ({lo[0]:g}..{hi[0]:g} x {lo[1]:g}..{hi[1]:g} m); "
-                                                       f"positions are in the array frame")
+            raise Invalid(f"point {name!r} at ({pos[0]:.3f}, {pos[1]:.3f}) m is outside "
+                          f"the room ({lo[0]:g}..{hi[0]:g} x {lo[1]:g}..{hi[1]:g} m); "
+                          f"positions are in the array frame")
         required = s.blinks_default if blinks is None else int(blinks)
         old = next((p for p in s.points if p.name == name), None)
         if old is not None and max(abs(a - b) for a, b in zip(old.position, pos)) > 1e-6:
-            raise SessionError(409, "conflict", f"point {name!r} exists at {list(old.position)}; DELETE "
-                                                f"/v1/calibration/sessions/{sid}/points/{name} first to move it")
+            raise Conflict(f"point {name!r} exists at {list(old.position)}; DELETE "
+                           f"/v1/calibration/sessions/{sid}/points/{name} first to move it")
         if old is None and len(s.points) >= MAX_POINTS:
-            raise SessionError(409, "conflict", f"session {sid} has {MAX_POINTS} points already")
+            raise Conflict(f"session {sid} has {MAX_POINTS} points already")
         busy = self._captures.get(tag)
         if busy is not None and not (busy.session_id == sid and busy.point == name):
-            raise SessionError(409, "busy", f"tag {tag} is being captured at point {busy.point!r} of session "
-                                            f"{busy.session_id}; wait for it or DELETE that point")
+            raise Conflict(f"tag {tag} is being captured at point {busy.point!r} of session "
+                           f"{busy.session_id}; wait for it or DELETE that point", code="busy")
         for c in self._captures.values():
             if c.session_id == sid and c.point == name and c.tag != tag:
-                raise SessionError(409, "busy", f"point {name!r} is being captured with tag {c.tag}")
+                raise Conflict(f"point {name!r} is being captured with tag {c.tag}", code="busy")
         if old is not None and old.captured > required:
-            raise SessionError(409, "conflict", f"point {name!r} has {old.captured} blinks already, more than "
-                                                f"the {required} asked for")
+            raise Conflict(f"point {name!r} has {old.captured} blinks already, more than "
+                           f"the {required} asked for")
         unchanged = old is not None and old.tag == tag and old.required == required
         if not (unchanged and old.captured >= required):  # posting a complete point again changes nothing
             await self._db(self.db.upsert_point, sid, name, tuple(pos), tag, required)
@@ -631,7 +402,7 @@ class CalibrationService:
             self._check_open(s)
             self._stop_captures(sid, name)
             if not await self._db(self.db.delete_point, sid, name):
-                raise SessionError(404, "not_found", f"session {sid} has no point {name!r}")
+                raise NotFound(f"session {sid} has no point {name!r}")
 
     # -- solve and apply ---------------------------------------------------------------------------
 
@@ -644,15 +415,12 @@ class CalibrationService:
             return await self._solve(sid, reference, survey_sigma_m)
 
     async def _solve(self, sid: int, reference: int | None, survey_sigma_m: float | None) -> dict[str, Any]:
-        from xrloc_core.calibration import (SURVEY_SIGMA_M, PointSamples, calibration_to_toml,
-                                            solve_calibration)
-
         s = await self._session(sid)
         self._check_open(s)
         busy = [c.point for c in self._captures.values() if c.session_id == sid]
         if busy:
-            raise SessionError(409, "busy", f"point {busy[0]!r} is still being captured; wait until it is "
-                                            f"complete or DELETE it")
+            raise Conflict(f"point {busy[0]!r} is still being captured; wait until it is "
+                           f"complete or DELETE it", code="busy")
         n = self.setup.array.n
         samples = []
         for p in s.points:
@@ -684,21 +452,19 @@ class CalibrationService:
             return await self._apply(sid)
 
     async def _apply(self, sid: int) -> dict[str, Any]:
-        from xrloc_core.calibration import calibration_from_toml
-
         s = await self._session(sid)
         if s.state == "applied":
-            raise SessionError(409, "conflict", f"session {sid} is already applied as version {s.calibration_id}; "
-                                                f"PUT /v1/calibration/active makes a version active again")
+            raise Conflict(f"session {sid} is already applied as version {s.calibration_id}; "
+                           f"PUT /v1/calibration/active makes a version active again")
         self._check_open(s)
         if s.state != "solved" or s.result_toml is None:
-            raise SessionError(409, "not_solved", f"session {sid} has no solved calibration"
-                                                  + (f" (last solve failed: {s.error})" if s.error else "")
-                                                  + f"; POST /v1/calibration/sessions/{sid}/solve first")
+            raise Conflict(f"session {sid} has no solved calibration"
+                           + (f" (last solve failed: {s.error})" if s.error else "")
+                           + f"; POST /v1/calibration/sessions/{sid}/solve first", code="not_solved")
         cal = calibration_from_toml(s.result_toml, self.setup.array, f"session {sid}")
         name = f"session {sid}" + (f": {s.name}" if s.name else "")
-        rec = await self._main_db(self.daemon.store.add_calibration, s.result_toml, cal.fingerprint,
-                                  name=name, activate=True)
+        rec = await self._state.call(self._state.add_calibration, s.result_toml, cal.fingerprint,
+                                     name=name, activate=True)
         await self._db(self.db.set_state, sid, "applied", result_toml=s.result_toml, calibration_id=rec.id)
         self._use(cal, rec.id)
         return await self.overview()
@@ -710,24 +476,20 @@ class CalibrationService:
             return await self._activate(version)
 
     async def _activate(self, version: int) -> dict[str, Any]:
-        from xrloc_core.calibration import calibration_from_toml
-
-        rec = await self._main_db(self.daemon.store.calibration, version)
+        rec = await self._state.call(self._state.calibration, version)
         if rec is None:
-            raise SessionError(404, "not_found", f"no calibration version {version}; GET /v1/calibration lists them")
+            raise NotFound(f"no calibration version {version}; GET /v1/calibration lists them")
         if rec.fingerprint != self.fingerprint:
-            raise SessionError(422, "wrong_array", f"calibration version {version} was made for array "
-                                                   f"{rec.fingerprint}, but this daemon runs array "
-                                                   f"{self.fingerprint}; it cannot be used here")
+            raise Invalid(f"calibration version {version} was made for array "
+                          f"{rec.fingerprint}, but this daemon runs array "
+                          f"{self.fingerprint}; it cannot be used here", code="wrong_array")
         cal = calibration_from_toml(rec.toml, self.setup.array, f"calibration version {version}")
-        await self._main_db(self.daemon.store.activate_calibration, version)
+        await self._state.call(self._state.activate_calibration, version)
         self._use(cal, version)
         return await self.overview()
 
-    def _use(self, cal: "Calibration", version: int) -> None:
-        d = self.daemon
-        d.bias = cal.bias            # filters made from now on
-        d.pipeline.set_bias(cal.bias)  # filters running now, from their next blink on
+    def _use(self, cal: Calibration, version: int) -> None:
+        self.pipeline.set_bias(cal.bias)  # running filters from their next blink on, and every new one
         self.running_source, self.running_version = "store", version
         log.info("calibration version %d is active (predicted error %.1f cm)", version,
                     cal.predicted_position_error_m * 100)
@@ -737,12 +499,12 @@ class CalibrationService:
     async def overview(self) -> dict[str, Any]:
         """The running calibration and every stored version (newest last)."""
         await self.ready()
-        recs = await self._main_db(self.daemon.store.calibrations)
+        recs = await self._state.call(self._state.calibrations)
         versions = [_version_view(r, self.fingerprint) for r in recs]
-        cfg_file = self.daemon.config.calibration_file
+        cfg_file = self._calibration_file
         return {
             "fingerprint": self.fingerprint,
-            "calibrated": self.daemon.bias is not None,
+            "calibrated": self.pipeline.bias is not None,
             "source": self.running_source,
             "active": self.running_version,
             "file": cfg_file,
@@ -756,22 +518,20 @@ class CalibrationService:
     async def upload(self, text: str, name: str, activate: bool) -> dict[str, Any]:
         """Store a calibration file's text (``xrloc calibrate`` output) as a new version, after the
         same validation as at start-up; optionally make it active now."""
-        from xrloc_core.calibration import calibration_from_toml
-
         await self.ready()
         async with self._changing:
             cal = calibration_from_toml(text, self.setup.array, "uploaded calibration")
-            rec = await self._main_db(self.daemon.store.add_calibration, text, cal.fingerprint, name=name,
-                                      activate=activate)
+            rec = await self._state.call(self._state.add_calibration, text, cal.fingerprint, name=name,
+                                         activate=activate)
             if activate:
                 self._use(cal, rec.id)
             return {**_version_view(rec, self.fingerprint), "toml": rec.toml}
 
     async def version(self, version: int) -> dict[str, Any]:
         await self.ready()
-        rec = await self._main_db(self.daemon.store.calibration, version)
+        rec = await self._state.call(self._state.calibration, version)
         if rec is None:
-            raise SessionError(404, "not_found", f"no calibration version {version}; GET /v1/calibration lists them")
+            raise NotFound(f"no calibration version {version}; GET /v1/calibration lists them")
         return {**_version_view(rec, self.fingerprint), "toml": rec.toml}
 
 
