@@ -52,7 +52,8 @@ from xrloc_core.wire.gateway import (
 )
 from xrloc_core.wire.min import MinDecoder, MinFrame
 
-from .ports import LogOnce, PortSupervisor
+from .logs import LogOnce
+from .ports import PortSupervisor
 from .tasks import TaskSet
 
 log = logging.getLogger(__name__)

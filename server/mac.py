@@ -61,7 +61,7 @@ from xrloc_core.wire.mac import (
 )
 
 from .gateway import GatewayUnavailable
-from .ports import LogOnce
+from .logs import LogOnce
 from .records import TagAssignment
 from .tasks import TaskSet
 

@@ -1,9 +1,9 @@
 """The daemon's own counters, gauges and latency summaries, as the hot path updates them.
 
-Plain Python numbers, owned by the one event loop: an increment costs about 100 ns, against about
+Plain Python numbers, owned by the one event loop: an increment costs about 65 ns, against about
 400 ns for a prometheus-client counter (whose lock guards against threads the loop does not have;
-measured on the reference machine with ``timeit`` over 10^6 calls, see docs/daemon.md), and the
-pipeline counts some 7000 times a second. Counters also give rates per second over a sliding window
+``timeit`` on the reference machine, docs/daemon.md), and the pipeline counts some 7000 times a
+second. Counters also give rates per second over a sliding window
 for /v1/status. :mod:`server.exposition` reads them at scrape time for ``/metrics``.
 :class:`LoopLagMonitor` measures how late the event loop wakes a sleeping task.
 """

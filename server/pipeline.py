@@ -26,7 +26,7 @@ from xrloc_core.geometry import Setup
 from xrloc_core.measurement import Fix, Measurement
 
 from .metrics import Metrics
-from .ports import LogOnce
+from .logs import LogOnce
 from .stream import StreamHub, location_message
 
 log = logging.getLogger(__name__)

@@ -18,6 +18,8 @@ from typing import Any, Callable, Protocol
 
 import serial_asyncio
 
+from .logs import LogOnce
+
 log = logging.getLogger(__name__)
 
 BACKOFF_BASE_S = 0.25
@@ -34,19 +36,6 @@ STABLE_AFTER_S = 2.0
 
 class Decoder(Protocol):
     def feed(self, data: bytes) -> list[Any]: ...
-
-
-class LogOnce:
-    """Log the first occurrence of each kind at WARNING and repeats at DEBUG."""
-
-    def __init__(self, logger: logging.Logger) -> None:
-        self._log = logger
-        self._seen: set[str] = set()
-
-    def __call__(self, kind: str, msg: str, *args: Any, exc_info: Any = None) -> None:
-        level = logging.DEBUG if kind in self._seen else logging.WARNING
-        self._seen.add(kind)
-        self._log.log(level, msg, *args, exc_info=exc_info)
 
 
 @dataclass

@@ -17,7 +17,7 @@ import logging
 from typing import Any, Callable, Coroutine
 
 from .metrics import Counter, Metrics
-from .ports import LogOnce
+from .logs import LogOnce
 
 log = logging.getLogger(__name__)
 
