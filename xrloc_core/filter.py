@@ -1,15 +1,18 @@
 """The per-tag particle filter fusing TDoA and PDoA (design and tunables: docs/filter.md).
 
 One :class:`TagFilter` per tag. ``update(m)`` runs one blink: predict with a jump-Markov motion
-model (constant velocity with a calm / manoeuvre mixture of acceleration noise, or standing
-still), weight with the robust likelihood (tempered while the cloud is too coarse for it), resample
-systematically when the ESS drops, resize the cloud by KLD-sampling, roughen, and watch the fit of
-the best particle to detect a diverged filter and re-seed it. A plain blink of a running filter
-is one call of the fused kernel ``pf._pf_update``; first blinks, gaps, predict-only blinks,
-re-seeds and odd inputs take the general path. All heavy work runs in numba kernels
-with ``nogil=True``, so filters of different tags can run in a thread pool beside an asyncio loop;
-a filter itself is not thread-safe (one tag, one caller at a time). Every filter owns its random
-generator state (xoshiro256**, seeded from ``seed``).
+model that is continuous in time (standing still, or constant velocity under white-noise
+acceleration of one of three strengths; regimes switch at rates, so any blink rate gives the same
+behaviour per second), weight with the robust likelihood at the online estimate of the noise
+(tempered while the cloud is too coarse for it), resample systematically when the ESS drops,
+resize the cloud by KLD-sampling, roughen, and watch the fit of the best particle to detect a
+diverged filter and re-seed it. A plain blink of a running filter is one call of the fused kernel
+``pf._pf_update``; first blinks, gaps, predict-only blinks, re-seeds and odd inputs take the
+general path; both decide and end a blink in the same kernels (``pf._blink_begin``,
+``pf._blink_end``). All heavy work runs in numba kernels with ``nogil=True``, so filters of
+different tags can run in a thread pool beside an asyncio loop; a filter itself is not
+thread-safe (one tag, one caller at a time). Every filter owns its random generator state
+(xoshiro256**, seeded from ``seed``).
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from .geometry import Setup
 from .kernels import pf
 from .kernels.likelihood import LP_SIZE, _pack
 from .kernels.pf import _pf_update
-from .kernels.rng import _fill_normal, _fill_uniform, seed_state
+from .kernels.rng import _fill_uniform, seed_state
 from .likelihood import LikelihoodParams, ModelArrays, model_arrays, pack_lp
 from .measurement import STATES, Fix, Measurement
 from .model import HardwareBias
@@ -38,26 +41,33 @@ class FilterParams:
     init_density_per_m2: float = 500.0
     """Paper, section 6: particles per m^2 spread uniformly over the room for the first blink."""
     init_speed_sigma_m_s: float = 0.0
-    """Spread of the initial velocities. Zero: the manoeuvre component picks up a tag that is
-    already moving within a few blinks, while random initial velocities make the weakly observed
-    range drift during convergence."""
+    """Spread of the initial velocities. Zero: the agile regime picks up a tag that is already
+    moving within a few blinks, while random initial velocities make the weakly observed range
+    drift during convergence."""
     n_min: int = 192
     """Floor of the adaptive count: enough to represent a range-elongated cloud and its tails."""
     n_max: int = 0
     """Ceiling of the adaptive count; 0 = the initial count (density * room area)."""
-    sigma_accel_m_s2: float = 2.0
-    """Calm motion: hand-held and walking objects change speed by ~2 m/s^2 most of the time."""
-    sigma_accel_manoeuvre_m_s2: float = 60.0
-    """Manoeuvre component: an abrupt start, stop or turn (0.6 m/s per 10 ms step, 1 sigma)."""
-    manoeuvre_prob: float = 0.2
-    """Share of particles that follow the manoeuvre model at each step: range velocity is seen
-    only through the weak range axis, so many candidates must be kept alive after a turn."""
-    stop_prob: float = 0.02
-    """Per step, a moving particle stops dead: standing particles average a still tag over seconds."""
-    start_prob: float = 0.02
-    """Per step, a standing particle starts moving with a manoeuvre kick."""
-    v_max_m_s: float = 3.0
-    """Speed cap: 2 m/s peaks plus margin; no hand-held tag moves faster."""
+    q_slow_m2_s3: float = 0.1
+    """Slow regime: white-acceleration density (m^2/s^3) of a drifting hand or a slow stroll."""
+    q_walk_m2_s3: float = 2.0
+    """Walking regime: velocity changes by ~1.4 m/s per second (a walk with turns)."""
+    q_agile_m2_s3: float = 40.0
+    """Agile regime: sharp turns, flicks and abrupt starts (6 m/s per second)."""
+    share_slow: float = 0.3
+    share_walk: float = 0.4
+    share_agile: float = 0.3
+    """Where starts and regime switches lead (normalised): the prior mix of moving regimes."""
+    start_rate_hz: float = 1.0
+    """A standing tag starts moving at this rate (per second)."""
+    stop_rate_hz: float = 1.0
+    """A moving tag stops dead at this rate: standing particles average a still tag over seconds."""
+    switch_rate_hz: float = 2.0
+    """A moving tag changes its regime at this rate."""
+    max_substep_s: float = 0.1
+    """A longer prediction is split into sub-steps with the speed cap and the walls applied to each."""
+    v_max_m_s: float = 5.0
+    """Speed cap: a running person or a swung hand; no hand-held tag moves faster."""
     room_margin_m: float = 0.05
     """Particles may sit this far outside the room box (a tag on the wall, survey errors)."""
     ess_threshold: float = 0.5
@@ -65,6 +75,9 @@ class FilterParams:
     temper_ess: float = 0.05
     """Temper the likelihood so that ESS stays >= 0.05 N when the cloud is coarser than it: the
     cloud's area can shrink ~20x per blink, from the room to a few cm^2 in 3-4 blinks."""
+    temper_ess_guided: float = 0.02
+    """After a guided step the particles already sit where the likelihood is, and a low ESS is
+    information (a prediction the blink disagrees with): temper only to keep 2 % of them alive."""
     temper_beta_min: float = 1e-4
     """Smallest tempering exponent (the first blink over a 500/m^2 cloud needs ~1e-3)."""
     kld_bin_m: float = 0.02
@@ -103,6 +116,26 @@ class FilterParams:
     """Gaps longer than ten blinks at 100 Hz spread the cloud enough to grow it first."""
     gap_grow_density_per_m2: float = 2000.0
     """After a gap, grow the cloud to this density over its predicted 3-sigma ellipse."""
+    guide_share: float = 0.75
+    """Share of a converged cloud drawn from the guided proposal (prior x the blink's linearised
+    likelihood); the rest comes from the prior, so a poor linearisation cannot lose the track."""
+    guide_inflation: float = 2.0
+    """The guided proposal uses the blink's information over this factor (wider than the
+    posterior: importance sampling stays safe)."""
+    guide_max_step_m: float = 0.05
+    """A linearisation that moves further from the predicted mean (and further than 4 sigma of
+    the predicted cloud) is not trusted."""
+    guide_outlier_sigma: float = 4.0
+    """Receivers this many sigmas off the others are left out of the linearisation (NLOS)."""
+    noise_gain: float = 0.005
+    """Gain of the noise estimate per converged blink: it follows a change over ~200 blinks."""
+    noise_warmup: float = 8.0
+    """At first the estimate is a running mean: gain 1 / (k + warmup) after k blinks."""
+    noise_clip: float = 1.5
+    """Largest log step of one blink (an NLOS receiver or a bad blink moves the estimate little)."""
+    noise_scale_min: float = 0.5
+    noise_scale_max: float = 3.0
+    """The noise estimate stays within these multiples of the declared [noise] sigmas."""
 
     def __post_init__(self) -> None:
         for name, v in asdict(self).items():
@@ -112,12 +145,23 @@ class FilterParams:
                 raise ValueError(f"FilterParams.{name} must be a finite number, got {v!r}")
         if self.init_density_per_m2 <= 0 or self.n_min < 16 or self.n_max < 0:
             raise ValueError("init_density_per_m2 must be > 0, n_min >= 16, n_max >= 0")
-        if not (0 < self.ess_threshold <= 1 and 0 < self.temper_ess < 1 and 0 < self.temper_beta_min < 1):
+        if not (0 < self.ess_threshold <= 1 and 0 < self.temper_ess < 1 and 0 < self.temper_beta_min < 1
+                and 0 < self.temper_ess_guided < 1):
             raise ValueError("ess_threshold in (0, 1], temper_ess and temper_beta_min in (0, 1)")
-        if not (0 <= self.manoeuvre_prob and 0 <= self.stop_prob and 0 <= self.start_prob <= 1
-                and self.manoeuvre_prob + self.stop_prob <= 1):
-            raise ValueError("manoeuvre_prob, stop_prob, start_prob must be probabilities "
-                             "(manoeuvre_prob + stop_prob <= 1)")
+        if min(self.q_slow_m2_s3, self.q_walk_m2_s3, self.q_agile_m2_s3, self.share_slow, self.share_walk,
+               self.share_agile, self.start_rate_hz, self.stop_rate_hz, self.switch_rate_hz) < 0 \
+                or self.share_slow + self.share_walk + self.share_agile <= 0:
+            raise ValueError("regime densities, shares and rates must be >= 0 (and some share > 0)")
+        if not (self.max_substep_s > 0 and self.v_max_m_s > 0):
+            raise ValueError("max_substep_s and v_max_m_s must be > 0")
+        if not (0 <= self.guide_share <= 1 and self.guide_inflation >= 1 and self.guide_max_step_m > 0
+                and self.guide_outlier_sigma > 0):
+            raise ValueError("guide_share in [0, 1], guide_inflation >= 1, guide_max_step_m and "
+                             "guide_outlier_sigma > 0")
+        if not (0 < self.noise_gain <= 1 and self.noise_warmup >= 1 and self.noise_clip > 0
+                and 0 < self.noise_scale_min <= 1 <= self.noise_scale_max):
+            raise ValueError("noise_gain in (0, 1], noise_warmup >= 1, noise_clip > 0, "
+                             "noise_scale_min <= 1 <= noise_scale_max")
         if min(self.divergence_blinks, self.divergence_fast_blinks, self.track_after_blinks) < 1:
             raise ValueError("divergence_blinks, divergence_fast_blinks and track_after_blinks must be >= 1")
         if self.min_receivers < 2:
@@ -125,10 +169,11 @@ class FilterParams:
 
 
 _new_object = object.__new__
-_FIX_DIRECT = ([f.name for f in fields(Fix)] == ["tag", "seq", "t", "x", "y", "z", "vx", "vy", "cov", "state"]
+_FIX_DIRECT = ([f.name for f in fields(Fix)] == ["tag", "seq", "t", "x", "y", "z", "vx", "vy", "cov", "state",
+                                                 "p_static"]
                and not hasattr(Fix, "__post_init__") and "__slots__" not in vars(Fix))
 """Fix is a plain frozen dataclass, so a converged blink fills the new record's __dict__ directly
-(~0.4 us instead of ~1.1 us for the generated __init__ with its ten object.__setattr__ calls, a
+(~0.4 us instead of ~1.1 us for the generated __init__ with its object.__setattr__ calls, a
 twentieth of the update). Should Fix ever validate in __post_init__, use slots or change its
 fields, this is False and the constructor is used."""
 
@@ -136,7 +181,8 @@ fields, this is False and the constructor is used."""
 class TagFilter:
     """Particle filter of one tag. ``update`` returns a :class:`Fix` or None (predict-only step).
 
-    Attributes: ``state`` ("converging" | "tracking" | "lost"), ``n_particles``.
+    Attributes: ``state`` ("converging" | "tracking" | "lost"), ``n_particles``, ``reseeds``,
+    ``noise_scale`` (the estimated noise as multiples of the declared TDoA and PDoA sigmas).
     """
 
     def __init__(self, setup: Setup, bias: HardwareBias | None = None,
@@ -156,7 +202,6 @@ class TagFilter:
         self._pk = np.zeros(pf.model_size(r))
         self._fp = self._pk[:pf.FP_SIZE]
         self._fp[:] = _pack_fp(p, setup, self._ma, self._n_max)
-        self._lp = self._fp[pf.FP_LP:pf.FP_LP + LP_SIZE]
         self._bias_rows = self._pk[pf.FP_SIZE:pf.FP_SIZE + 4 * r].reshape(4, r)
         self._ants = self._pk[pf.FP_SIZE + 4 * r:].reshape(r, 3)
         self._set_model(self._ma)
@@ -169,6 +214,7 @@ class TagFilter:
         # so that the fused kernel keeps them without a Python attribute per blink
         self._bk = np.zeros(pf.bk_size(self._fp, r))
         self._st = self._bk[:pf.ST_SIZE]
+        self._lp = self._bk[pf.BK_LP:pf.BK_LP + LP_SIZE]  # at the estimated noise
         self._rho, self._ph, self._vt, self._vp = self._bk[len(self._bk) - 4 * r:].reshape(4, r)
         self._reserve(max(4 * p.n_min, 64))
         self.reset()
@@ -188,6 +234,7 @@ class TagFilter:
         self._lost = False
         self._cost = 0.0
         self.reseeds = 0
+        pf._noise_reset(self._bk, self._fp)
 
     def set_bias(self, bias: HardwareBias) -> None:
         """Use a new hardware bias from the next blink on (the cloud is kept)."""
@@ -199,6 +246,17 @@ class TagFilter:
         """The last blink's misfit: -2 log L per degree of freedom of the best particle, without
         its worst receiver (about 0.75 on the truth)."""
         return float(self._bk[pf.BK_COST])
+
+    @property
+    def noise_scale(self) -> tuple[float, float]:
+        """The estimated measurement noise as multiples of the declared pair sigmas (TDoA, PDoA);
+        (1.0, 1.0) until the filter has tracked for a few blinks."""
+        return (math.sqrt(self._bk[pf.BK_NOISE_T]), math.sqrt(self._bk[pf.BK_NOISE_P]))
+
+    @property
+    def noise_blinks(self) -> int:
+        """Converged blinks that went into :attr:`noise_scale`."""
+        return int(self._bk[pf.BK_NOISE_N])
 
     @property
     def n_particles(self) -> int:
@@ -237,9 +295,14 @@ class TagFilter:
             return self._update_general(m)
         if code >= pf.UPDATE_RESEED:
             return self._reseed(m, t, code == pf.UPDATE_RESEED_KEEP)
+        return self._make_fix(m, t, r)
+
+    def _make_fix(self, m: Measurement, t: float, r: tuple) -> Fix:
+        """The Fix of a blink from the (code, x, y, vx, vy, cxx, cxy, cyy, p_static) tuple that
+        :func:`pf._blink_end` returns (for either path)."""
         if not _FIX_DIRECT:
             return Fix(self.tag or m.tag, m.seq, t, r[1], r[2], self._tag_z, r[3], r[4],
-                       ((r[5], r[6]), (r[6], r[7])), STATES[code])
+                       ((r[5], r[6]), (r[6], r[7])), STATES[r[0]], r[8])
         fix = _new_object(Fix)
         d = fix.__dict__
         d["tag"] = self.tag or m.tag
@@ -251,11 +314,13 @@ class TagFilter:
         d["vx"] = r[3]
         d["vy"] = r[4]
         d["cov"] = ((r[5], r[6]), (r[6], r[7]))
-        d["state"] = STATES[code]
+        d["state"] = STATES[r[0]]
+        d["p_static"] = r[8]
         return fix
 
     def particles(self) -> tuple[np.ndarray, np.ndarray]:
-        """Copies of the cloud: states (n, 4) [x, y, vx, vy] and normalised weights (n,)."""
+        """Copies of the cloud: states (n, 4) [x, y, vx, vy] (the velocities are each particle's mean)
+        and normalised weights (n,)."""
         n = self.n_particles
         s = np.column_stack([self._px[:n], self._py[:n], self._vx[:n], self._vy[:n]])
         w = np.exp(self._logw[:n] - np.max(self._logw[:n]))
@@ -269,7 +334,8 @@ class TagFilter:
         n = len(s)
         self._reserve(4 * max(n, self.params.n_min))
         self._px[:n], self._py[:n], self._vx[:n], self._vy[:n] = s.T
-        self._mo[:n] = (s[:, 2] != 0) | (s[:, 3] != 0)
+        self._mo[:n] = np.where((s[:, 2] != 0) | (s[:, 3] != 0), 2.0, 0.0)  # moving: walking regime
+        self._pv[:n] = 0.0
         self._logw[:n] = -math.log(n)
         self.n_particles = n
         self._t_last = float(t)
@@ -347,66 +413,30 @@ class TagFilter:
         nt, npp = _pack(toa, phase, C_M_S, self._rho, self._ph, self._vt, self._vp)
         if nt < 0:
             raise ValueError("toa and phase must be finite or NaN (missed)")
-        p = self.params
-        usable = max(nt, npp) >= p.min_receivers
-        t_last = self._t_last
-        if self.n_particles == 0 or t_last is None:
-            if not usable:
-                return None
+        act, dt, t_last = pf._blink_begin(self._bk, self._fp, t, nt, npp)
+        if act == pf.ACT_IGNORE:
+            return None
+        self._bk[pf.BK_T_LAST] = t_last
+        if act == pf.ACT_SEED or act == pf.ACT_SEED_IDLE:
             self._seed_cloud()
-            self._t_last = t
-            dt = 0.0
-        else:
-            dt = t - t_last
-            if dt > p.gap_reseed_s or dt < -p.late_tolerance_s:
-                self._seed_cloud()  # long silence, or the tag's time base was reset
-                self._t_last = t
-                dt = 0.0
-            elif dt < 0.0:
-                dt = 0.0  # a late blink is fused as if simultaneous; time never runs backwards
-            else:
-                self._t_last = t
-        if not usable:
+            if act == pf.ACT_SEED_IDLE:
+                return None
+        elif act == pf.ACT_PREDICT:
             self._predict_only(dt)
             return None
-        if dt > p.gap_grow_after_s:
+        elif act == pf.ACT_GROW:
             self._grow_for_gap(dt)
-        st = self._step(dt)
-        self._since_seed += 1
-        self._cost = st[pf.ST_COST]
-        sig = st[pf.ST_SIGMA]
-        if sig < p.track_sigma_m:
-            pf._push_windows(self._bk, self._fp, st[pf.ST_COST])
-            self._loose = 0
-        else:
-            self._clear_windows()
-            self._loose += 1
-        diverged = pf._diverged(self._bk, self._fp)
-        if diverged or self._loose > p.converge_max_blinks:
-            return self._reseed(m, t, diverged)
-        return self._fix(m, t, st, sig)
+        r = pf._blink_end(self._bk, self._fp, self._step(dt))
+        if r[0] >= pf.UPDATE_RESEED:
+            return self._reseed(m, t, r[0] == pf.UPDATE_RESEED_KEEP)
+        return self._make_fix(m, t, r)
 
     def _reseed(self, m: Measurement, t: float, keep: bool) -> Fix:
         """The blink showed a diverged (``keep``: keep the old cloud beside the new) or stuck
         filter: re-seed and fuse the same blink again."""
         self._seed_cloud(keep=keep)
-        self._lost = True
         self.reseeds += 1
-        st = self._step(0.0)
-        self._since_seed = 1
-        self._loose = 0
-        return self._fix(m, t, st, st[pf.ST_SIGMA])
-
-    def _fix(self, m: Measurement, t: float, st: list[float], sig: float) -> Fix:
-        p = self.params
-        if sig < p.track_sigma_m and self._since_seed >= p.track_after_blinks:
-            self.state = "tracking"
-            self._lost = False
-        else:
-            self.state = "lost" if self._lost else "converging"
-        return Fix(self.tag or m.tag, m.seq, t, st[pf.ST_X], st[pf.ST_Y], self._tag_z,
-                   st[pf.ST_VX], st[pf.ST_VY], ((st[pf.ST_CXX], st[pf.ST_CXY]),
-                                                (st[pf.ST_CXY], st[pf.ST_CYY])), self.state)
+        return self._make_fix(m, t, pf._blink_restart(self._bk, self._fp, self._step(0.0)))
 
     def _reserve(self, cap: int) -> None:
         """Resize the state arrays to capacity ``cap`` (>= n_particles), keeping the particles.
@@ -417,11 +447,11 @@ class TagFilter:
         cap = int(min(max(cap, self.n_particles if self._cap else 0), self._n_max))
         if cap == self._cap:
             return
-        state = np.zeros((6, cap))
+        state = np.zeros((7, cap))
         if self._cap:
             state[:, :self.n_particles] = self._state[:, :self.n_particles]
         self._state = state
-        self._px, self._py, self._vx, self._vy, self._mo, self._logw = state
+        self._px, self._py, self._vx, self._vy, self._mo, self._logw, self._pv = state
         self._cap = cap
         self._args = self._uargs = None
         self._fp[pf.FP_N_MAX] = cap
@@ -438,8 +468,8 @@ class TagFilter:
         self._reserve(n)
         sc = _scratch(self._nr, self._cap)
         room = self.setup.room
-        pf._seed(self._px, self._py, self._vx, self._vy, self._mo, self._logw, n, self._rs, room.min[0],
-                 room.max[0], room.min[1], room.max[1], self.params.init_speed_sigma_m_s, sc.z, sc.u)
+        pf._seed(self._px, self._py, self._vx, self._vy, self._mo, self._logw, self._pv, n, self._rs,
+                 room.min[0], room.max[0], room.min[1], room.max[1], self.params.init_speed_sigma_m_s, sc.z, sc.u)
         if old is not None:
             # the old cloud, tiled to half the particles so that it alone can carry the ESS
             kept, m = old
@@ -449,6 +479,7 @@ class TagFilter:
             lw = tiled[5] - np.max(tiled[5])
             lw -= math.log(np.exp(lw).sum())
             self._state[:5, :mt] = tiled[:5]
+            self._pv[:mt] = tiled[6]
             self._logw[:mt] = lw + math.log(0.5)
             self._logw[mt:n] = math.log(0.5 / (n - mt))
         self.n_particles = n
@@ -462,18 +493,19 @@ class TagFilter:
     def _predict_only(self, dt: float) -> None:
         if dt <= 0.0:
             return
-        n = self.n_particles
         sc = _scratch(self._nr, self._cap)
-        _fill_normal(self._rs, sc.z, 2 * n)
-        _fill_uniform(self._rs, sc.u, n)
-        pf._predict(self._px, self._py, self._vx, self._vy, self._mo, n, dt, sc.z, sc.u, self._fp)
+        pf._predict_steps(self._px, self._py, self._vx, self._vy, self._mo, self._pv, self.n_particles, dt, self._rs,
+                          sc.z, sc.u, self._fp, sc.mats)
 
     def _grow_for_gap(self, dt: float) -> None:
         """Before a long prediction, duplicate particles so the spread-out cloud stays dense enough."""
         p = self.params
         st = self._st.tolist()
-        sv2 = max(st[pf.ST_CVXX], st[pf.ST_CVYY])
-        spread2 = st[pf.ST_SIGMA] ** 2 + sv2 * dt * dt + (p.sigma_accel_m_s2 * dt * dt / 2) ** 2
+        sv2 = max(st[pf.ST_CVXX], st[pf.ST_CVYY]) + st[pf.ST_PV] + st[pf.ST_VX] ** 2 + st[pf.ST_VY] ** 2
+        # the motion model's spread over dt: velocity uncertainty and the strongest regime's
+        # white acceleration (position variance q dt^3 / 3)
+        q = max(p.q_slow_m2_s3, p.q_walk_m2_s3, p.q_agile_m2_s3)
+        spread2 = st[pf.ST_SIGMA] ** 2 + min(sv2, p.v_max_m_s ** 2) * dt * dt + q * dt ** 3 / 3.0
         need = int(p.gap_grow_density_per_m2 * math.pi * 9.0 * spread2)
         n = self.n_particles
         need = min(max(need, n), self._n_max)
@@ -486,13 +518,13 @@ class TagFilter:
         _fill_uniform(self._rs, sc.u, 1)
         pf._systematic(sc.w, n, need, sc.u[0], sc.idx)
         idx = sc.idx[:need].copy()
-        for arr in (self._px, self._py, self._vx, self._vy, self._mo):
+        for arr in (self._px, self._py, self._vx, self._vy, self._mo, self._pv):
             arr[:need] = arr[idx]
         self._logw[:need] = -math.log(need)
         self.n_particles = need
 
-    def _step(self, dt: float) -> list[float]:
-        """One kernel step; returns the results ``st`` as Python floats."""
+    def _step(self, dt: float) -> int:
+        """One kernel step (results in ``self._st``); returns the new particle count."""
         n = self.n_particles
         m = max(n, self.params.n_min)
         if self._cap < min(2 * m, self._n_max) or self._cap > 8 * m:
@@ -502,12 +534,13 @@ class TagFilter:
         if args is None or self._args_scratch is not sc:
             ma = self._ma
             args = self._args = (
-                self._px, self._py, self._vx, self._vy, self._mo, self._logw, self._rs, self._fp,
+                self._px, self._py, self._vx, self._vy, self._mo, self._logw, self._pv, self._rs, self._fp,
                 ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta, ma.gamma, ma.delta_m, self._rho,
                 self._ph, self._vt, self._vp, self._lp, sc.f, self._st)
             self._args_scratch = sc
-        self._bk[pf.BK_N] = pf._pf_step(*args, n, dt)
-        return self._st.tolist()
+        n = pf._pf_step(*args, n, dt, self.state == "tracking")
+        self._bk[pf.BK_N] = n
+        return n
 
 
 def _pack_fp(p: FilterParams, setup: Setup, ma: ModelArrays, n_limit: int) -> np.ndarray:
@@ -515,9 +548,6 @@ def _pack_fp(p: FilterParams, setup: Setup, ma: ModelArrays, n_limit: int) -> np
     (the capacity) is set by the filter."""
     room = setup.room
     fp = np.zeros(pf.FP_SIZE)
-    fp[pf.FP_SIGMA_A] = p.sigma_accel_m_s2
-    fp[pf.FP_SIGMA_A_MAN] = p.sigma_accel_manoeuvre_m_s2
-    fp[pf.FP_P_MAN] = p.manoeuvre_prob
     fp[pf.FP_V_MAX] = p.v_max_m_s
     fp[pf.FP_XMIN] = room.min[0] - p.room_margin_m
     fp[pf.FP_XMAX] = room.max[0] + p.room_margin_m
@@ -531,8 +561,7 @@ def _pack_fp(p: FilterParams, setup: Setup, ma: ModelArrays, n_limit: int) -> np
     fp[pf.FP_N_MIN] = p.n_min
     fp[pf.FP_ROUGH] = p.roughening
     fp[pf.FP_BETA_MIN] = p.temper_beta_min
-    fp[pf.FP_P_STOP] = p.stop_prob
-    fp[pf.FP_P_START] = p.start_prob
+    fp[pf.FP_SUBSTEP] = p.max_substep_s
     fp[pf.FP_MIN_RX] = p.min_receivers
     fp[pf.FP_GAP_GROW] = p.gap_grow_after_s
     fp[pf.FP_GAP_RESEED] = p.gap_reseed_s
@@ -545,10 +574,42 @@ def _pack_fp(p: FilterParams, setup: Setup, ma: ModelArrays, n_limit: int) -> np
     fp[pf.FP_DIV_FAST_COST] = p.divergence_fast_cost
     fp[pf.FP_DIV_FAST_BLINKS] = p.divergence_fast_blinks
     fp[pf.FP_CONVERGE_MAX] = p.converge_max_blinks
+    fp[pf.FP_NOISE_GAIN] = p.noise_gain
+    fp[pf.FP_NOISE_WARMUP] = p.noise_warmup
+    fp[pf.FP_NOISE_CLIP] = p.noise_clip
+    fp[pf.FP_NOISE_LO] = p.noise_scale_min
+    fp[pf.FP_NOISE_HI] = p.noise_scale_max
+    fp[pf.FP_GUIDE_SHARE] = p.guide_share
+    fp[pf.FP_GUIDE_INFLATION] = p.guide_inflation
+    fp[pf.FP_GUIDE_MAX_STEP] = p.guide_max_step_m
+    fp[pf.FP_GUIDE_OUTLIER] = p.guide_outlier_sigma
+    fp[pf.FP_TEMPER_GUIDED] = p.temper_ess_guided
     fp[pf.FP_KWAVE] = ma.kwave
     fp[pf.FP_TAG_Z] = ma.tag_z
+    fp[pf.FP_Q:pf.FP_Q + pf.NREG] = (0.0, p.q_slow_m2_s3, p.q_walk_m2_s3, p.q_agile_m2_s3)
+    fp[pf.FP_GEN:pf.FP_GEN + pf.NREG * pf.NREG] = regime_generator(p).ravel()
     fp[pf.FP_LP:pf.FP_LP + LP_SIZE] = pack_lp(setup, p.likelihood)
     return fp
+
+
+def regime_generator(p: FilterParams) -> np.ndarray:
+    """The motion regimes' generator matrix (NREG, NREG), rates in 1/s (rows sum to zero):
+    0 standing -> moving at start_rate_hz, moving -> 0 at stop_rate_hz, moving -> another moving
+    regime at switch_rate_hz; starts and switches go to the moving regimes in proportion to their
+    shares."""
+    share = np.array([p.share_slow, p.share_walk, p.share_agile], dtype=np.float64)
+    share = share / share.sum()
+    g = np.zeros((pf.NREG, pf.NREG))
+    g[0, 1:] = p.start_rate_hz * share
+    for r in range(1, pf.NREG):
+        g[r, 0] = p.stop_rate_hz
+        others = share.copy()
+        others[r - 1] = 0.0
+        if others.sum() > 0:
+            g[r, 1:] += p.switch_rate_hz * others / others.sum()
+    g[np.diag_indices(pf.NREG)] = 0.0
+    g[np.diag_indices(pf.NREG)] = -g.sum(axis=1)
+    return g
 
 
 class _Scratch:
@@ -559,8 +620,8 @@ class _Scratch:
         self.nr = nr
         self.cap = cap
         self.f = np.zeros(pf.scratch_size(nr, cap))
-        (self.ll, self.w, self.tmp, self.z, self.u, self.ws, self.work, self.idx,
-         self.table) = pf._views(self.f, nr)
+        (self.ll, self.w, self.tmp, self.z, self.u, self.ws, self.work, self.llt, self.mats, self.tab,
+         self.idx, self.table) = pf._views(self.f, nr)
 
 
 _local = threading.local()

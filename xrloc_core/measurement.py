@@ -10,7 +10,9 @@ shared time base (any common offset), ``phase`` per receiver in radians (any com
 calibration input). A fix is the filter's answer for one blink::
 
     {"tag": "t1", "seq": 17, "t": 12.34, "x": 1.512, "y": 2.003, "z": 0.0,
-     "vx": 0.1, "vy": 0.0, "cov": [[.., ..], [.., ..]], "state": "tracking"}
+     "vx": 0.1, "vy": 0.0, "cov": [[.., ..], [.., ..]], "state": "tracking", "p_static": 0.02}
+
+``p_static`` is the filter's probability that the tag is standing still.
 """
 
 from __future__ import annotations
@@ -65,7 +67,8 @@ class Measurement:
 
 @dataclass(frozen=True)
 class Fix:
-    """A position estimate for one blink: metres, m/s, 2x2 covariance (m^2) of (x, y)."""
+    """A position estimate for one blink: metres, m/s, 2x2 covariance (m^2) of (x, y), and the
+    probability ``p_static`` that the tag stands still (0 from a source that does not estimate it)."""
 
     tag: str
     seq: int
@@ -77,6 +80,7 @@ class Fix:
     vy: float
     cov: tuple[tuple[float, float], tuple[float, float]]
     state: str
+    p_static: float = 0.0
 
     def to_json(self) -> dict[str, Any]:
         r = lambda v: round(float(v), 6)  # micrometres are below any meaningful precision
@@ -84,7 +88,7 @@ class Fix:
             "tag": self.tag, "seq": self.seq, "t": self.t,
             "x": r(self.x), "y": r(self.y), "z": r(self.z), "vx": r(self.vx), "vy": r(self.vy),
             "cov": [[float(f"{c:.6g}") for c in row] for row in self.cov],
-            "state": self.state,
+            "state": self.state, "p_static": round(float(self.p_static), 4),
         }
 
 

@@ -206,6 +206,48 @@ def _pair_sum(n, vt, vp, lp, work, out):
                     out[k] -= sp * min(q, cpp)
 
 
+@njit(cache=True, nogil=True, fastmath=True)
+def _pair_sum_split(n, vt, vp, lp, work, out, out_t):
+    """:func:`_pair_sum` that also keeps the TDoA part: out[:n] the log-likelihood, out_t[:n] its
+    TDoA terms (the PDoA part is out - out_t). The filter's noise estimate needs both channels."""
+    nr = vt.shape[0]
+    nt = 0.0
+    npp = 0.0
+    for i in range(nr):
+        nt += vt[i]
+        npp += vp[i]
+    for k in range(n):
+        out[k] = 0.0
+        out_t[k] = 0.0
+    at = lp[0]
+    ct = lp[1]
+    ap = lp[2]
+    cpp = lp[3]
+    st = 1.0 / nt if nt >= 2.0 else 0.0
+    sp = 1.0 / npp if npp >= 2.0 else 0.0
+    for i in range(nr):
+        for j in range(i + 1, nr):
+            pt = st > 0.0 and vt[i] > 0.0 and vt[j] > 0.0
+            pp = sp > 0.0 and vp[i] > 0.0 and vp[j] > 0.0
+            if pt and pp:
+                for k in range(n):
+                    e = work[0, i, k] - work[0, j, k]
+                    q = (1.0 - work[1, i, k] * work[1, j, k] - work[2, i, k] * work[2, j, k]) * ap
+                    a = st * min(e * e * at, ct)
+                    out_t[k] -= a
+                    out[k] -= a + sp * min(q, cpp)
+            elif pt:
+                for k in range(n):
+                    e = work[0, i, k] - work[0, j, k]
+                    a = st * min(e * e * at, ct)
+                    out_t[k] -= a
+                    out[k] -= a
+            elif pp:
+                for k in range(n):
+                    q = (1.0 - work[1, i, k] * work[1, j, k] - work[2, i, k] * work[2, j, k]) * ap
+                    out[k] -= sp * min(q, cpp)
+
+
 @njit(cache=True, nogil=True)
 def _pack(toa, phase, c, rho, ph, vt, vp):
     """Kernel form of one blink: rho = c (toa - mean valid toa) m, ph = phase, vt/vp 1.0 where valid.
@@ -259,3 +301,11 @@ def _loglik_ws(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, 
     """:func:`_loglik` with caller-owned scratch ws (>= RESIDUALS_WS_SIZE,)."""
     _residuals_ws(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, work, ws)
     _pair_sum(n, vt, vp, lp, work, out)
+
+
+@njit(cache=True, nogil=True)
+def _loglik_split_ws(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
+                     work, out, out_t, ws):
+    """:func:`_loglik_ws` with the TDoA part in out_t (see :func:`_pair_sum_split`)."""
+    _residuals_ws(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, work, ws)
+    _pair_sum_split(n, vt, vp, lp, work, out, out_t)

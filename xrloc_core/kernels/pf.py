@@ -1,7 +1,10 @@
 """Numba kernels of the per-tag particle filter (private; see :mod:`xrloc_core.filter`).
 
-State per particle: position (px, py) in metres, velocity (vx, vy) in m/s, motion regime mo
-(1.0 moving, 0.0 standing still) and log-weight logw.
+State per particle: position (px, py) in metres, the mean (vx, vy) in m/s and the variance pv
+(m^2/s^2, the same on both axes) of its velocity, motion regime mo (0 standing still, 1 .. NREG - 1
+moving) and log-weight logw. The velocity is Rao-Blackwellised: given a particle's position path,
+the motion model is linear-Gaussian in the velocity, so each particle carries a one-dimensional
+Kalman filter of it instead of sampled velocities; only positions are sampled.
 Random draws come from the filter's own xoshiro256** state ``rs`` (:mod:`.rng`), passed in, so a
 kernel is a pure function of its inputs (reproducible, and comparable with the numpy reference
 draw for draw).
@@ -20,31 +23,56 @@ import numpy as np
 from numba import njit, types
 
 from ..constants import C_M_S
-from .likelihood import LP_SIZE, RESIDUALS_WS_SIZE, _loglik_ws, _pack, _residuals_ws
-from .rng import _fill_normal, _fill_normal_into, _fill_uniform
+from .likelihood import BIAS_MIN_DISTANCE_M, LP_SIZE, RESIDUALS_WS_SIZE, _loglik_split_ws, _pack, _residuals_ws
+from .rng import _fill_normal_into, _fill_uniform
 
-(FP_SIGMA_A, FP_SIGMA_A_MAN, FP_P_MAN, FP_V_MAX, FP_XMIN, FP_XMAX, FP_YMIN, FP_YMAX, FP_ESS_FRAC,
- FP_TEMPER_FRAC, FP_KLD_BIN, FP_KLD_EPS, FP_KLD_Z, FP_N_MIN, FP_N_MAX, FP_ROUGH, FP_BETA_MIN,
- FP_P_STOP, FP_P_START,
- # the blink-level decisions of :func:`_pf_update` (FilterParams of the same names)
+TWO_PI = 2.0 * math.pi
+
+NREG = 4
+"""Motion regimes: 0 standing still, 1 slow, 2 walking, 3 agile (continuous white-noise
+acceleration of its own density q each)."""
+
+(FP_V_MAX, FP_XMIN, FP_XMAX, FP_YMIN, FP_YMAX, FP_ESS_FRAC, FP_TEMPER_FRAC, FP_KLD_BIN, FP_KLD_EPS,
+ FP_KLD_Z, FP_N_MIN, FP_N_MAX, FP_ROUGH, FP_BETA_MIN, FP_SUBSTEP,
+ # the blink-level decisions (FilterParams of the same names)
  FP_MIN_RX, FP_GAP_GROW, FP_GAP_RESEED, FP_LATE_TOL, FP_N_LIMIT, FP_TRACK_SIGMA, FP_TRACK_AFTER,
  FP_DIV_COST, FP_DIV_BLINKS, FP_DIV_FAST_COST, FP_DIV_FAST_BLINKS, FP_CONVERGE_MAX,
- # the model's scalars (ModelArrays.kwave, tag_z), then the likelihood's tunables (LP_SIZE)
- FP_KWAVE, FP_TAG_Z, FP_LP) = range(34)
+ # the noise estimate
+ FP_NOISE_GAIN, FP_NOISE_WARMUP, FP_NOISE_CLIP, FP_NOISE_LO, FP_NOISE_HI,
+ # the guided proposal
+ FP_GUIDE_SHARE, FP_GUIDE_INFLATION, FP_GUIDE_MAX_STEP, FP_GUIDE_OUTLIER, FP_TEMPER_GUIDED,
+ # the model's scalars (ModelArrays.kwave, tag_z)
+ FP_KWAVE, FP_TAG_Z) = range(39)
+FP_Q = 39
+"""NREG acceleration densities (m^2/s^3) per regime (regime 0: 0)."""
+FP_GEN = FP_Q + NREG
+"""The regimes' generator matrix (NREG, NREG), rates in 1/s, rows summing to zero."""
+FP_LP = FP_GEN + NREG * NREG
+"""The likelihood's tunables (LP_SIZE) for the declared noise."""
 FP_SIZE = FP_LP + LP_SIZE
 
 (ST_X, ST_Y, ST_VX, ST_VY, ST_CXX, ST_CXY, ST_CYY, ST_CVXX, ST_CVYY, ST_ESS, ST_LL_BEST, ST_BETA,
- ST_N, ST_RESAMPLED, ST_BINS, ST_COST, ST_SIGMA) = range(17)
-ST_SIZE = 17
+ ST_N, ST_RESAMPLED, ST_BINS, ST_COST, ST_SIGMA, ST_P_STATIC, ST_RHO_T, ST_RHO_P, ST_NU_T,
+ ST_NU_P, ST_CXU, ST_CXV, ST_CYU, ST_CYV, ST_CUV, ST_PV) = range(28)
+ST_SIZE = 28
+"""Results of a step: moments, ESS, best log-likelihood, tempering exponent, count, resampled
+flag, KLD bins, misfit, largest sigma, the weight of the standing regime, per channel the noise
+statistic rho (posterior mean of the pair sum over its degrees of freedom nu), the
+position-velocity covariances (u, v = vx, vy) and the mean of the particles' velocity variances
+(the velocity covariance is ST_CVXX .. ST_CUV of the means plus ST_PV on the diagonal)."""
 
 # Bookkeeping of a filter between blinks, after the results st in one array ``bk`` (float64):
 # last blink time (NaN before the first), particle count, blinks since the (re-)seed, blinks with
 # a loose cloud, lost flag, last misfit, state (index into measurement.STATES), the two
-# divergence windows as rings of 0/1 flags with running sums, lengths and oldest positions, and
-# last the packed blink (4, R): rho, phase, vt, vp (see likelihood._pack).
+# divergence windows as rings of 0/1 flags with running sums, lengths and oldest positions, the
+# noise estimate (variance scales of TDoA and PDoA, count of updates) with the likelihood
+# tunables it implies, and last the packed blink (4, R): rho, phase, vt, vp (see likelihood._pack).
 (BK_T_LAST, BK_N, BK_SINCE_SEED, BK_LOOSE, BK_LOST, BK_COST, BK_STATE, BK_N_SLOW, BK_N_FAST,
- BK_LEN_SLOW, BK_LEN_FAST, BK_HEAD_SLOW, BK_HEAD_FAST) = range(ST_SIZE, ST_SIZE + 13)
-BK_RING = ST_SIZE + 13
+ BK_LEN_SLOW, BK_LEN_FAST, BK_HEAD_SLOW, BK_HEAD_FAST, BK_NOISE_T, BK_NOISE_P,
+ BK_NOISE_N) = range(ST_SIZE, ST_SIZE + 16)
+BK_LP = ST_SIZE + 16
+"""Likelihood tunables (LP_SIZE) at the estimated noise: what every step uses."""
+BK_RING = BK_LP + LP_SIZE
 """Slow window's flags at BK_RING .. + divergence_blinks, the fast window's after them."""
 
 STATE_CONVERGING, STATE_TRACKING, STATE_LOST = 0, 1, 2
@@ -53,8 +81,12 @@ UPDATE_SLOW = -1
 """_pf_update changed nothing: the caller runs the general path (first blink, gap, predict-only,
 resize, bad input)."""
 UPDATE_RESEED, UPDATE_RESEED_KEEP = 3, 4
-"""_pf_update fused the blink and found the filter stuck (re-seed) or diverged (re-seed keeping
-the old cloud): the caller re-seeds."""
+"""The blink was fused and showed the filter stuck (re-seed) or diverged (re-seed keeping the old
+cloud): the caller re-seeds."""
+ACT_FUSE, ACT_GROW, ACT_PREDICT, ACT_SEED, ACT_SEED_IDLE, ACT_IGNORE = range(6)
+"""What :func:`_blink_begin` decides for a blink: fuse it; grow the cloud for a gap, then fuse;
+predict only (too few receivers); seed a new cloud and fuse (first blink, long gap, time reset);
+seed but fuse nothing (a long gap ended by an unusable blink); ignore (an unusable first blink)."""
 
 
 def bk_size(fp: np.ndarray, nr: int) -> int:
@@ -62,9 +94,17 @@ def bk_size(fp: np.ndarray, nr: int) -> int:
     return BK_RING + int(fp[FP_DIV_BLINKS]) + int(fp[FP_DIV_FAST_BLINKS]) + 4 * nr
 
 
+GUIDE_TABLE = 16
+"""Per-regime constants of a guided step (:func:`_predict_guided`)."""
+SCRATCH_FIXED = 2 + 4 * NREG * NREG + GUIDE_TABLE * NREG
+"""Scratch entries that do not scale with the particles: two spare, four NREG x NREG matrices
+(the regimes' transition probabilities and scratch, the linearisation of a blink), and the
+guided step's per-regime table."""
+
+
 def scratch_size(nr: int, cap: int) -> int:
     """Length of the scratch buffer of :func:`_pf_step` for cap particles (see :func:`_views`)."""
-    return (22 + 3 * nr) * cap + 2 + RESIDUALS_WS_SIZE
+    return (24 + 3 * nr) * cap + SCRATCH_FIXED + RESIDUALS_WS_SIZE
 
 
 def model_size(nr: int) -> int:
@@ -75,22 +115,27 @@ def model_size(nr: int) -> int:
 @njit(cache=True, nogil=True)
 def _scratch_cap(fs, nr):
     """The particle capacity of the scratch buffer fs, or -1 if it has no valid length."""
-    c = (fs.shape[0] - 2 - RESIDUALS_WS_SIZE) // (22 + 3 * nr)
-    return c if c >= 0 and fs.shape[0] == (22 + 3 * nr) * c + 2 + RESIDUALS_WS_SIZE else -1
+    c = (fs.shape[0] - SCRATCH_FIXED - RESIDUALS_WS_SIZE) // (24 + 3 * nr)
+    return c if c >= 0 and fs.shape[0] == (24 + 3 * nr) * c + SCRATCH_FIXED + RESIDUALS_WS_SIZE else -1
 
 
 @njit(cache=True, nogil=True)
 def _views(fs, nr):
     """The kernels' work arrays as views of one float64 scratch buffer for cap particles
-    (:func:`scratch_size`): ll (cap,), w (cap,), tmp (5, cap), z (8 cap,), u (2 cap + 2,),
-    ws (RESIDUALS_WS_SIZE,), work (3, nr, cap), then int64 idx (cap,) and table (4 cap,)."""
+    (:func:`scratch_size`): ll (cap,), w (cap,), tmp (6, cap), z (8 cap,), u (2 cap + 2,),
+    ws (RESIDUALS_WS_SIZE,), work (3, nr, cap), llt (cap,), mats (4, NREG, NREG), tab
+    (GUIDE_TABLE, NREG), then int64 idx (cap,) and table (4 cap,)."""
     c = _scratch_cap(fs, nr)
-    o = 17 * c + 2
-    o2 = o + RESIDUALS_WS_SIZE + 3 * nr * c
-    fi = fs[o2:o2 + 5 * c].view(np.int64)
-    return (fs[:c], fs[c:2 * c], fs[2 * c:7 * c].reshape((5, c)), fs[7 * c:15 * c], fs[15 * c:o],
-            fs[o:o + RESIDUALS_WS_SIZE], fs[o + RESIDUALS_WS_SIZE:o2].reshape((3, nr, c)),
+    o = 18 * c + 2
+    o1 = o + RESIDUALS_WS_SIZE + 3 * nr * c
+    o2 = o1 + c + 4 * NREG * NREG
+    o3 = o2 + GUIDE_TABLE * NREG
+    fi = fs[o3:o3 + 5 * c].view(np.int64)
+    return (fs[:c], fs[c:2 * c], fs[2 * c:8 * c].reshape((6, c)), fs[8 * c:16 * c], fs[16 * c:o],
+            fs[o:o + RESIDUALS_WS_SIZE], fs[o + RESIDUALS_WS_SIZE:o1].reshape((3, nr, c)),
+            fs[o1:o1 + c], fs[o1 + c:o2].reshape((4, NREG, NREG)), fs[o2:o3].reshape((GUIDE_TABLE, NREG)),
             fi[:c], fi[c:5 * c])
+
 
 TEMPER_STEPS = 7
 """Bisection steps on log(beta): resolution (1/beta_min)**(2**-7), 7 % for beta_min = 1e-4 (the
@@ -98,72 +143,440 @@ exponent only has to keep enough particles alive; each step costs n exponentials
 
 
 @njit(cache=True, nogil=True)
-def _seed(px, py, vx, vy, mo, logw, n, rs, x0, x1, y0, y1, sigma_v, z, u):
+def _seed(px, py, vx, vy, mo, logw, pv, n, rs, x0, x1, y0, y1, sigma_v, z, u):
     """n particles uniform over the box [x0, x1] x [y0, y1], equal weights; every other particle
-    moving with velocity N(0, sigma_v**2), the rest standing still.
+    standing still, the others moving (regimes 1 .. NREG - 1 in turn) with velocities
+    N(0, sigma_v**2) per axis.
 
-    Draws 2n uniforms then 2n normals from rs; z, u (>= 2n) scratch.
+    Draws 2n uniforms, then 2n normals from rs; z, u (>= 2n) scratch.
     """
     _fill_uniform(rs, u, 2 * n)
-    _fill_normal(rs, z, 2 * n)
+    _fill_normal_into(rs, z, 2 * n)
     lw = -math.log(n)
     for k in range(n):
         px[k] = x0 + u[2 * k] * (x1 - x0)
         py[k] = y0 + u[2 * k + 1] * (y1 - y0)
-        m = float(k % 2)
-        mo[k] = m
+        r = 0 if k % 2 == 0 else 1 + (k // 2) % (NREG - 1)
+        mo[k] = float(r)
+        m = 1.0 if r > 0 else 0.0
         vx[k] = m * sigma_v * z[2 * k]
         vy[k] = m * sigma_v * z[2 * k + 1]
+        pv[k] = 0.0
         logw[k] = lw
 
 
-@njit(cache=True, nogil=True, fastmath=True)
-def _predict(px, py, vx, vy, mo, n, dt, za, um, fp):
-    """Jump-Markov motion: a moving particle follows constant velocity with white acceleration
-    noise (calm, or manoeuvre with probability p_man) and stops with probability p_stop; a standing
-    particle stays put exactly and starts (with a manoeuvre kick) with probability p_start.
+@njit(cache=True, nogil=True)
+def _expm_series(a, out, b, sq):
+    """out = exp(a) ** (2 ** sq) for a small NREG x NREG matrix a (||a|| <= 1/4): 12 Taylor terms
+    (truncation below 1e-16), then sq squarings; b scratch (NREG, NREG)."""
+    # out = I + a + a^2/2! + ... by a Horner scheme: I + a (I + a/2 (I + a/3 (...)))
+    for i in range(NREG):
+        for j in range(NREG):
+            out[i, j] = 1.0 if i == j else 0.0
+    for m in range(12, 0, -1):
+        # out = I + (a / m) out
+        for i in range(NREG):
+            for j in range(NREG):
+                v = 0.0
+                for k in range(NREG):
+                    v += a[i, k] * out[k, j]
+                b[i, j] = (1.0 if i == j else 0.0) + v / m
+        for i in range(NREG):
+            for j in range(NREG):
+                out[i, j] = b[i, j]
+    for _ in range(sq):
+        for i in range(NREG):
+            for j in range(NREG):
+                v = 0.0
+                for k in range(NREG):
+                    v += out[i, k] * out[k, j]
+                b[i, j] = v
+        for i in range(NREG):
+            for j in range(NREG):
+                out[i, j] = b[i, j]
 
-    za (>= 2n,) standard normals, um (>= n,) uniforms; positions kept inside the room box,
-    speeds capped at v_max.
-    """
-    sa = fp[FP_SIGMA_A]
-    sm = fp[FP_SIGMA_A_MAN]
-    pm = fp[FP_P_MAN]
-    ps = fp[FP_P_STOP]
-    pg = fp[FP_P_START]
-    vmax = fp[FP_V_MAX]
+
+RB_P = 1.0 / math.sqrt(12.0)
+"""Steady-state velocity variance per axis of a particle whose positions are known, over
+q h: P = q h / sqrt(12) solves P = Svv - Sxv^2 / Sxx below. Every moving particle carries it (the
+conditional variance converges within a few steps of a start)."""
+RB_SXX = 1.0 / 3.0 + RB_P
+RB_SXV = 0.5 + RB_P
+RB_GAIN = RB_SXV / RB_SXX
+"""With P at steady state: Sxx = q h^3 RB_SXX, Sxv = q h^2 RB_SXV, and the velocity follows the
+drawn position innovation with the gain Sxv / Sxx = RB_GAIN / h, the same for every regime."""
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _walls(k, x, y, u, v, fp):
+    """At a wall a tag stops or turns back: even particles stop there (the velocity into the wall
+    dropped), odd ones are reflected (position mirrored, velocity reversed). Branch-free."""
     x0 = fp[FP_XMIN]
     x1 = fp[FP_XMAX]
     y0 = fp[FP_YMIN]
     y1 = fp[FP_YMAX]
-    h = 0.5 * dt * dt
-    # branch-free (0/1 arithmetic and selects): random regimes would defeat branch prediction
+    rf = float(k & 1)
+    lo = x < x0
+    hi = x > x1
+    u = max(u, 0.0) + rf * max(-u, 0.0) if lo else (min(u, 0.0) - rf * max(u, 0.0) if hi else u)
+    x = x0 + rf * (x0 - x) if lo else (x1 - rf * (x - x1) if hi else x)
+    lo = y < y0
+    hi = y > y1
+    v = max(v, 0.0) + rf * max(-v, 0.0) if lo else (min(v, 0.0) - rf * max(v, 0.0) if hi else v)
+    y = y0 + rf * (y0 - y) if lo else (y1 - rf * (y - y1) if hi else y)
+    return min(max(x, x0), x1), min(max(y, y0), y1), u, v
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _predict(px, py, vx, vy, mo, pv, n, h, za, um, fp, cum):
+    """One step of h seconds of the jump-Markov motion model, continuous in time.
+
+    The regime (mo: 0 standing, 1 .. NREG - 1 moving) jumps with the transition probabilities
+    over h, given as cumulative rows cum (NREG, NREG) (:func:`_transitions`), one uniform per
+    particle. A moving particle follows constant velocity under continuous white-noise
+    acceleration of its regime's density q. Its velocity is N(v, P) per axis given its past
+    positions, so (x', v') is jointly Gaussian with
+
+        Sxx = P h^2 + q h^3 / 3,   Sxv = P h + q h^2 / 2,   Svv = P + q h;
+
+    the new position is drawn, x' = x + v h + sqrt(Sxx) z, and the velocity conditioned on it
+    (one Kalman step): v' = v + (Sxv / Sxx)(x' - x - v h), P' = Svv - Sxv^2 / Sxx, with P at its
+    steady state q h / sqrt(12) (RB_*). A standing particle stays put with zero velocity; one that
+    stops drops its velocity; one that starts accelerates from rest. Velocity means are capped at
+    v_max; walls: :func:`_walls`. pv gets each particle's P.
+
+    za (>= 2n,) standard normals, um (>= n,) uniforms.
+    """
+    vmax = fp[FP_V_MAX]
+    h3 = h * h * h
+    s1 = math.sqrt(fp[FP_Q + 1] * h3 * RB_SXX)
+    s2 = math.sqrt(fp[FP_Q + 2] * h3 * RB_SXX)
+    s3 = math.sqrt(fp[FP_Q + 3] * h3 * RB_SXX)
+    p1 = fp[FP_Q + 1] * h * RB_P
+    p2 = fp[FP_Q + 2] * h * RB_P
+    p3 = fp[FP_Q + 3] * h * RB_P
+    gain = RB_GAIN / h
     for k in range(n):
-        r = um[k]
-        m = mo[k]
-        stop = m * (1.0 if r < ps else 0.0)
-        start = (1.0 - m) * (1.0 if r < pg else 0.0)
-        act = m - stop + start                                  # moves during this step
-        man = (m - stop) * (1.0 if r < ps + pm else 0.0) + start
-        s = sa + man * (sm - sa)
-        ax = s * za[2 * k]
-        ay = s * za[2 * k + 1]
-        x = px[k] + act * (vx[k] * dt + h * ax)                 # x' = x + v dt + a dt^2 / 2
-        y = py[k] + act * (vy[k] * dt + h * ay)
-        u = act * (vx[k] + ax * dt)                             # v' = v + a dt (0 when standing)
-        v = act * (vy[k] + ay * dt)
+        r = int(mo[k])
+        uk = um[k]
+        # the new regime: the first j with uk < cum[r, j] (branch-free count)
+        nr_ = (1 if uk >= cum[r, 0] else 0) + (1 if uk >= cum[r, 1] else 0) + (1 if uk >= cum[r, 2] else 0)
+        sd = s1 if nr_ == 1 else (s2 if nr_ == 2 else (s3 if nr_ == 3 else 0.0))
+        pr = p1 if nr_ == 1 else (p2 if nr_ == 2 else (p3 if nr_ == 3 else 0.0))
+        mv = 1.0 if nr_ > 0 and r > 0 else 0.0   # the velocity carries over only while moving
+        u0 = mv * vx[k]
+        v0 = mv * vy[k]
+        dx = sd * za[2 * k]
+        dy = sd * za[2 * k + 1]
+        x = px[k] + u0 * h + dx                   # x' = x + v h + sqrt(Sxx) z
+        y = py[k] + v0 * h + dy
+        u = u0 + gain * dx                        # v' = v + Sxv / Sxx (x' - x - v h)
+        v = v0 + gain * dy
         sp = math.sqrt(u * u + v * v)
         c = vmax / sp if sp > vmax else 1.0
-        u *= c
-        v *= c
-        # walls stop the tag: clamp the position and drop the velocity into the wall
-        u = max(u, 0.0) if x < x0 else (min(u, 0.0) if x > x1 else u)
-        v = max(v, 0.0) if y < y0 else (min(v, 0.0) if y > y1 else v)
-        px[k] = min(max(x, x0), x1)
-        py[k] = min(max(y, y0), y1)
+        x, y, u, v = _walls(k, x, y, u * c, v * c, fp)
+        px[k] = x
+        py[k] = y
         vx[k] = u
         vy[k] = v
-        mo[k] = act
+        pv[k] = pr
+        mo[k] = float(nr_)
+
+
+GUIDE_ITERATIONS = 3
+"""Gauss-Newton steps of the linearisation: from the predicted mean, a few mm away at 100 Hz and
+up to several cm at 10 Hz."""
+
+
+@njit(cache=True, nogil=True)
+def _linearise(x, y, w11, w12, w22, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
+               fp, out, tmp):
+    """Gaussian approximation of one blink's likelihood where the predicted cloud meets it.
+
+    The predicted cloud is N((x, y), W^-1) (W = [[w11, w12], [w12, w22]], 1/m^2). Robust
+    Gauss-Newton maximises log prior + log likelihood from (x, y): per channel the residuals are
+    centred (TOA) or taken relative to their circular mean (phase), receivers further than
+    FP_GUIDE_OUTLIER per-receiver sigmas from the rest are left out (an NLOS receiver; not in the
+    first step, when every residual may still be large), and the profiled Gaussian
+    log-likelihood -sum (c_i - mean c)^2 / (2 s^2) is used. At the maximum x*
+    the likelihood's gradient g and information J give its Gaussian approximation, mean
+    x* + J^-1 g: out = (mean x, mean y, j11, j12, j22). The prior keeps the steps short along the
+    weakly observed range axis. Returns False when x* is further than FP_GUIDE_MAX_STEP (or 4
+    sigma of the predicted cloud) from (x, y), a channel lost more than one receiver as an outlier, or the information is degenerate
+    (the caller falls back to the prior as proposal).
+    tmp (>= 6, >= R) scratch.
+    """
+    nr = ants.shape[0]
+    s_t = 1.0 / math.sqrt(2.0 * lp[0])     # per-receiver sigmas (m, rad) at the noise in use
+    s_p = 1.0 / math.sqrt(lp[2])
+    x0 = x
+    y0 = y
+    # how far the maximum may be from the prediction: FP_GUIDE_MAX_STEP, or 4 sigma of the
+    # predicted cloud's wider axis (the prior's covariance is W^-1)
+    det_w = w11 * w22 - w12 * w12
+    wide = 0.5 * (w11 + w22) / det_w + math.sqrt(0.25 * ((w22 - w11) / det_w) ** 2 + (w12 / det_w) ** 2)
+    max_step2 = max(fp[FP_GUIDE_MAX_STEP] ** 2, 16.0 * wide)
+    ct = tmp[0]                            # per receiver: TOA residual, phase residual,
+    cp = tmp[1]                            # d/dx, d/dy of the distance, phase slope
+    gx = tmp[2]
+    gy = tmp[3]
+    kp = tmp[4]
+    j11 = 0.0
+    j12 = 0.0
+    j22 = 0.0
+    for it in range(GUIDE_ITERATIONS + 1):
+        for i in range(nr):
+            dx = x - ants[i, 0]
+            dy = y - ants[i, 1]
+            dz = tag_z - ants[i, 2]
+            d = math.sqrt(dx * dx + dy * dy + dz * dz)
+            gx[i] = dx / d
+            gy[i] = dy / d
+            ct[i] = rho[i] - delta_m[i] - d
+            db = max(d, BIAS_MIN_DISTANCE_M)
+            b = beta[i] * math.pow(db, gamma[i]) if beta[i] != 0.0 else 0.0
+            cp[i] = phase[i] - alpha[i] - kwave * d - b
+            kp[i] = kwave + (b * gamma[i] / db if d > BIAS_MIN_DISTANCE_M else 0.0)
+        g1 = 0.0
+        g2 = 0.0
+        j11 = 0.0
+        j12 = 0.0
+        j22 = 0.0
+        lim = fp[FP_GUIDE_OUTLIER] if it > 0 else 1e300
+        for ch in range(2):
+            valid = vt if ch == 0 else vp
+            sig = s_t if ch == 0 else s_p
+            cnt = 0.0
+            m0 = 0.0
+            sc = 0.0
+            ss = 0.0
+            for i in range(nr):
+                if valid[i] != 0.0:
+                    cnt += 1.0
+                    if ch == 0:
+                        m0 += ct[i]
+                    else:
+                        sc += math.cos(cp[i])
+                        ss += math.sin(cp[i])
+            if cnt < 3.0:
+                continue
+            ref = m0 / cnt if ch == 0 else math.atan2(ss, sc)
+            # the inliers' mean residual, then centred sums over them
+            k = 0.0
+            cm = 0.0
+            for i in range(nr):
+                if valid[i] != 0.0:
+                    c = ct[i] - ref if ch == 0 else cp[i] - ref - TWO_PI * math.floor((cp[i] - ref) / TWO_PI + 0.5)
+                    if abs(c) <= lim * sig:
+                        k += 1.0
+                        cm += c
+            if k < 3.0 or k < cnt - 1.0:
+                return False  # more than one receiver off: not a blink to linearise
+            ref += cm / k
+            k = 0.0
+            cm = 0.0
+            a11 = 0.0
+            a12 = 0.0
+            a22 = 0.0
+            b1 = 0.0
+            b2 = 0.0
+            gm1 = 0.0
+            gm2 = 0.0
+            for i in range(nr):
+                if valid[i] == 0.0:
+                    continue
+                if ch == 0:
+                    c = ct[i] - ref
+                    kap = 1.0
+                else:
+                    c = cp[i] - ref - TWO_PI * math.floor((cp[i] - ref) / TWO_PI + 0.5)
+                    kap = kp[i]
+                if abs(c) > lim * sig:
+                    continue
+                u1 = -kap * gx[i]          # residual c = measured - model: dc/dx = -kappa dd/dx
+                u2 = -kap * gy[i]
+                a11 += u1 * u1
+                a12 += u1 * u2
+                a22 += u2 * u2
+                b1 += u1 * c
+                b2 += u2 * c
+                gm1 += u1
+                gm2 += u2
+                cm += c
+                k += 1.0
+            inv = 1.0 / (sig * sig)
+            # centred sums: sum (u - mean u)(u - mean u)', and the gradient of -sum c^2 / 2 s^2
+            j11 += (a11 - gm1 * gm1 / k) * inv
+            j12 += (a12 - gm1 * gm2 / k) * inv
+            j22 += (a22 - gm2 * gm2 / k) * inv
+            g1 -= (b1 - gm1 * cm / k) * inv
+            g2 -= (b2 - gm2 * cm / k) * inv
+        det = j11 * j22 - j12 * j12
+        if not det > 1e-12 * (j11 + j22) ** 2 or not j11 + j22 > 0.0:
+            return False
+        if it == GUIDE_ITERATIONS:
+            break
+        # Newton step of log prior + log likelihood: (W + J) s = g - W (x - x0)
+        e1 = x - x0
+        e2 = y - y0
+        r1 = g1 - (w11 * e1 + w12 * e2)
+        r2 = g2 - (w12 * e1 + w22 * e2)
+        h11 = j11 + w11
+        h12 = j12 + w12
+        h22 = j22 + w22
+        dh = h11 * h22 - h12 * h12
+        x += (h22 * r1 - h12 * r2) / dh
+        y += (h11 * r2 - h12 * r1) / dh
+        if (x - x0) ** 2 + (y - y0) ** 2 > max_step2:
+            return False
+    out[0] = x + (j22 * g1 - j12 * g2) / det      # x* + J^-1 g
+    out[1] = y + (j11 * g2 - j12 * g1) / det
+    out[2] = j11
+    out[3] = j12
+    out[4] = j22
+    return True
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _predict_guided(px, py, vx, vy, mo, pv, logw, n, h, za, um, fp, cum, lin, tab):
+    """:func:`_predict` with positions drawn from prior x Gaussian approximation of the blink's
+    likelihood (lin = (mx, my, j11, j12, j22) of :func:`_linearise`, its information J divided
+    by FP_GUIDE_INFLATION) for a share of the particles (FP_GUIDE_SHARE in 16ths, by index),
+    the rest from the prior. With the prior N(m, S) of a particle's new position, the guided
+    proposal is N(m + S B^-1 J (mu - m), S B^-1), B = I + S J, and
+
+        q_guided(x) / prior(x) = L~(x) / p~,   p~ = det(B)^-1/2 exp(-(mu - m)' (J^-1 + S)^-1 (mu - m) / 2)
+
+    (L~ the Gaussian approximation). Each particle is weighted against its own proposal: a
+    guided one gets log p~ - log L~(x) added to logw, one from the prior nothing; the caller
+    weights the likelihood as for any step. The velocity follows the drawn position as in
+    :func:`_predict`; everything per regime is a constant of the step, in tab (GUIDE_TABLE,
+    NREG). Same draws: za (>= 2n,) normals, um (>= n,) uniforms.
+    """
+    vmax = fp[FP_V_MAX]
+    share = math.floor(16.0 * fp[FP_GUIDE_SHARE] + 0.5)
+    h3 = h * h * h
+    gain = RB_GAIN / h
+    mx = lin[0]
+    my = lin[1]
+    inf = 1.0 / fp[FP_GUIDE_INFLATION]
+    a11 = lin[2] * inf
+    a12 = lin[3] * inf
+    a22 = lin[4] * inf
+    det_j = a11 * a22 - a12 * a12
+    i11 = a22 / det_j                                    # J^-1
+    i12 = -a12 / det_j
+    i22 = a11 / det_j
+    # per regime: sqrt(S), the guided mean map M = S B^-1 J, the guided Cholesky factor, the
+    # quadratic form F = (J^-1 + S)^-1, log det B / 2, P; regime 0 (standing): S = 0, M = 0, F = J
+    for r in range(NREG):
+        q = fp[FP_Q + r] if r > 0 else 0.0
+        sxx = q * h3 * RB_SXX
+        b11 = 1.0 + sxx * a11
+        b12 = sxx * a12
+        b22 = 1.0 + sxx * a22
+        det_b = b11 * b22 - b12 * b12
+        c11 = sxx * b22 / det_b                          # S B^-1
+        c12 = -sxx * b12 / det_b
+        c22 = sxx * b11 / det_b
+        l11 = math.sqrt(max(c11, 0.0))
+        l21 = c12 / l11 if l11 > 0.0 else 0.0
+        f11 = i11 + sxx
+        f22 = i22 + sxx
+        det_f = f11 * f22 - i12 * i12
+        tab[0, r] = math.sqrt(sxx)
+        tab[1, r] = c11 * a11 + c12 * a12
+        tab[2, r] = c11 * a12 + c12 * a22
+        tab[3, r] = c12 * a11 + c22 * a12
+        tab[4, r] = c12 * a12 + c22 * a22
+        tab[5, r] = l11
+        tab[6, r] = l21
+        tab[7, r] = math.sqrt(max(c22 - l21 * l21, 0.0))
+        tab[8, r] = f22 / det_f
+        tab[9, r] = -i12 / det_f
+        tab[10, r] = f11 / det_f
+        tab[11, r] = 0.5 * math.log(det_b)
+        tab[12, r] = q * h * RB_P
+    for k in range(n):
+        r = int(mo[k])
+        uk = um[k]
+        nr_ = (1 if uk >= cum[r, 0] else 0) + (1 if uk >= cum[r, 1] else 0) + (1 if uk >= cum[r, 2] else 0)
+        mv = 1.0 if nr_ > 0 and r > 0 else 0.0
+        u0 = mv * vx[k]
+        v0 = mv * vy[k]
+        ex = px[k] + u0 * h                               # prior mean m of the new position
+        ey = py[k] + v0 * h
+        d1 = mx - ex
+        d2 = my - ey
+        z1 = za[2 * k]
+        z2 = za[2 * k + 1]
+        g = 1.0 if float(k & 15) + 0.5 < share else 0.0   # guided, or from the prior
+        sd = tab[0, nr_]
+        dx = g * (tab[1, nr_] * d1 + tab[2, nr_] * d2 + tab[5, nr_] * z1) + (1.0 - g) * sd * z1
+        dy = g * (tab[3, nr_] * d1 + tab[4, nr_] * d2 + tab[6, nr_] * z1 + tab[7, nr_] * z2) + (1.0 - g) * sd * z2
+        x = ex + dx
+        y = ey + dy
+        # guided: log prior / q_guided at x = log p~ - log L~(x)
+        e1 = x - mx
+        e2 = y - my
+        lr = (0.5 * (a11 * e1 * e1 + 2.0 * a12 * e1 * e2 + a22 * e2 * e2)
+              - 0.5 * (tab[8, nr_] * d1 * d1 + 2.0 * tab[9, nr_] * d1 * d2 + tab[10, nr_] * d2 * d2) - tab[11, nr_])
+        logw[k] += g * lr
+        u = u0 + gain * dx                                # velocity conditioned on the drawn position
+        v = v0 + gain * dy
+        sp = math.sqrt(u * u + v * v)
+        c = vmax / sp if sp > vmax else 1.0
+        x, y, u, v = _walls(k, x, y, u * c, v * c, fp)
+        px[k] = x
+        py[k] = y
+        vx[k] = u
+        vy[k] = v
+        pv[k] = tab[12, nr_]
+        mo[k] = float(nr_)
+
+
+@njit(cache=True, nogil=True)
+def _transitions(fp, h, mats):
+    """Cumulative regime transition probabilities over h into mats[0] (NREG, NREG):
+    mats[0][r, j] = P(regime <= j after h | r now); mats[1], mats[2] scratch."""
+    cum = mats[0]
+    t = mats[1]
+    g = fp[FP_GEN:FP_GEN + NREG * NREG]
+    norm = 0.0
+    for i in range(NREG):
+        row = 0.0
+        for j in range(NREG):
+            row += abs(g[i * NREG + j])
+        norm = max(norm, row * h)
+    sq = 0
+    while norm > 0.25:
+        norm *= 0.5
+        sq += 1
+    a = mats[2]
+    scale = h / (2.0 ** sq)
+    for i in range(NREG):
+        for j in range(NREG):
+            a[i, j] = g[i * NREG + j] * scale
+    _expm_series(a, t, cum, sq)
+    for i in range(NREG):
+        c = 0.0
+        for j in range(NREG):
+            c += t[i, j]
+            cum[i, j] = c
+        cum[i, NREG - 1] = 2.0  # guards round-off: every uniform falls in some regime
+
+
+@njit(cache=True, nogil=True)
+def _predict_steps(px, py, vx, vy, mo, pv, n, dt, rs, z, u, fp, mats):
+    """Predict by dt in sub-steps of at most FP_SUBSTEP seconds (speed cap and walls apply to
+    each). Draws per sub-step: 2n normals, then n uniforms."""
+    ns = max(1, int(math.ceil(dt / fp[FP_SUBSTEP] - 1e-3)))  # a 10 Hz tag's 100.002 ms is one step
+    h = dt / ns
+    _transitions(fp, h, mats)
+    for _ in range(ns):
+        _fill_normal_into(rs, z, 2 * n)
+        _fill_uniform(rs, u, n)
+        _predict(px, py, vx, vy, mo, pv, n, h, z, u, fp, mats[0])
 
 
 LOG_FLOOR = -1e300
@@ -193,10 +606,10 @@ def _ess(logw, ll, n, beta, w, stride):
 
 
 @njit(cache=True, nogil=True)
-def _temper(logw, ll, n, fp, w):
-    """Largest beta in [beta_min, 1) whose ESS stays above temper_frac * n (the caller has found
-    that beta = 1 does not)."""
-    target = fp[FP_TEMPER_FRAC] * n
+def _temper(logw, ll, n, fp, w, guided):
+    """Largest beta in [beta_min, 1) whose ESS stays above temper_frac * n (FP_TEMPER_GUIDED * n
+    after a guided step); the caller has found that beta = 1 does not."""
+    target = (fp[FP_TEMPER_GUIDED] if guided else fp[FP_TEMPER_FRAC]) * n
     stride = max(1, n // TEMPER_SAMPLE)
     lo = math.log(fp[FP_BETA_MIN])
     hi = 0.0
@@ -212,11 +625,13 @@ def _temper(logw, ll, n, fp, w):
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def _normalise_and_moments(px, py, vx, vy, logw, ll, n, beta, w, st, fp):
-    """logw += beta ll, normalised with log-sum-exp; w = weights; weighted moments into st.
+def _normalise_and_moments(px, py, vx, vy, mo, pv, logw, ll, llt, n, beta, w, st, fp, guided=False):
+    """logw += beta ll, normalised with log-sum-exp; w = weights; weighted moments into st, with
+    the standing regime's weight and the posterior means of -ll and of its TDoA part -llt.
 
-    With beta = 1 and an ESS below temper_frac * n nothing is changed and False returned (the
-    caller tempers and calls again with beta < 1); otherwise True.
+    With beta = 1 and an ESS below temper_frac * n (FP_TEMPER_GUIDED * n after a guided step,
+    ``guided``) nothing is changed and False returned (the caller tempers and calls again with
+    beta < 1); otherwise True.
     """
     m = LOG_FLOOR
     best = LOG_FLOOR
@@ -232,40 +647,75 @@ def _normalise_and_moments(px, py, vx, vy, logw, ll, n, beta, w, st, fp):
         w[k] = e
         s += e
         s2 += e * e
-    if beta == 1.0 and s * s / s2 < fp[FP_TEMPER_FRAC] * n:
+    if beta == 1.0 and s * s / s2 < (fp[FP_TEMPER_GUIDED] if guided else fp[FP_TEMPER_FRAC]) * n:
         return False
     lse = m + math.log(s)
     inv = 1.0 / s
-    mx = 0.0
-    my = 0.0
-    mvx = 0.0
-    mvy = 0.0
+    # one pass over shifted values (by particle 0, so no cancellation): sums of w, w d, w d d'
+    x0 = px[0]
+    y0 = py[0]
+    u0 = vx[0]
+    v0 = vy[0]
     s2 = 0.0
-    for k in range(n):
-        logw[k] += beta * ll[k] - lse
-        wk = w[k] * inv
-        w[k] = wk
-        s2 += wk * wk
-        mx += wk * px[k]
-        my += wk * py[k]
-        mvx += wk * vx[k]
-        mvy += wk * vy[k]
+    still = 0.0
+    mpv = 0.0
+    e_all = 0.0
+    e_t = 0.0
+    sx = 0.0
+    sy = 0.0
+    su = 0.0
+    sv = 0.0
     cxx = 0.0
     cxy = 0.0
     cyy = 0.0
     cvx = 0.0
     cvy = 0.0
+    cxu = 0.0
+    cxv = 0.0
+    cyu = 0.0
+    cyv = 0.0
+    cuv = 0.0
     for k in range(n):
-        wk = w[k]
-        dx = px[k] - mx
-        dy = py[k] - my
+        logw[k] += beta * ll[k] - lse
+        wk = w[k] * inv
+        w[k] = wk
+        s2 += wk * wk
+        still += wk * (1.0 if mo[k] == 0.0 else 0.0)
+        mpv += wk * pv[k]
+        e_all -= wk * ll[k]
+        e_t -= wk * llt[k]
+        dx = px[k] - x0
+        dy = py[k] - y0
+        du = vx[k] - u0
+        dv = vy[k] - v0
+        sx += wk * dx
+        sy += wk * dy
+        su += wk * du
+        sv += wk * dv
         cxx += wk * dx * dx
         cxy += wk * dx * dy
         cyy += wk * dy * dy
-        du = vx[k] - mvx
-        dv = vy[k] - mvy
         cvx += wk * du * du
         cvy += wk * dv * dv
+        cxu += wk * dx * du
+        cxv += wk * dx * dv
+        cyu += wk * dy * du
+        cyv += wk * dy * dv
+        cuv += wk * du * dv
+    mx = x0 + sx
+    my = y0 + sy
+    mvx = u0 + su
+    mvy = v0 + sv
+    cxx -= sx * sx
+    cxy -= sx * sy
+    cyy -= sy * sy
+    cvx -= su * su
+    cvy -= sv * sv
+    cxu -= sx * su
+    cxv -= sx * sv
+    cyu -= sy * su
+    cyv -= sy * sv
+    cuv -= su * sv
     st[ST_X] = mx
     st[ST_Y] = my
     st[ST_VX] = mvx
@@ -275,9 +725,18 @@ def _normalise_and_moments(px, py, vx, vy, logw, ll, n, beta, w, st, fp):
     st[ST_CYY] = cyy
     st[ST_CVXX] = cvx
     st[ST_CVYY] = cvy
+    st[ST_CXU] = cxu
+    st[ST_CXV] = cxv
+    st[ST_CYU] = cyu
+    st[ST_CYV] = cyv
+    st[ST_CUV] = cuv
     st[ST_ESS] = 1.0 / s2
     st[ST_LL_BEST] = best
     st[ST_BETA] = beta
+    st[ST_P_STATIC] = still
+    st[ST_PV] = mpv
+    st[ST_RHO_T] = e_t
+    st[ST_RHO_P] = e_all - e_t
     # largest position sigma: square root of the covariance's larger eigenvalue
     st[ST_SIGMA] = math.sqrt(max(0.5 * (cxx + cyy) + math.sqrt(0.25 * (cxx - cyy) ** 2 + cxy * cxy), 0.0))
     return True
@@ -337,10 +796,10 @@ def _kld_count(k, eps, z):
 
 
 @njit(cache=True, nogil=True)
-def _resample(px, py, vx, vy, mo, logw, n, w, u1, u2, fp, idx, tmp, table, st):
+def _resample(px, py, vx, vy, mo, logw, pv, n, w, u1, u2, fp, idx, tmp, table, st):
     """Resample n particles with weights w, then resize to the KLD count; returns the new count.
 
-    tmp (5, >= n_max), idx (int64, >= n_max), table (int64, >= 4 n_max) are scratch.
+    tmp (6, >= n_max), idx (int64, >= n_max), table (int64, >= 4 n_max) are scratch.
     """
     _systematic(w, n, n, u1, idx)
     for i in range(n):
@@ -350,6 +809,7 @@ def _resample(px, py, vx, vy, mo, logw, n, w, u1, u2, fp, idx, tmp, table, st):
         tmp[2, i] = vx[j]
         tmp[3, i] = vy[j]
         tmp[4, i] = mo[j]
+        tmp[5, i] = pv[j]
     k = _occupied_bins(tmp[0], tmp[1], n, fp[FP_KLD_BIN], table)
     n_new = int(math.ceil(_kld_count(k, fp[FP_KLD_EPS], fp[FP_KLD_Z])))
     n_new = min(max(n_new, int(fp[FP_N_MIN])), int(fp[FP_N_MAX]))
@@ -362,6 +822,7 @@ def _resample(px, py, vx, vy, mo, logw, n, w, u1, u2, fp, idx, tmp, table, st):
         vx[i] = tmp[2, j]
         vy[i] = tmp[3, j]
         mo[i] = tmp[4, j]
+        pv[i] = tmp[5, j]
         logw[i] = lw
     st[ST_N] = n_new
     st[ST_BINS] = k
@@ -369,16 +830,41 @@ def _resample(px, py, vx, vy, mo, logw, n, w, u1, u2, fp, idx, tmp, table, st):
     return n_new
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _cholesky4(st, lo):
+    """Lower Cholesky factor lo (4, 4) of the weighted covariance of (x, y, vx, vy) in st, with a
+    tiny ridge (a degenerate cloud, e.g. all standing, has no velocity spread)."""
+    c = ((st[ST_CXX], st[ST_CXY], st[ST_CXU], st[ST_CXV]),
+         (st[ST_CXY], st[ST_CYY], st[ST_CYU], st[ST_CYV]),
+         (st[ST_CXU], st[ST_CYU], st[ST_CVXX], st[ST_CUV]),
+         (st[ST_CXV], st[ST_CYV], st[ST_CUV], st[ST_CVYY]))
+    for i in range(4):
+        for j in range(i + 1):
+            s = c[i][j]
+            for k in range(j):
+                s -= lo[i, k] * lo[j, k]
+            if i == j:
+                lo[i, i] = math.sqrt(max(s, 0.0) + 1e-12)
+            else:
+                lo[i, j] = s / lo[j, j]
+        for j in range(i + 1, 4):
+            lo[i, j] = 0.0
+
+
 @njit(cache=True, nogil=True, fastmath=True)
-def _roughen(px, py, vx, vy, mo, n, zr, st, fp):
-    """Regularisation after resampling with Liu-West shrinkage: x' = a x + (1 - a) mean + h L z,
-    a = sqrt(1 - h**2), L the Cholesky factor of the position covariance in st (sigma_v for the
-    velocities of moving particles), h = rough * n**(-1/6) (Silverman, d = 2). The jitter fights
+def _roughen(px, py, vx, vy, mo, n, zr, st, fp, lo):
+    """Regularisation after resampling with Liu-West shrinkage: s' = a s + (1 - a) mean + h L z
+    for the state s = (x, y, vx, vy), a = sqrt(1 - h**2), L the Cholesky factor of the cloud's
+    joint covariance in st, h = rough * n**(-1/6) (Silverman's rule). The jitter fights
     impoverishment and the shrinkage keeps the cloud's mean and covariance, so repeated resampling
-    does not inflate it. Standing particles keep a zero velocity.
+    does not inflate it. Position and velocity are jittered together: far to the side of the
+    array only bearings are measured well, and range and speed are known only jointly (a cloud
+    spread along range must keep speeds that match), so independent jitter would collapse it.
+    Standing particles get the position part only and keep a zero velocity.
 
     zr (>= 8n,) uniforms: each jitter is sqrt(6) (u1 + u2 - 1), a triangular kernel of unit
-    variance (compact like the optimal Epanechnikov kernel, and a third of the cost of normals).
+    variance (compact like the optimal Epanechnikov kernel, and a third of the cost of normals);
+    lo (4, 4) scratch.
     """
     h = min(fp[FP_ROUGH] * n ** (-1.0 / 6.0), 0.9)
     a = math.sqrt(1.0 - h * h)
@@ -386,28 +872,28 @@ def _roughen(px, py, vx, vy, mo, n, zr, st, fp):
     my = (1.0 - a) * st[ST_Y]
     mu = (1.0 - a) * st[ST_VX]
     mv = (1.0 - a) * st[ST_VY]
-    cxx = st[ST_CXX] + 1e-12
-    cxy = st[ST_CXY]
-    cyy = st[ST_CYY] + 1e-12
-    l11 = math.sqrt(cxx)
-    l21 = cxy / l11
-    l22 = math.sqrt(max(cyy - l21 * l21, 1e-12))
-    svx = h * math.sqrt(st[ST_CVXX])
-    svy = h * math.sqrt(st[ST_CVYY])
-    j11 = h * l11
-    j21 = h * l21
-    j22 = h * l22
+    _cholesky4(st, lo)
+    l00 = h * lo[0, 0]
+    l10 = h * lo[1, 0]
+    l11 = h * lo[1, 1]
+    l20 = h * lo[2, 0]
+    l21 = h * lo[2, 1]
+    l22 = h * lo[2, 2]
+    l30 = h * lo[3, 0]
+    l31 = h * lo[3, 1]
+    l32 = h * lo[3, 2]
+    l33 = h * lo[3, 3]
     r6 = math.sqrt(6.0)
     for k in range(n):
         z1 = r6 * (zr[8 * k] + zr[8 * k + 1] - 1.0)
         z2 = r6 * (zr[8 * k + 2] + zr[8 * k + 3] - 1.0)
         z3 = r6 * (zr[8 * k + 4] + zr[8 * k + 5] - 1.0)
         z4 = r6 * (zr[8 * k + 6] + zr[8 * k + 7] - 1.0)
-        px[k] = a * px[k] + mx + j11 * z1
-        py[k] = a * py[k] + my + j21 * z1 + j22 * z2
-        m = mo[k]
-        vx[k] = m * (a * vx[k] + mu + svx * z3)
-        vy[k] = m * (a * vy[k] + mv + svy * z4)
+        px[k] = a * px[k] + mx + l00 * z1
+        py[k] = a * py[k] + my + l10 * z1 + l11 * z2
+        m = 1.0 if mo[k] > 0.0 else 0.0
+        vx[k] = m * (a * vx[k] + mu + l20 * z1 + l21 * z2 + l22 * z3)
+        vy[k] = m * (a * vy[k] + mv + l30 * z1 + l31 * z2 + l32 * z3 + l33 * z4)
 
 
 @njit(cache=True, nogil=True)
@@ -480,30 +966,66 @@ def _misfit_at(work, k, vt, vp, lp, tmp):
 
 
 @njit(cache=True, nogil=True)
-def _pf_step(px, py, vx, vy, mo, logw, rs, fp,
+def _pf_step(px, py, vx, vy, mo, logw, pv, rs, fp,
              tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
-             fs, st, n, dt):
+             fs, st, n, dt, guide):
     """One blink: predict by dt (skipped when dt <= 0), weight with the tempered likelihood,
     moments into st, and when the ESS falls below ess_frac * n: resample, resize (KLD), roughen.
 
-    The per-blink scalars n (particles) and dt (s) come last, so a caller can keep the rest of
-    the arguments in one tuple. Returns the new particle count. rs (4,) uint64 generator state;
-    draws, in this order: 2n normals and n uniforms (predict, only when dt > 0), 2 uniforms
-    (resampler) and 8 n_new uniforms (roughening), only when resampling. fs: scratch buffer
-    (:func:`scratch_size`) for at least n_max particles.
+    The per-blink scalars n (particles), dt (s) and guide come last, so a caller can keep the rest
+    of the arguments in one tuple. With guide (a converged cloud) and dt within one sub-step, the
+    positions are drawn from the guided proposal (:func:`_predict_guided`) when the blink's
+    likelihood linearises (:func:`_linearise`). Returns the new particle count. rs (4,) uint64 generator state;
+    draws, in this order: per predict sub-step 2n normals and n uniforms (only when dt > 0),
+    2 uniforms (resampler) and 8 n_new uniforms (roughening), only when resampling. lp: the
+    likelihood tunables at the estimated noise. fs: scratch buffer (:func:`scratch_size`) for at
+    least n_max particles.
     """
-    ll, w, tmp, z, u, ws, work, idx, table = _views(fs, ants.shape[0])
+    ll, w, tmp, z, u, ws, work, llt, mats, tab, idx, table = _views(fs, ants.shape[0])
     st[ST_RESAMPLED] = 0.0
     st[ST_N] = n
     st[ST_BINS] = 0.0
+    guided = False
     if dt > 0.0:
-        _fill_normal_into(rs, z, 2 * n)
-        _fill_uniform(rs, u, n)
-        _predict(px, py, vx, vy, mo, n, dt, z, u, fp)
-    _loglik_ws(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
-               work, ll, ws)
-    if not _normalise_and_moments(px, py, vx, vy, logw, ll, n, 1.0, w, st, fp):
-        _normalise_and_moments(px, py, vx, vy, logw, ll, n, _temper(logw, ll, n, fp, w), w, st, fp)
+        lin = mats[3].reshape(NREG * NREG)
+        guided = guide and fp[FP_GUIDE_SHARE] > 0.0 and dt <= fp[FP_SUBSTEP] * 1.001
+        if guided:
+            # the predicted cloud from the last posterior (resampling and roughening keep its
+            # moments): mean x + v dt, covariance Cxx + dt (Cxv + Cvx) + dt^2 (Cvv + P) + the
+            # walking regime's position spread over dt
+            pw = fp[FP_Q + 2] * dt * dt * dt * RB_SXX
+            pvv = st[ST_PV]
+            c11 = st[ST_CXX] + 2.0 * dt * st[ST_CXU] + dt * dt * (st[ST_CVXX] + pvv) + pw
+            c12 = st[ST_CXY] + dt * (st[ST_CXV] + st[ST_CYU]) + dt * dt * st[ST_CUV]
+            c22 = st[ST_CYY] + 2.0 * dt * st[ST_CYV] + dt * dt * (st[ST_CVYY] + pvv) + pw
+            dc = c11 * c22 - c12 * c12
+            guided = dc > 0.0 and _linearise(st[ST_X] + st[ST_VX] * dt, st[ST_Y] + st[ST_VY] * dt, c22 / dc,
+                                             -c12 / dc, c11 / dc, tag_z, ants, kwave, alpha, beta, gamma,
+                                             delta_m, rho, phase, vt, vp, lp, fp, lin, tmp)
+        if guided:
+            _transitions(fp, dt, mats)
+            _fill_normal_into(rs, z, 2 * n)
+            _fill_uniform(rs, u, n)
+            _predict_guided(px, py, vx, vy, mo, pv, logw, n, dt, z, u, fp, mats[0], lin, tab)
+        else:
+            _predict_steps(px, py, vx, vy, mo, pv, n, dt, rs, z, u, fp, mats)
+    _loglik_split_ws(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
+                     work, ll, llt, ws)
+    # a guided step put the particles where the likelihood is: a low ESS there means the
+    # prediction disagreed with the blink, which is information, not a cloud too coarse for it
+    if not _normalise_and_moments(px, py, vx, vy, mo, pv, logw, ll, llt, n, 1.0, w, st, fp, guided):
+        _normalise_and_moments(px, py, vx, vy, mo, pv, logw, ll, llt, n, _temper(logw, ll, n, fp, w, guided),
+                               w, st, fp)
+    # the noise statistic: rho = 2 E[-ll_channel] / nu, 1 on average when the noise is right
+    nt = 0.0
+    npp = 0.0
+    for i in range(vt.shape[0]):
+        nt += vt[i]
+        npp += vp[i]
+    st[ST_NU_T] = nt - 1.0 if nt >= 2.0 else 0.0
+    st[ST_NU_P] = npp - 1.0 if npp >= 2.0 else 0.0
+    st[ST_RHO_T] = 2.0 * st[ST_RHO_T] / st[ST_NU_T] if nt >= 2.0 else 0.0
+    st[ST_RHO_P] = 2.0 * st[ST_RHO_P] / st[ST_NU_P] if npp >= 2.0 else 0.0
     kb = 0
     for k in range(1, n):
         if ll[k] > ll[kb]:
@@ -513,9 +1035,9 @@ def _pf_step(px, py, vx, vy, mo, logw, rs, fp,
     st[ST_COST] = _misfit_at(work, kb, vt, vp, lp, tmp)
     if st[ST_ESS] < fp[FP_ESS_FRAC] * n:
         _fill_uniform(rs, u, 2)
-        n = _resample(px, py, vx, vy, mo, logw, n, w, u[0], u[1], fp, idx, tmp, table, st)
+        n = _resample(px, py, vx, vy, mo, logw, pv, n, w, u[0], u[1], fp, idx, tmp, table, st)
         _fill_uniform(rs, z, 8 * n)
-        _roughen(px, py, vx, vy, mo, n, z, st, fp)
+        _roughen(px, py, vx, vy, mo, n, z, st, fp, mats[1])
     return n
 
 
@@ -567,10 +1089,160 @@ def _diverged(bk, fp):
             or (bk[BK_LEN_FAST] == kf and 2.0 * bk[BK_N_FAST] > kf))
 
 
+@njit(cache=True, nogil=True)
+def _blink_begin(bk, fp, t, nt, npp):
+    """What to do with a blink at time t (s) with nt TOAs and npp phases: (action, dt, t_last).
+
+    An ACT_* code, the prediction interval dt (s) and the filter's new last blink time. Changes
+    nothing: the caller commits t_last when it goes ahead. Both update paths decide here.
+    """
+    usable = max(nt, npp) >= fp[FP_MIN_RX]
+    t_last = bk[BK_T_LAST]
+    if bk[BK_N] == 0.0 or not math.isfinite(t_last):
+        return (ACT_SEED if usable else ACT_IGNORE), 0.0, (t if usable else t_last)
+    dt = t - t_last
+    if dt > fp[FP_GAP_RESEED] or dt < -fp[FP_LATE_TOL]:
+        # long silence, or the tag's time base was reset
+        return (ACT_SEED if usable else ACT_SEED_IDLE), 0.0, t
+    if dt < 0.0:
+        dt = 0.0  # a late blink is fused as if simultaneous; time never runs backwards
+        t = t_last
+    if not usable:
+        return ACT_PREDICT, dt, t
+    if dt > fp[FP_GAP_GROW]:
+        return ACT_GROW, dt, t
+    return ACT_FUSE, dt, t
+
+
+@njit(cache=True, nogil=True)
+def _digamma_half(nu):
+    """E[log(chi2_nu / nu)] = psi(nu / 2) + log(2 / nu) for integer nu >= 1 (exact sums)."""
+    k = int(nu)
+    if k % 2 == 0:
+        psi = -0.5772156649015329
+        for i in range(1, k // 2):
+            psi += 1.0 / i
+    else:
+        psi = -0.5772156649015329 - 2.0 * math.log(2.0)
+        for i in range(1, (k - 1) // 2 + 1):
+            psi += 2.0 / (2 * i - 1)
+    return psi + math.log(2.0 / k)
+
+
+@njit(cache=True, nogil=True)
+def _noise_lp(bk, fp):
+    """The likelihood tunables at the estimated noise into bk[BK_LP:] (caps stay in sigmas)."""
+    bk[BK_LP] = fp[FP_LP] / bk[BK_NOISE_T]
+    bk[BK_LP + 1] = fp[FP_LP + 1]
+    bk[BK_LP + 2] = fp[FP_LP + 2] / bk[BK_NOISE_P]
+    bk[BK_LP + 3] = fp[FP_LP + 3]
+
+
+@njit(cache=True, nogil=True)
+def _noise_reset(bk, fp):
+    """Start the noise estimate at the declared noise."""
+    bk[BK_NOISE_T] = 1.0
+    bk[BK_NOISE_P] = 1.0
+    bk[BK_NOISE_N] = 0.0
+    _noise_lp(bk, fp)
+
+
+@njit(cache=True, nogil=True)
+def _noise_update(bk, fp, st):
+    """Fold a converged blink's noise statistics into the estimate (variance scales per channel).
+
+    rho is the posterior mean of the channel's pair sum over its degrees of freedom, in units of
+    the noise in use: ~chi2_nu / nu when that noise is right (for a linear-Gaussian model its
+    expectation is exactly 1: the EM identity). The estimate moves in the log domain by a
+    stochastic-approximation step, gain max(gain, 1 / (k + warmup)) (a running mean at first),
+    each step clipped to +-clip so that an NLOS receiver or a bad blink moves it little, and
+    bounded to [lo^2, hi^2].
+    """
+    k = bk[BK_NOISE_N]
+    gain = max(fp[FP_NOISE_GAIN], 1.0 / (k + fp[FP_NOISE_WARMUP]))
+    c = fp[FP_NOISE_CLIP]
+    lo = 2.0 * math.log(fp[FP_NOISE_LO])
+    hi = 2.0 * math.log(fp[FP_NOISE_HI])
+    for ch in range(2):
+        rho = st[ST_RHO_T] if ch == 0 else st[ST_RHO_P]
+        nu = st[ST_NU_T] if ch == 0 else st[ST_NU_P]
+        i = BK_NOISE_T if ch == 0 else BK_NOISE_P
+        if nu < 2.0 or not rho > 0.0:
+            continue
+        x = math.log(rho) - _digamma_half(nu)
+        x = min(max(x, -c), c)
+        bk[i] = math.exp(min(max(math.log(bk[i]) + gain * x, lo), hi))
+    bk[BK_NOISE_N] = k + 1.0
+    _noise_lp(bk, fp)
+
+
+@njit(cache=True, nogil=True)
+def _blink_state(bk, fp):
+    """The state after a fused blink from the cloud's largest sigma (st) and the counters."""
+    st = bk[:ST_SIZE]
+    if st[ST_SIGMA] < fp[FP_TRACK_SIGMA] and bk[BK_SINCE_SEED] >= fp[FP_TRACK_AFTER]:
+        code = STATE_TRACKING
+        bk[BK_LOST] = 0.0
+    else:
+        code = STATE_LOST if bk[BK_LOST] != 0.0 else STATE_CONVERGING
+    bk[BK_STATE] = code
+    return code
+
+
+@njit(cache=True, nogil=True)
+def _fix_tuple(bk, code):
+    """The fix of the last step. Its covariance is the cloud's, P, plus the Monte Carlo error of
+    the weighted mean, P / ESS: the error of the reported position is both."""
+    st = bk[:ST_SIZE]
+    f = 1.0 + 1.0 / max(st[ST_ESS], 1.0)
+    return (code, st[ST_X], st[ST_Y], st[ST_VX], st[ST_VY], f * st[ST_CXX], f * st[ST_CXY], f * st[ST_CYY],
+            st[ST_P_STATIC])
+
+
+@njit(cache=True, nogil=True)
+def _blink_end(bk, fp, n):
+    """After a step that left n particles: counters, divergence windows, state, noise estimate.
+
+    Returns (code, x, y, vx, vy, cxx, cxy, cyy, p_static): a STATE_* code with the fix's mean
+    (m, m/s), covariance (m^2) and standing weight, or UPDATE_RESEED / UPDATE_RESEED_KEEP when
+    the caller must re-seed. The fused kernel and the general path both end every blink here.
+    """
+    st = bk[:ST_SIZE]
+    bk[BK_N] = n
+    bk[BK_SINCE_SEED] += 1.0
+    cost = st[ST_COST]
+    bk[BK_COST] = cost
+    if st[ST_SIGMA] < fp[FP_TRACK_SIGMA]:
+        _push_windows(bk, fp, cost)
+        bk[BK_LOOSE] = 0.0
+    else:
+        _clear_windows(bk)
+        bk[BK_LOOSE] += 1.0
+    if _diverged(bk, fp):
+        return _fix_tuple(bk, UPDATE_RESEED_KEEP)
+    if bk[BK_LOOSE] > fp[FP_CONVERGE_MAX]:
+        return _fix_tuple(bk, UPDATE_RESEED)
+    code = _blink_state(bk, fp)
+    if code == STATE_TRACKING and st[ST_BETA] == 1.0:
+        _noise_update(bk, fp, st)
+    return _fix_tuple(bk, code)
+
+
+@njit(cache=True, nogil=True)
+def _blink_restart(bk, fp, n):
+    """After the re-seeded cloud fused the blink that diverged: counters and state."""
+    bk[BK_N] = n
+    bk[BK_SINCE_SEED] = 1.0
+    bk[BK_LOOSE] = 0.0
+    bk[BK_LOST] = 1.0
+    bk[BK_COST] = bk[ST_COST]
+    return _fix_tuple(bk, _blink_state(bk, fp))
+
+
 _F8 = types.float64
 _C1 = types.Array(_F8, 1, "C")
 _C2 = types.Array(_F8, 2, "C")
-UPDATE_SIGNATURE = types.Tuple((types.int64,) + (_F8,) * 7)(
+UPDATE_SIGNATURE = types.Tuple((types.int64,) + (_F8,) * 8)(
     _C1, _C1, _F8, _C2, types.Array(types.uint64, 1, "C"), _C1, _C1, _C1)
 """The one compiled form of :func:`_pf_update`: other argument types raise TypeError instead of
 compiling a second specialisation (the caller converts and retries through the general path)."""
@@ -578,33 +1250,27 @@ compiling a second specialisation (the caller converts and retries through the g
 
 @njit(UPDATE_SIGNATURE, cache=True, nogil=True)
 def _pf_update(toa, phase, t, state, rs, pk, bk, fs):
-    """One converged blink, start to finish: check and pack it, step the cloud, keep the
-    divergence windows and decide the state.
+    """One plain blink of a running filter, start to finish: check and pack it, decide
+    (:func:`_blink_begin`), step the cloud, end the blink (:func:`_blink_end`).
 
-    toa (R,) s and phase (R,) rad (NaN = missed), t (s); state (6, cap) rows px, py, vx, vy, mo,
-    logw; rs (4,) generator state; pk the model (:func:`model_size`): fp (FP_SIZE,), bias rows
+    toa (R,) s and phase (R,) rad (NaN = missed), t (s); state (7, cap) rows px, py, vx, vy, mo,
+    logw, pv; rs (4,) generator state; pk the model (:func:`model_size`): fp (FP_SIZE,), bias rows
     (4, R) alpha, beta, gamma, delta_m of ModelArrays, antennas (R, 3) m; bk the bookkeeping
     (BK_*, st in its first ST_SIZE entries, the packed blink in its last 4 R); fs scratch for
     >= cap particles. Few arguments: each array costs ~100 ns of dispatch from Python.
-    Returns (code, x, y, vx, vy, cxx,
-    cxy, cyy): code a STATE_* with the fix's mean (m, m/s) and covariance (m**2); UPDATE_RESEED
-    or UPDATE_RESEED_KEEP when the caller must re-seed; UPDATE_SLOW, with nothing changed, for
-    everything that is not a plain blink of a running filter: bad input, the first blink, a gap
-    longer than gap_grow_after_s, too few receivers, a capacity to adjust.
+    Returns :func:`_blink_end`'s tuple, or UPDATE_SLOW with nothing changed for everything that
+    is not a plain blink of a running filter: bad input, the first blink, a gap longer than
+    gap_grow_after_s, too few receivers, a capacity to adjust.
     """
-    slow = (UPDATE_SLOW, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    slow = (UPDATE_SLOW, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     nr = (pk.shape[0] - FP_SIZE) // 7
     fp = pk[:FP_SIZE]
     bias = pk[FP_SIZE:FP_SIZE + 4 * nr].reshape((4, nr))
     ants = pk[FP_SIZE + 4 * nr:FP_SIZE + 7 * nr].reshape((nr, 3))
     cap = state.shape[1]
     n = int(bk[BK_N])
-    t_last = bk[BK_T_LAST]
     if toa.shape[0] != nr or phase.shape[0] != nr or not math.isfinite(t) or n == 0 \
-            or not math.isfinite(t_last) or _scratch_cap(fs, nr) < cap:
-        return slow
-    dt = t - t_last
-    if dt > fp[FP_GAP_GROW] or dt > fp[FP_GAP_RESEED] or dt < -fp[FP_LATE_TOL]:
+            or _scratch_cap(fs, nr) < cap:
         return slow
     m = max(n, int(fp[FP_N_MIN]))
     if cap < min(2 * m, int(fp[FP_N_LIMIT])) or cap > 8 * m:
@@ -615,36 +1281,13 @@ def _pf_update(toa, phase, t, state, rs, pk, bk, fs):
     vt = blink[2 * nr:3 * nr]
     vp = blink[3 * nr:]
     nt, npp = _pack(toa, phase, C_M_S, rho, ph, vt, vp)  # writes nothing for an infinite value
-    if nt < 0 or max(nt, npp) < fp[FP_MIN_RX]:
+    if nt < 0:
         return slow
-    if dt < 0.0:
-        dt = 0.0  # a late blink is fused as if simultaneous; time never runs backwards
-    else:
-        bk[BK_T_LAST] = t
-    st = bk[:ST_SIZE]
-    n = _pf_step(state[0], state[1], state[2], state[3], state[4], state[5], rs, fp, fp[FP_TAG_Z],
+    act, dt, t_last = _blink_begin(bk, fp, t, nt, npp)
+    if act != ACT_FUSE:
+        return slow
+    bk[BK_T_LAST] = t_last
+    n = _pf_step(state[0], state[1], state[2], state[3], state[4], state[5], state[6], rs, fp, fp[FP_TAG_Z],
                  ants, fp[FP_KWAVE], bias[0], bias[1], bias[2], bias[3], rho, ph, vt, vp,
-                 fp[FP_LP:FP_LP + LP_SIZE], fs, st, n, dt)
-    bk[BK_N] = n
-    bk[BK_SINCE_SEED] += 1.0
-    cost = st[ST_COST]
-    bk[BK_COST] = cost
-    sig = st[ST_SIGMA]
-    track = fp[FP_TRACK_SIGMA]
-    if sig < track:
-        _push_windows(bk, fp, cost)
-        bk[BK_LOOSE] = 0.0
-    else:
-        _clear_windows(bk)
-        bk[BK_LOOSE] += 1.0
-    if _diverged(bk, fp):
-        return (UPDATE_RESEED_KEEP, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    if bk[BK_LOOSE] > fp[FP_CONVERGE_MAX]:
-        return (UPDATE_RESEED, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    if sig < track and bk[BK_SINCE_SEED] >= fp[FP_TRACK_AFTER]:
-        code = STATE_TRACKING
-        bk[BK_LOST] = 0.0
-    else:
-        code = STATE_LOST if bk[BK_LOST] != 0.0 else STATE_CONVERGING
-    bk[BK_STATE] = code
-    return (code, st[ST_X], st[ST_Y], st[ST_VX], st[ST_VY], st[ST_CXX], st[ST_CXY], st[ST_CYY])
+                 bk[BK_LP:BK_LP + LP_SIZE], fs, bk[:ST_SIZE], n, dt, bk[BK_STATE] == STATE_TRACKING)
+    return _blink_end(bk, fp, n)
