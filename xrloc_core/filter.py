@@ -44,16 +44,18 @@ class FilterParams:
     """Spread of the initial velocities. Zero: the agile regime picks up a tag that is already
     moving within a few blinks, while random initial velocities make the weakly observed range
     drift during convergence."""
-    n_min: int = 192
-    """Floor of the adaptive count: enough to represent a range-elongated cloud and its tails."""
+    n_min: int = 256
+    """Floor of the adaptive count: enough to represent a range-elongated cloud and its tails
+    (192 costs ~5 % in accuracy, 384 gains ~2 % for 40 % more time)."""
     n_max: int = 0
     """Ceiling of the adaptive count; 0 = the initial count (density * room area)."""
-    q_slow_m2_s3: float = 0.1
-    """Slow regime: white-acceleration density (m^2/s^3) of a drifting hand or a slow stroll."""
-    q_walk_m2_s3: float = 2.0
-    """Walking regime: velocity changes by ~1.4 m/s per second (a walk with turns)."""
-    q_agile_m2_s3: float = 40.0
-    """Agile regime: sharp turns, flicks and abrupt starts (6 m/s per second)."""
+    q_slow_m2_s3: float = 0.3
+    """Slow regime: white-acceleration density (m^2/s^3) of a drifting hand or a slow stroll
+    (velocity wanders by ~0.5 m/s per second)."""
+    q_walk_m2_s3: float = 3.0
+    """Walking regime: velocity changes by ~1.7 m/s per second (a walk with turns)."""
+    q_agile_m2_s3: float = 30.0
+    """Agile regime: sharp turns, flicks and abrupt starts (5.5 m/s per second)."""
     share_slow: float = 0.3
     share_walk: float = 0.4
     share_agile: float = 0.3
@@ -62,8 +64,9 @@ class FilterParams:
     """A standing tag starts moving at this rate (per second)."""
     stop_rate_hz: float = 1.0
     """A moving tag stops dead at this rate: standing particles average a still tag over seconds."""
-    switch_rate_hz: float = 2.0
-    """A moving tag changes its regime at this rate."""
+    switch_rate_hz: float = 6.0
+    """A moving tag changes its regime at this rate: mixing the regimes within a fraction of a
+    second is what lets the cloud follow a speed-up or a turn."""
     max_substep_s: float = 0.1
     """A longer prediction is split into sub-steps with the speed cap and the walls applied to each."""
     v_max_m_s: float = 5.0
@@ -237,9 +240,11 @@ class TagFilter:
         pf._noise_reset(self._bk, self._fp)
 
     def set_bias(self, bias: HardwareBias) -> None:
-        """Use a new hardware bias from the next blink on (the cloud is kept)."""
+        """Use a new hardware bias from the next blink on (the cloud is kept; the noise estimate
+        starts again, since the residuals it came from belonged to the old model)."""
         self._set_model(model_arrays(self.setup, bias))
         self._args = self._uargs = None
+        pf._noise_reset(self._bk, self._fp)
 
     @property
     def last_cost(self) -> float:
@@ -495,7 +500,7 @@ class TagFilter:
             return
         sc = _scratch(self._nr, self._cap)
         pf._predict_steps(self._px, self._py, self._vx, self._vy, self._mo, self._pv, self.n_particles, dt, self._rs,
-                          sc.z, sc.u, self._fp, sc.mats)
+                          sc.z, sc.u, self._fp, sc.mats, self._st)
 
     def _grow_for_gap(self, dt: float) -> None:
         """Before a long prediction, duplicate particles so the spread-out cloud stays dense enough."""

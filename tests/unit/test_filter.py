@@ -41,62 +41,129 @@ def err(fix, truth):
 
 def snapshot(f):
     n = f.n_particles
-    return [a.copy() for a in (f._px, f._py, f._vx, f._vy, f._mo, f._logw)], n, f._rs.copy()
+    return [a.copy() for a in (f._px, f._py, f._vx, f._vy, f._mo, f._logw, f._pv)], n, f._rs.copy()
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_step_kernel_equals_numpy_reference(seed):
-    meas, _ = track(seed, 1.0)
+    meas, _ = track(seed, 1.5)
     f = TagFilter(SETUP, seed=seed)
     f.update(meas[0])
-    compared = resampled = 0
-    for k, m in enumerate(meas[1:40], start=1):
+    compared = resampled = guided = same_n = 0
+    for k, m in enumerate(meas[1:100], start=1):
         arrays, n, rs = snapshot(f)
+        st = f._st.copy()                      # the last step's results: the guided step starts there
+        lp = f._lp.copy()
+        guide = f.state == "tracking"
         dt = m.t - f._t_last
         f.update(m)
         if f.reseeds:
             break
-        st = np.zeros(pf.ST_SIZE)
         ma = f._ma
-        n_ref = reference_step(*arrays, n, dt, rs, f._fp, ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta,
-                               ma.gamma, ma.delta_m, f._rho, f._ph, f._vt, f._vp, f._lp, st)
+        n_ref = reference_step(*arrays, n, dt, guide, rs, f._fp, ma.tag_z, ma.ants, ma.kwave, ma.alpha,
+                               ma.beta, ma.gamma, ma.delta_m, f._rho, f._ph, f._vt, f._vp, lp, st)
         # same moments (the kernels' polynomial sine and bias series differ by < 1e-6 rad)
         np.testing.assert_allclose(st[[pf.ST_X, pf.ST_Y]], f._st[[pf.ST_X, pf.ST_Y]], atol=1e-6)
         np.testing.assert_allclose(st[[pf.ST_VX, pf.ST_VY]], f._st[[pf.ST_VX, pf.ST_VY]], atol=1e-4)
-        assert st[pf.ST_ESS] == pytest.approx(f._st[pf.ST_ESS], rel=1e-3)
+        for i in (pf.ST_CXX, pf.ST_CXY, pf.ST_CYY, pf.ST_CXU, pf.ST_CVXX, pf.ST_PV):
+            assert st[i] == pytest.approx(f._st[i], rel=1e-3, abs=1e-12)
+        for i in (pf.ST_ESS, pf.ST_P_STATIC, pf.ST_RHO_T, pf.ST_RHO_P, pf.ST_BETA):
+            assert st[i] == pytest.approx(f._st[i], rel=1e-3, abs=1e-9), i
         assert st[pf.ST_RESAMPLED] == f._st[pf.ST_RESAMPLED]
-        assert n_ref == f.n_particles
-        same = np.abs(arrays[0][:n_ref] - f._px[:n_ref]) < 1e-6
-        assert same.mean() > 0.97  # a rounding difference may move a few resampling boundaries
-        assert np.array_equal(rs, f._rs)  # both consumed the same draws
         compared += 1
+        # a rounding difference may move a few resampling boundaries, and with them a KLD cell
+        assert abs(st[pf.ST_BINS] - f._st[pf.ST_BINS]) <= 2
+        if n_ref != f.n_particles:
+            continue
+        same_n += 1
+        assert np.array_equal(rs, f._rs)  # both consumed the same draws (8 per kept particle to roughen)
+        same = np.abs(arrays[0][:n_ref] - f._px[:n_ref]) < 1e-6
+        assert same.mean() > 0.97
+        np.testing.assert_array_equal(arrays[4][:n_ref][same], f._mo[:n_ref][same])
         resampled += int(st[pf.ST_RESAMPLED])
-    assert compared >= 30 and resampled >= 5
+        guided += guide
+    assert compared >= 90 and resampled >= 10 and guided >= 60 and same_n >= 0.9 * compared
 
 
-def test_predict_kernel_equals_numpy():
-    rng = np.random.default_rng(3)
-    n = 500
-    fp = TagFilter(SETUP, seed=0)._fp.copy()
+def _cloud(rng, n):
     px, py = rng.uniform(-0.2, 3.2, (2, n))  # roughening may push particles past the walls
     vx, vy = rng.normal(0, 1.5, (2, n))
-    mo = (rng.random(n) < 0.6).astype(float)
-    vx *= mo
-    vy *= mo
-    za = rng.normal(size=2 * n)
+    mo = rng.integers(0, pf.NREG, n).astype(float)
+    vx *= mo > 0
+    vy *= mo > 0
+    return [px, py, vx, vy, mo, np.zeros(n)]
+
+
+@pytest.mark.parametrize("h", [0.002, 0.01, 0.1])
+def test_predict_kernel_equals_numpy(h):
+    rng = np.random.default_rng(3)
+    n = 500
+    f = TagFilter(SETUP, seed=0)
+    fp = f._fp.copy()
+    za = rng.normal(size=2 * n + 2)
     um = rng.random(n)
-    a = [x.copy() for x in (px, py, vx, vy, mo)]
-    b = [x.copy() for x in (px, py, vx, vy, mo)]
-    pf._predict(*a, n, 0.05, za, um, fp)
-    reference._predict(*b, 0.05, za, um, fp)
+    a = _cloud(rng, n)
+    b = [x.copy() for x in a]
+    mats = np.zeros((4, pf.NREG, pf.NREG))
+    pf._transitions(fp, h, mats, np.zeros(pf.ST_SIZE))
+    np.testing.assert_allclose(mats[0], reference.transitions(fp, h), atol=1e-12)
+    pf._predict(*a, n, h, za, um, fp, mats[0])
+    reference.predict(*b, h, za, um, fp, reference.transitions(fp, h))
     for x, y in zip(a, b):
-        np.testing.assert_allclose(x, y, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-11)
     assert np.all(np.hypot(a[2], a[3]) <= fp[pf.FP_V_MAX] + 1e-12)
     assert np.all((a[0] >= fp[pf.FP_XMIN]) & (a[0] <= fp[pf.FP_XMAX]))
-    still = b[4] == 0
+    still = a[4] == 0
     np.testing.assert_array_equal(a[2][still], 0.0)
-    inside = (px > fp[pf.FP_XMIN]) & (px < fp[pf.FP_XMAX]) & (py > fp[pf.FP_YMIN]) & (py < fp[pf.FP_YMAX])
-    np.testing.assert_array_equal(a[0][still & (mo == 0) & inside], px[still & (mo == 0) & inside])
+
+
+def test_guided_predict_and_linearisation_equal_numpy():
+    from xrloc_core.likelihood import pack_measurement
+    rng = np.random.default_rng(5)
+    f = TagFilter(SETUP, seed=0)
+    fp = f._fp.copy()
+    ma = f._ma
+    truth = np.array([2.1, 1.7])
+    toa, ph = simulate_blinks(SETUP, truth[None], rng)
+    toa[0, 3] += 1.0e-9  # one NLOS receiver: left out of the linearisation
+    rho, phv, vt, vp, _, _ = pack_measurement(toa[0], ph[0], 6)
+    w = np.linalg.inv(np.array([[4e-4, 1e-4], [1e-4, 9e-4]]))
+    start = truth + [0.012, -0.02]
+    lin = np.zeros(pf.NREG * pf.NREG)
+    ok = pf._linearise(*start, w[0, 0], w[0, 1], w[1, 1], ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta,
+                       ma.gamma, ma.delta_m, rho, phv, vt, vp, f._lp, fp, lin, np.zeros((6, 6)))
+    want = reference.linearise(*start, w, ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta, ma.gamma, ma.delta_m,
+                               rho, phv, vt, vp, f._lp, fp)
+    assert ok and want is not None
+    np.testing.assert_allclose(lin[:5], want, rtol=1e-6, atol=1e-9)
+    # the likelihood's mean is near the truth and its information near the Fisher information
+    from xrloc_core.bound import fisher_information
+    fisher = fisher_information(SETUP, truth[None], available=np.arange(6)[None] != 3)[0]
+    assert np.linalg.norm(lin[:2] - truth) < 0.1
+    assert lin[2] == pytest.approx(fisher[0, 0], rel=0.05) and lin[4] == pytest.approx(fisher[1, 1], rel=0.05)
+    # too far from the prediction: refused
+    far = np.zeros(pf.NREG * pf.NREG)
+    assert not pf._linearise(*(truth + [0.5, 0.5]), 1e8, 0.0, 1e8, ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta,
+                             ma.gamma, ma.delta_m, rho, phv, vt, vp, f._lp, fp, far, np.zeros((6, 6)))
+    # the guided predict against its twin, from a cloud around the prediction
+    n = 400
+    cloud = _cloud(rng, n)
+    cloud[0] = truth[0] + rng.normal(0, 0.02, n)
+    cloud[1] = truth[1] + rng.normal(0, 0.03, n)
+    logw = np.full(n, -math.log(n))
+    za = rng.normal(size=2 * n + 2)
+    um = rng.random(n)
+    cum = reference.transitions(fp, 0.01)
+    a = [x.copy() for x in cloud]
+    b = [x.copy() for x in cloud]
+    la, lb = logw.copy(), logw.copy()
+    pf._predict_guided(*a, la, n, 0.01, za, um, fp, cum, lin, np.zeros((pf.GUIDE_TABLE, pf.NREG)))
+    reference.predict_guided(*b, lb, 0.01, za, um, fp, cum, lin)
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(la, lb, rtol=1e-7, atol=1e-7)
+    moving = b[4] > 0
+    assert np.all(b[5][moving] > 0) and np.all(b[5][~moving] == 0)
 
 
 def test_systematic_resampling_offspring_and_roundoff_clamp():
@@ -156,27 +223,41 @@ def test_misfit_equals_naive_leave_one_out():
     assert at_truth < 3.0
 
 
-def test_roughening_keeps_mean_and_covariance():
+def test_roughening_keeps_mean_and_joint_covariance():
     rng = np.random.default_rng(16)
     n = 20_000
     fp = TagFilter(SETUP, seed=0)._fp.copy()
-    pos = rng.multivariate_normal([1.5, 2.0], [[1e-4, 5e-5], [5e-5, 4e-4]], n)
-    vx, vy = rng.normal(0.3, 0.2, (2, n))
-    mo = (rng.random(n) < 0.5).astype(float)
-    vx *= mo
-    vy *= mo
+    # position and velocity strongly correlated along x (corr 0.8), as far to the side of the array
+    c4 = np.array([[1e-4, 5e-5, 1.6e-3, 0.0], [5e-5, 4e-4, 0.0, 3e-4],
+                   [1.6e-3, 0.0, 0.04, 0.01], [0.0, 3e-4, 0.01, 0.09]])
+    s4 = rng.multivariate_normal([1.5, 2.0, 0.3, -0.2], c4, n)
+    mo = np.full(n, 2.0)
     st = np.zeros(pf.ST_SIZE)
-    c = np.cov(pos.T, bias=True)
-    st[[pf.ST_X, pf.ST_Y, pf.ST_CXX, pf.ST_CXY, pf.ST_CYY]] = [*pos.mean(0), c[0, 0], c[0, 1], c[1, 1]]
-    st[[pf.ST_VX, pf.ST_VY, pf.ST_CVXX, pf.ST_CVYY]] = [vx.mean(), vy.mean(), vx.var(), vy.var()]
+    c = np.cov(s4.T, bias=True)
+    m = s4.mean(0)
+    st[[pf.ST_X, pf.ST_Y, pf.ST_VX, pf.ST_VY]] = m
+    st[[pf.ST_CXX, pf.ST_CXY, pf.ST_CYY, pf.ST_CVXX, pf.ST_CVYY, pf.ST_CUV]] = [c[0, 0], c[0, 1], c[1, 1], c[2, 2],
+                                                                                c[3, 3], c[2, 3]]
+    st[[pf.ST_CXU, pf.ST_CXV, pf.ST_CYU, pf.ST_CYV]] = [c[0, 2], c[0, 3], c[1, 2], c[1, 3]]
     fp[pf.FP_ROUGH] = 3.0  # a large bandwidth makes a wrong shrinkage visible
     u = rng.random(8 * n)
-    px, py = pos[:, 0].copy(), pos[:, 1].copy()
-    pf._roughen(px, py, vx, vy, mo, n, u, st, fp)
-    np.testing.assert_allclose([px.mean(), py.mean()], pos.mean(0), atol=3e-4)
-    np.testing.assert_allclose(np.cov(np.vstack([px, py]), bias=True), c, rtol=0.05, atol=2e-6)
-    assert np.all(vx[mo == 0] == 0) and np.all(vy[mo == 0] == 0)
-    assert not np.allclose(px, pos[:, 0])
+    px, py, vx, vy = (s4[:, i].copy() for i in range(4))
+    pf._roughen(px, py, vx, vy, mo, n, u, st, fp, np.zeros((4, 4)))
+    out = np.column_stack([px, py, vx, vy])
+    h = min(3.0 * n ** (-1 / 6), 0.9)
+    np.testing.assert_allclose(out.mean(0), m, atol=4.0 * h * np.sqrt(np.diag(c) / n).max())
+    got = np.cov(out.T, bias=True)
+    sd = np.sqrt(np.diag(c))
+    np.testing.assert_allclose(np.diag(got), np.diag(c), rtol=0.05)
+    np.testing.assert_allclose(got / np.outer(sd, sd), c / np.outer(sd, sd), atol=0.04)
+    # the jitter itself follows the joint covariance: position and velocity move together
+    a = math.sqrt(1.0 - h * h)
+    jit = out - a * s4 - (1.0 - a) * m
+    assert np.corrcoef(jit[:, 0], jit[:, 2])[0, 1] == pytest.approx(0.8, abs=0.03)
+    # standing particles keep a zero velocity
+    mo[:100] = 0.0
+    pf._roughen(px, py, vx, vy, mo, n, u, st, fp, np.zeros((4, 4)))
+    assert np.all(vx[:100] == 0) and np.all(vy[:100] == 0)
 
 
 def test_rng_is_reproducible_and_sane():
@@ -190,6 +271,47 @@ def test_rng_is_reproducible_and_sane():
     _fill_uniform(a, u, len(u))
     assert 0 <= u.min() and u.max() < 1 and abs(u.mean() - 0.5) < 0.01
     assert not np.array_equal(seed_state(11), seed_state(12))
+
+
+def _xoshiro256ss(state, count):
+    """xoshiro256** in plain Python integers, from Blackman and Vigna's description."""
+    mask = (1 << 64) - 1
+    rotl = lambda x, k: ((x << k) | (x >> (64 - k))) & mask  # noqa: E731
+    s = list(state)
+    out = []
+    for _ in range(count):
+        out.append((rotl((s[1] * 5) & mask, 7) * 9) & mask)
+        t = (s[1] << 17) & mask
+        s[2] ^= s[0]
+        s[3] ^= s[1]
+        s[1] ^= s[2]
+        s[0] ^= s[3]
+        s[2] ^= t
+        s[3] = rotl(s[3], 45)
+    return out, s
+
+
+def test_rng_known_answer():
+    # the reference generator's first outputs from the state {1, 2, 3, 4} (xoshiro256starstar.c)
+    ref, after = _xoshiro256ss([1, 2, 3, 4], 8)
+    assert ref[:4] == [11520, 0, 1509978240, 1215971899390074240]
+    state = np.array([1, 2, 3, 4], dtype=np.uint64)
+    u = np.empty(8)
+    _fill_uniform(state, u, 8)
+    # uniforms are the top 53 bits over 2**53
+    assert list(u) == [(r >> 11) / 2.0 ** 53 for r in ref]
+    assert list(state) == after
+    # normals: Box-Muller on consecutive pairs, r = sqrt(-2 ln(1 - u1)), angle 2 pi u2
+    state = np.array([1, 2, 3, 4], dtype=np.uint64)
+    z = np.empty(8)
+    _fill_normal(state, z, 8)
+    uu = [(r >> 11) / 2.0 ** 53 for r in ref]
+    for k in range(4):
+        rad = math.sqrt(-2.0 * math.log(1.0 - uu[2 * k]))
+        assert z[2 * k] == pytest.approx(rad * math.cos(2 * math.pi * uu[2 * k + 1]), abs=3e-7 * rad)
+        assert z[2 * k + 1] == pytest.approx(rad * math.sin(2 * math.pi * uu[2 * k + 1]), abs=3e-7 * rad)
+    # the seeding is numpy's SeedSequence
+    np.testing.assert_array_equal(seed_state(7), np.random.SeedSequence(7).generate_state(4, np.uint64))
 
 
 # -- behaviour -------------------------------------------------------------------------------------
@@ -290,7 +412,7 @@ def test_long_gap_reseeds_and_reconverges():
     run(f, meas[:50])
     later = [Measurement(m.tag, m.seq, m.t + 30.0, m.toa, m.phase) for m in meas[50:]]
     first = f.update(later[0])
-    assert first.state == "converging" and f._st[pf.ST_N] == 4500
+    assert first.state == "converging" and f._st[pf.ST_N] > 2000  # a fresh cloud, not the tight one
     fixes = run(f, later[1:20])
     assert fixes[-1].state == "tracking" and err(fixes[-1], truth[-1]) < 0.03
 
@@ -314,8 +436,9 @@ def test_bad_measurement_is_rejected_and_the_filter_unchanged():
 
 
 def test_params_validation():
-    for bad in ({"n_min": 1}, {"ess_threshold": 0.0}, {"manoeuvre_prob": 0.9, "stop_prob": 0.2},
-                {"init_density_per_m2": -1.0}, {"divergence_blinks": 0}, {"kld_bin_m": math.nan}):
+    for bad in ({"n_min": 1}, {"ess_threshold": 0.0}, {"stop_rate_hz": -1.0}, {"share_slow": 0, "share_walk": 0,
+                "share_agile": 0}, {"init_density_per_m2": -1.0}, {"divergence_blinks": 0}, {"kld_bin_m": math.nan},
+                {"guide_share": 1.5}, {"noise_scale_min": 1.2}, {"max_substep_s": 0.0}):
         with pytest.raises(ValueError):
             FilterParams(**bad)
 
@@ -467,12 +590,12 @@ def test_any_array_type_is_fused_like_float64():
 
 def test_scratch_views_are_the_kernels_buffers():
     sc = _scratch(6, 100)
-    for name in ("ll", "w", "tmp", "z", "u", "ws", "work"):
+    for name in ("ll", "w", "tmp", "z", "u", "ws", "work", "llt", "mats", "tab"):
         assert np.shares_memory(getattr(sc, name), sc.f), name
     assert np.shares_memory(sc.idx, sc.f) and np.shares_memory(sc.table, sc.f)
     assert sc.idx.dtype == sc.table.dtype == np.int64
-    assert sc.work.shape[1:] == (6, sc.cap) and sc.tmp.shape == (5, sc.cap) and sc.table.size == 4 * sc.cap
-    views = [sc.ll, sc.w, sc.tmp, sc.z, sc.u, sc.ws, sc.work, sc.idx, sc.table]
+    assert sc.work.shape[1:] == (6, sc.cap) and sc.tmp.shape == (6, sc.cap) and sc.table.size == 4 * sc.cap
+    views = [sc.ll, sc.w, sc.tmp, sc.z, sc.u, sc.ws, sc.work, sc.llt, sc.mats, sc.tab, sc.idx, sc.table]
     assert sum(v.size for v in views) == sc.f.size  # disjoint and covering
     assert not any(np.shares_memory(a, b) for k, a in enumerate(views) for b in views[k + 1:])
 

@@ -53,8 +53,11 @@ FP_SIZE = FP_LP + LP_SIZE
 
 (ST_X, ST_Y, ST_VX, ST_VY, ST_CXX, ST_CXY, ST_CYY, ST_CVXX, ST_CVYY, ST_ESS, ST_LL_BEST, ST_BETA,
  ST_N, ST_RESAMPLED, ST_BINS, ST_COST, ST_SIGMA, ST_P_STATIC, ST_RHO_T, ST_RHO_P, ST_NU_T,
- ST_NU_P, ST_CXU, ST_CXV, ST_CYU, ST_CYV, ST_CUV, ST_PV) = range(28)
-ST_SIZE = 28
+ ST_NU_P, ST_CXU, ST_CXV, ST_CYU, ST_CYV, ST_CUV, ST_PV, ST_TR_H) = range(29)
+ST_TR = 29
+"""The regimes' cumulative transition probabilities (NREG, NREG) over the step ST_TR_H (s),
+kept from one blink to the next (:func:`_transitions`)."""
+ST_SIZE = ST_TR + NREG * NREG
 """Results of a step: moments, ESS, best log-likelihood, tempering exponent, count, resampled
 flag, KLD bins, misfit, largest sigma, the weight of the standing regime, per channel the noise
 statistic rho (posterior mean of the pair sum over its degrees of freedom nu), the
@@ -425,8 +428,12 @@ def _linearise(x, y, w11, w12, w22, tag_z, ants, kwave, alpha, beta, gamma, delt
         h12 = j12 + w12
         h22 = j22 + w22
         dh = h11 * h22 - h12 * h12
-        x += (h22 * r1 - h12 * r2) / dh
-        y += (h11 * r2 - h12 * r1) / dh
+        sx = (h22 * r1 - h12 * r2) / dh
+        sy = (h11 * r2 - h12 * r1) / dh
+        if sx * sx + sy * sy < 1e-10:
+            break  # converged (10 um): J and g of this point stand
+        x += sx
+        y += sy
         if (x - x0) ** 2 + (y - y0) ** 2 > max_step2:
             return False
     out[0] = x + (j22 * g1 - j12 * g2) / det      # x* + J^-1 g
@@ -536,10 +543,22 @@ def _predict_guided(px, py, vx, vy, mo, pv, logw, n, h, za, um, fp, cum, lin, ta
 
 
 @njit(cache=True, nogil=True)
-def _transitions(fp, h, mats):
+def _transitions(fp, h, mats, st):
     """Cumulative regime transition probabilities over h into mats[0] (NREG, NREG):
-    mats[0][r, j] = P(regime <= j after h | r now); mats[1], mats[2] scratch."""
+    mats[0][r, j] = P(regime <= j after h | r now); mats[1], mats[2] scratch.
+
+    h is rounded to a 0.1 % grid (a switching probability changes by less than that) and the
+    matrix of the last step kept in st (ST_TR_H, ST_TR): a tag blinking at a steady rate
+    computes it once.
+    """
     cum = mats[0]
+    hq = math.exp(math.floor(1000.0 * math.log(h) + 0.5) / 1000.0)
+    if st[ST_TR_H] == hq:
+        for i in range(NREG):
+            for j in range(NREG):
+                cum[i, j] = st[ST_TR + i * NREG + j]
+        return
+    h = hq
     t = mats[1]
     g = fp[FP_GEN:FP_GEN + NREG * NREG]
     norm = 0.0
@@ -564,15 +583,19 @@ def _transitions(fp, h, mats):
             c += t[i, j]
             cum[i, j] = c
         cum[i, NREG - 1] = 2.0  # guards round-off: every uniform falls in some regime
+    for i in range(NREG):
+        for j in range(NREG):
+            st[ST_TR + i * NREG + j] = cum[i, j]
+    st[ST_TR_H] = hq
 
 
 @njit(cache=True, nogil=True)
-def _predict_steps(px, py, vx, vy, mo, pv, n, dt, rs, z, u, fp, mats):
+def _predict_steps(px, py, vx, vy, mo, pv, n, dt, rs, z, u, fp, mats, st):
     """Predict by dt in sub-steps of at most FP_SUBSTEP seconds (speed cap and walls apply to
     each). Draws per sub-step: 2n normals, then n uniforms."""
     ns = max(1, int(math.ceil(dt / fp[FP_SUBSTEP] - 1e-3)))  # a 10 Hz tag's 100.002 ms is one step
     h = dt / ns
-    _transitions(fp, h, mats)
+    _transitions(fp, h, mats, st)
     for _ in range(ns):
         _fill_normal_into(rs, z, 2 * n)
         _fill_uniform(rs, u, n)
@@ -1003,12 +1026,12 @@ def _pf_step(px, py, vx, vy, mo, logw, pv, rs, fp,
                                              -c12 / dc, c11 / dc, tag_z, ants, kwave, alpha, beta, gamma,
                                              delta_m, rho, phase, vt, vp, lp, fp, lin, tmp)
         if guided:
-            _transitions(fp, dt, mats)
+            _transitions(fp, dt, mats, st)
             _fill_normal_into(rs, z, 2 * n)
             _fill_uniform(rs, u, n)
             _predict_guided(px, py, vx, vy, mo, pv, logw, n, dt, z, u, fp, mats[0], lin, tab)
         else:
-            _predict_steps(px, py, vx, vy, mo, pv, n, dt, rs, z, u, fp, mats)
+            _predict_steps(px, py, vx, vy, mo, pv, n, dt, rs, z, u, fp, mats, st)
     _loglik_split_ws(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
                      work, ll, llt, ws)
     # a guided step put the particles where the likelihood is: a low ESS there means the
@@ -1223,7 +1246,9 @@ def _blink_end(bk, fp, n):
     if bk[BK_LOOSE] > fp[FP_CONVERGE_MAX]:
         return _fix_tuple(bk, UPDATE_RESEED)
     code = _blink_state(bk, fp)
-    if code == STATE_TRACKING and st[ST_BETA] == 1.0:
+    # only blinks that fit like noise: a wrong ambiguity or a wrong model (an uncalibrated
+    # receiver) must be found by the divergence rules, not absorbed into the noise estimate
+    if code == STATE_TRACKING and st[ST_BETA] == 1.0 and cost <= fp[FP_DIV_FAST_COST]:
         _noise_update(bk, fp, st)
     return _fix_tuple(bk, code)
 

@@ -3,7 +3,9 @@
 It exists to check the kernels (tests compare both on the same generator state) and to measure
 what numba buys (``xrloc bench core``). Random numbers come from the same xoshiro256** stream
 (:mod:`.rng`) in the same order, so a step here and a kernel step from equal inputs agree up to
-floating-point rounding. Array arguments are modified in place like the kernel's.
+floating-point rounding. Array arguments are modified in place like the kernel's. The maths is
+written out again from the formulas in :mod:`.pf`'s docstrings (matrix exponential by eigen-
+decomposition, 2 x 2 algebra with numpy.linalg), not transcribed from the kernels' loops.
 """
 
 from __future__ import annotations
@@ -13,35 +15,45 @@ import math
 import numpy as np
 
 from . import pf
-from .rng import _fill_normal, _fill_uniform
+from .likelihood import BIAS_MIN_DISTANCE_M
+from .rng import _fill_normal_into, _fill_uniform
+
+TWO_PI = 2.0 * math.pi
 
 
-def loglik(px: np.ndarray, py: np.ndarray, tag_z: float, ants: np.ndarray, kwave: float,
-           alpha: np.ndarray, beta: np.ndarray, gamma: np.ndarray, delta_m: np.ndarray,
-           rho: np.ndarray, phase: np.ndarray, vt: np.ndarray, vp: np.ndarray, lp: np.ndarray
-           ) -> np.ndarray:
-    """Robust log-likelihood (n,) of particles px, py (n,) - vectorised over particles and pairs."""
+def loglik_split(px: np.ndarray, py: np.ndarray, tag_z: float, ants: np.ndarray, kwave: float,
+                 alpha: np.ndarray, beta: np.ndarray, gamma: np.ndarray, delta_m: np.ndarray,
+                 rho: np.ndarray, phase: np.ndarray, vt: np.ndarray, vp: np.ndarray, lp: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Robust log-likelihood (n,) of particles px, py (n,) and its TDoA part (n,) - vectorised
+    over particles and pairs."""
     d = np.sqrt((px[:, None] - ants[None, :, 0]) ** 2 + (py[:, None] - ants[None, :, 1]) ** 2
                 + (tag_z - ants[None, :, 2]) ** 2)
     rt = rho - d - delta_m
-    db = np.maximum(d, 0.05 * 2.0 / 3.0)  # BIAS_MIN_DISTANCE_M of the kernel
+    db = np.maximum(d, BIAS_MIN_DISTANCE_M)
     rp = phase - kwave * d - alpha - beta * db ** gamma
     c = np.cos(rp)
     s = np.sin(rp)
     nr = len(ants)
     i, j = np.triu_indices(nr, 1)
-    out = np.zeros(len(px))
+    lt = np.zeros(len(px))
+    lph = np.zeros(len(px))
     nt = vt.sum()
     if nt >= 2:
         ok = (vt[i] > 0) & (vt[j] > 0)
         e = rt[:, i[ok]] - rt[:, j[ok]]
-        out -= np.minimum(e * e * lp[0], lp[1]).sum(axis=1) / nt
+        lt -= np.minimum(e * e * lp[0], lp[1]).sum(axis=1) / nt
     npp = vp.sum()
     if npp >= 2:
         ok = (vp[i] > 0) & (vp[j] > 0)
         q = (1.0 - c[:, i[ok]] * c[:, j[ok]] - s[:, i[ok]] * s[:, j[ok]]) * lp[2]
-        out -= np.minimum(q, lp[3]).sum(axis=1) / npp
-    return out
+        lph -= np.minimum(q, lp[3]).sum(axis=1) / npp
+    return lt + lph, lt
+
+
+def loglik(*args) -> np.ndarray:
+    """Robust log-likelihood (n,) (arguments as :func:`loglik_split`)."""
+    return loglik_split(*args)[0]
 
 
 def _ess(logw: np.ndarray, ll: np.ndarray, beta: float, stride: int = 1) -> float:
@@ -50,9 +62,9 @@ def _ess(logw: np.ndarray, ll: np.ndarray, beta: float, stride: int = 1) -> floa
     return float(e.sum() ** 2 / (e * e).sum()) * len(ll) / len(a)
 
 
-def _temper(logw: np.ndarray, ll: np.ndarray, fp: np.ndarray) -> float:
+def _temper(logw: np.ndarray, ll: np.ndarray, fp: np.ndarray, guided: bool) -> float:
     n = len(ll)
-    target = fp[pf.FP_TEMPER_FRAC] * n
+    target = (fp[pf.FP_TEMPER_GUIDED] if guided else fp[pf.FP_TEMPER_FRAC]) * n
     if _ess(logw, ll, 1.0) >= target:
         return 1.0
     stride = max(1, n // pf.TEMPER_SAMPLE)
@@ -69,71 +81,235 @@ def _temper(logw: np.ndarray, ll: np.ndarray, fp: np.ndarray) -> float:
     return math.exp(lo)
 
 
-def _predict(px, py, vx, vy, mo, dt, za, um, fp) -> None:
-    moving = mo > 0
-    stop = moving & (um < fp[pf.FP_P_STOP])
-    start = ~moving & (um < fp[pf.FP_P_START])
-    manoeuvre = (moving & ~stop & (um < fp[pf.FP_P_STOP] + fp[pf.FP_P_MAN])) | start
-    sigma = np.where(manoeuvre, fp[pf.FP_SIGMA_A_MAN], fp[pf.FP_SIGMA_A])
-    act = (moving & ~stop) | start
-    ax = sigma * za[0::2]
-    ay = sigma * za[1::2]
-    x = np.where(act, px + vx * dt + 0.5 * dt * dt * ax, px)
-    y = np.where(act, py + vy * dt + 0.5 * dt * dt * ay, py)
-    u = np.where(act, vx + ax * dt, 0.0)
-    v = np.where(act, vy + ay * dt, 0.0)
+def transitions(fp: np.ndarray, h: float) -> np.ndarray:
+    """Cumulative regime transition probabilities (NREG, NREG) over h rounded to the 0.1 % grid:
+    exp(G h) by eigendecomposition of the generator G."""
+    hq = math.exp(math.floor(1000.0 * math.log(h) + 0.5) / 1000.0)
+    g = fp[pf.FP_GEN:pf.FP_GEN + pf.NREG * pf.NREG].reshape(pf.NREG, pf.NREG)
+    lam, vec = np.linalg.eig(g * hq)
+    t = np.real(vec @ np.diag(np.exp(lam)) @ np.linalg.inv(vec))
+    cum = np.cumsum(t, axis=1)
+    cum[:, -1] = 2.0
+    return cum
+
+
+def _regimes(mo: np.ndarray, um: np.ndarray, cum: np.ndarray) -> np.ndarray:
+    rows = cum[mo.astype(np.int64)]
+    return (um[:, None] >= rows[:, :pf.NREG - 1]).sum(axis=1)
+
+
+def _walls(x, y, u, v, fp):
+    rf = (np.arange(len(x)) & 1).astype(float)
+    x0, x1, y0, y1 = fp[pf.FP_XMIN], fp[pf.FP_XMAX], fp[pf.FP_YMIN], fp[pf.FP_YMAX]
+    u = np.where(x < x0, np.maximum(u, 0) + rf * np.maximum(-u, 0),
+                 np.where(x > x1, np.minimum(u, 0) - rf * np.maximum(u, 0), u))
+    x = np.where(x < x0, x0 + rf * (x0 - x), np.where(x > x1, x1 - rf * (x - x1), x))
+    v = np.where(y < y0, np.maximum(v, 0) + rf * np.maximum(-v, 0),
+                 np.where(y > y1, np.minimum(v, 0) - rf * np.maximum(v, 0), v))
+    y = np.where(y < y0, y0 + rf * (y0 - y), np.where(y > y1, y1 - rf * (y - y1), y))
+    return np.clip(x, x0, x1), np.clip(y, y0, y1), u, v
+
+
+def _motion(nr_: np.ndarray, fp: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per particle: Sxx, Sxv and the steady-state P of its new regime (P = q h / sqrt 12)."""
+    q = np.where(nr_ > 0, fp[pf.FP_Q + nr_], 0.0)
+    p = q * h / math.sqrt(12.0)
+    sxx = p * h * h + q * h ** 3 / 3.0
+    sxv = p * h + q * h * h / 2.0
+    return sxx, sxv, p
+
+
+def _cap(u, v, fp):
     sp = np.hypot(u, v)
-    scale = np.where(sp > fp[pf.FP_V_MAX], fp[pf.FP_V_MAX] / np.maximum(sp, 1e-300), 1.0)
-    u = u * scale
-    v = v * scale
-    lo_x, hi_x = x < fp[pf.FP_XMIN], x > fp[pf.FP_XMAX]
-    lo_y, hi_y = y < fp[pf.FP_YMIN], y > fp[pf.FP_YMAX]
-    vx[:] = np.where(lo_x, np.maximum(u, 0.0), np.where(hi_x, np.minimum(u, 0.0), u))
-    vy[:] = np.where(lo_y, np.maximum(v, 0.0), np.where(hi_y, np.minimum(v, 0.0), v))
-    px[:] = np.clip(x, fp[pf.FP_XMIN], fp[pf.FP_XMAX])
-    py[:] = np.clip(y, fp[pf.FP_YMIN], fp[pf.FP_YMAX])
-    mo[:] = act
+    c = np.where(sp > fp[pf.FP_V_MAX], fp[pf.FP_V_MAX] / np.maximum(sp, 1e-300), 1.0)
+    return u * c, v * c
+
+
+def predict(px, py, vx, vy, mo, pv, h, za, um, fp, cum) -> None:
+    """numpy twin of :func:`.pf._predict` (one step of h seconds)."""
+    r = mo.astype(np.int64)
+    nr_ = _regimes(mo, um, cum)
+    moving = (nr_ > 0) & (r > 0)
+    sxx, sxv, p = _motion(nr_, fp, h)
+    u0 = np.where(moving, vx, 0.0)
+    v0 = np.where(moving, vy, 0.0)
+    dx = np.sqrt(sxx) * za[0::2][:len(px)]
+    dy = np.sqrt(sxx) * za[1::2][:len(px)]
+    gain = np.divide(sxv, sxx, out=np.zeros_like(sxx), where=sxx > 0)
+    u, v = _cap(u0 + gain * dx, v0 + gain * dy, fp)
+    x, y, u, v = _walls(px + u0 * h + dx, py + v0 * h + dy, u, v, fp)
+    px[:], py[:], vx[:], vy[:], pv[:], mo[:] = x, y, u, v, p, nr_
+
+
+def linearise(x: float, y: float, w: np.ndarray, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase,
+              vt, vp, lp, fp) -> np.ndarray | None:
+    """numpy twin of :func:`.pf._linearise`: (mx, my, j11, j12, j22) or None. w (2, 2) the
+    predicted cloud's information."""
+    x0 = np.array([x, y])
+    pos = x0.copy()
+    cov = np.linalg.inv(w)
+    max_step2 = max(fp[pf.FP_GUIDE_MAX_STEP] ** 2, 16.0 * np.linalg.eigvalsh(cov)[-1])
+    s_t = 1.0 / math.sqrt(2.0 * lp[0])
+    s_p = 1.0 / math.sqrt(lp[2])
+    jm = g = None
+    for it in range(pf.GUIDE_ITERATIONS + 1):
+        diff = np.array([pos[0] - ants[:, 0], pos[1] - ants[:, 1], tag_z - ants[:, 2]]).T
+        d = np.linalg.norm(diff, axis=1)
+        grad = diff[:, :2] / d[:, None]
+        db = np.maximum(d, BIAS_MIN_DISTANCE_M)
+        b = np.where(beta != 0, beta * db ** gamma, 0.0)
+        res = [rho - delta_m - d, phase - alpha - kwave * d - b]
+        slope = [np.ones(len(d)), kwave + np.where(d > BIAS_MIN_DISTANCE_M, b * gamma / db, 0.0)]
+        lim = fp[pf.FP_GUIDE_OUTLIER] if it > 0 else np.inf
+        jm = np.zeros((2, 2))
+        g = np.zeros(2)
+        for ch, (valid, sig) in enumerate(((vt > 0, s_t), (vp > 0, s_p))):
+            if valid.sum() < 3:
+                continue
+            r = res[ch][valid]
+            ref = r.mean() if ch == 0 else math.atan2(np.sin(r).sum(), np.cos(r).sum())
+            c = r - ref if ch == 0 else (r - ref + math.pi) % TWO_PI - math.pi
+            keep = np.abs(c) <= lim * sig
+            if keep.sum() < 3 or keep.sum() < valid.sum() - 1:
+                return None
+            ref += c[keep].mean()
+            c = r - ref if ch == 0 else (r - ref + math.pi) % TWO_PI - math.pi
+            keep = np.abs(c) <= lim * sig
+            uu = -(slope[ch][valid] * grad[valid].T).T[keep]          # dc/dp (k, 2)
+            uc = uu - uu.mean(axis=0)
+            jm += uc.T @ uc / sig ** 2
+            g -= uc.T @ c[keep] / sig ** 2
+        if np.linalg.det(jm) <= 1e-12 * np.trace(jm) ** 2 or np.trace(jm) <= 0:
+            return None
+        if it == pf.GUIDE_ITERATIONS:
+            break
+        step = np.linalg.solve(jm + w, g - w @ (pos - x0))
+        if step @ step < 1e-10:
+            break
+        pos = pos + step
+        if np.sum((pos - x0) ** 2) > max_step2:
+            return None
+    mean = pos + np.linalg.solve(jm, g)
+    return np.array([mean[0], mean[1], jm[0, 0], jm[0, 1], jm[1, 1]])
+
+
+def predict_guided(px, py, vx, vy, mo, pv, logw, h, za, um, fp, cum, lin) -> None:
+    """numpy twin of :func:`.pf._predict_guided`: per particle, prior N(m, S I) of the new
+    position; guided share drawn from N(m + S B^-1 J (mu - m), S B^-1) with the log weight
+    correction log p~ - log L~(x), the rest from the prior."""
+    n = len(px)
+    r = mo.astype(np.int64)
+    nr_ = _regimes(mo, um, cum)
+    moving = (nr_ > 0) & (r > 0)
+    sxx, sxv, p = _motion(nr_, fp, h)
+    jm = np.array([[lin[2], lin[3]], [lin[3], lin[4]]]) / fp[pf.FP_GUIDE_INFLATION]
+    mu = lin[:2]
+    u0 = np.where(moving, vx, 0.0)
+    v0 = np.where(moving, vy, 0.0)
+    m = np.column_stack([px + u0 * h, py + v0 * h])
+    share = math.floor(16.0 * fp[pf.FP_GUIDE_SHARE] + 0.5)
+    guided = ((np.arange(n) & 15) + 0.5) < share
+    z = np.column_stack([za[0:2 * n:2], za[1:2 * n:2]])
+    new = np.empty((n, 2))
+    corr = np.zeros(n)
+    eye = np.eye(2)
+    for k in range(n):
+        s = sxx[k]
+        if guided[k]:
+            b = eye + s * jm
+            cov = s * np.linalg.inv(b)
+            mean = m[k] + cov @ jm @ (mu - m[k])
+            lo = np.linalg.cholesky(cov + 1e-300 * eye) if s > 0 else np.zeros((2, 2))
+            new[k] = mean + lo @ z[k]
+            e = new[k] - mu
+            d = mu - m[k]
+            corr[k] = (0.5 * e @ jm @ e - 0.5 * d @ np.linalg.inv(np.linalg.inv(jm) + s * eye) @ d
+                       - 0.5 * math.log(np.linalg.det(b)))
+        else:
+            new[k] = m[k] + math.sqrt(s) * z[k]
+    logw += corr
+    gain = np.divide(sxv, sxx, out=np.zeros_like(sxx), where=sxx > 0)
+    u, v = _cap(u0 + gain * (new[:, 0] - m[:, 0]), v0 + gain * (new[:, 1] - m[:, 1]), fp)
+    x, y, u, v = _walls(new[:, 0], new[:, 1], u, v, fp)
+    px[:], py[:], vx[:], vy[:], pv[:], mo[:] = x, y, u, v, p, nr_
+
+
+def _predicted_information(st: np.ndarray, fp: np.ndarray, dt: float) -> np.ndarray:
+    c = np.array([[st[pf.ST_CXX], st[pf.ST_CXY]], [st[pf.ST_CXY], st[pf.ST_CYY]]])
+    cxv = np.array([[st[pf.ST_CXU], st[pf.ST_CXV]], [st[pf.ST_CYU], st[pf.ST_CYV]]])
+    cvv = np.array([[st[pf.ST_CVXX], st[pf.ST_CUV]], [st[pf.ST_CUV], st[pf.ST_CVYY]]]) + st[pf.ST_PV] * np.eye(2)
+    pw = fp[pf.FP_Q + 2] * dt ** 3 * (1.0 / 3.0 + 1.0 / math.sqrt(12.0))
+    pred = c + dt * (cxv + cxv.T) + dt * dt * cvv + pw * np.eye(2)
+    return np.linalg.inv(pred)
 
 
 def step(px: np.ndarray, py: np.ndarray, vx: np.ndarray, vy: np.ndarray, mo: np.ndarray,
-         logw: np.ndarray, n: int, dt: float, rs: np.ndarray, fp: np.ndarray, tag_z: float,
-         ants: np.ndarray, kwave: float, alpha: np.ndarray, beta: np.ndarray, gamma: np.ndarray,
+         logw: np.ndarray, pv: np.ndarray, n: int, dt: float, guide: bool, rs: np.ndarray, fp: np.ndarray,
+         tag_z: float, ants: np.ndarray, kwave: float, alpha: np.ndarray, beta: np.ndarray, gamma: np.ndarray,
          delta_m: np.ndarray, rho: np.ndarray, phase: np.ndarray, vt: np.ndarray, vp: np.ndarray,
          lp: np.ndarray, st: np.ndarray) -> int:
     """numpy twin of :func:`.pf._pf_step`: the same quantities, without the kernel's scratch
-    arrays, and n, dt after the particle arrays."""
+    arrays, with n, dt and guide after the particle arrays. st must hold the last step's
+    results (the guided proposal starts from them)."""
     st[pf.ST_RESAMPLED] = 0.0
     st[pf.ST_N] = n
     st[pf.ST_BINS] = 0.0
-    P = [a[:n] for a in (px, py, vx, vy, mo)]
+    P = [a[:n] for a in (px, py, vx, vy, mo, pv)]
+    guided = False
     if dt > 0.0:
-        za = np.empty(2 * n)
-        um = np.empty(n)
-        _fill_normal(rs, za, 2 * n)
-        _fill_uniform(rs, um, n)
-        _predict(*P, dt, za, um, fp)
-    x, y, u, v, m = P
-    ll = loglik(x, y, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp)
-    b = _temper(logw[:n], ll, fp)
+        lin = None
+        if guide and fp[pf.FP_GUIDE_SHARE] > 0.0 and dt <= fp[pf.FP_SUBSTEP] * 1.001:
+            w = _predicted_information(st, fp, dt)
+            lin = linearise(st[pf.ST_X] + st[pf.ST_VX] * dt, st[pf.ST_Y] + st[pf.ST_VY] * dt, w, tag_z, ants,
+                            kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp, fp)
+        if lin is not None:
+            guided = True
+            cum = transitions(fp, dt)
+            za = np.empty(2 * n + 2)
+            um = np.empty(n)
+            _fill_normal_into(rs, za, 2 * n)
+            _fill_uniform(rs, um, n)
+            lw = logw[:n].copy()
+            predict_guided(*P[:5], P[5], lw, dt, za, um, fp, cum, lin)
+            logw[:n] = lw
+        else:
+            ns = max(1, int(math.ceil(dt / fp[pf.FP_SUBSTEP] - 1e-3)))
+            h = dt / ns
+            cum = transitions(fp, h)
+            for _ in range(ns):
+                za = np.empty(2 * n + 2)
+                um = np.empty(n)
+                _fill_normal_into(rs, za, 2 * n)
+                _fill_uniform(rs, um, n)
+                predict(*P, h, za, um, fp, cum)
+    x, y, u, v, m, pvv = P
+    ll, llt = loglik_split(x, y, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp)
+    b = _temper(logw[:n], ll, fp, guided)
     lw = logw[:n] + b * ll
     mx = lw.max()
     lw -= mx + math.log(np.exp(lw - mx).sum())
     w = np.exp(lw)
     w /= w.sum()
     logw[:n] = lw
-    mean = [float(w @ a) for a in (x, y, u, v)]
-    dx, dy, du, dv = x - mean[0], y - mean[1], u - mean[2], v - mean[3]
+    s4 = np.column_stack([x, y, u, v])
+    mean = w @ s4
+    d4 = s4 - mean
+    cov = (d4 * w[:, None]).T @ d4
     st[[pf.ST_X, pf.ST_Y, pf.ST_VX, pf.ST_VY]] = mean
-    st[pf.ST_CXX] = w @ (dx * dx)
-    st[pf.ST_CXY] = w @ (dx * dy)
-    st[pf.ST_CYY] = w @ (dy * dy)
-    st[pf.ST_CVXX] = w @ (du * du)
-    st[pf.ST_CVYY] = w @ (dv * dv)
+    st[pf.ST_CXX], st[pf.ST_CXY], st[pf.ST_CYY] = cov[0, 0], cov[0, 1], cov[1, 1]
+    st[pf.ST_CVXX], st[pf.ST_CVYY], st[pf.ST_CUV] = cov[2, 2], cov[3, 3], cov[2, 3]
+    st[pf.ST_CXU], st[pf.ST_CXV], st[pf.ST_CYU], st[pf.ST_CYV] = cov[0, 2], cov[0, 3], cov[1, 2], cov[1, 3]
     st[pf.ST_ESS] = 1.0 / (w @ w)
     st[pf.ST_LL_BEST] = ll.max()
     st[pf.ST_BETA] = b
-    st[pf.ST_SIGMA] = math.sqrt(max(np.linalg.eigvalsh(np.array([[st[pf.ST_CXX], st[pf.ST_CXY]],
-                                                                  [st[pf.ST_CXY], st[pf.ST_CYY]]]))[1], 0.0))
+    st[pf.ST_P_STATIC] = w @ (m == 0)
+    st[pf.ST_PV] = w @ pvv
+    nt, npp = vt.sum(), vp.sum()
+    st[pf.ST_NU_T] = nt - 1.0 if nt >= 2 else 0.0
+    st[pf.ST_NU_P] = npp - 1.0 if npp >= 2 else 0.0
+    st[pf.ST_RHO_T] = -2.0 * (w @ llt) / st[pf.ST_NU_T] if nt >= 2 else 0.0
+    st[pf.ST_RHO_P] = -2.0 * (w @ (ll - llt)) / st[pf.ST_NU_P] if npp >= 2 else 0.0
+    st[pf.ST_SIGMA] = math.sqrt(max(np.linalg.eigvalsh(cov[:2, :2])[1], 0.0))
     kb = int(np.argmax(ll))
     st[pf.ST_COST] = pf._misfit(x[kb], y[kb], tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho,
                                 phase, vt, vp, lp)
@@ -143,7 +319,7 @@ def step(px: np.ndarray, py: np.ndarray, vx: np.ndarray, vy: np.ndarray, mo: np.
     _fill_uniform(rs, ur, 2)
     cum = np.cumsum(w)
     idx = np.minimum(np.searchsorted(cum, (np.arange(n) + ur[0]) / n, side="left"), n - 1)
-    res = [a[idx] for a in (x, y, u, v, m)]
+    res = [a[idx] for a in (x, y, u, v, m, pvv)]
     inv = 1.0 / fp[pf.FP_KLD_BIN]
     keys = np.floor(res[0] * inv).astype(np.int64) * 1_000_003 + np.floor(res[1] * inv).astype(np.int64)
     k = len(np.unique(keys))
@@ -154,22 +330,21 @@ def step(px: np.ndarray, py: np.ndarray, vx: np.ndarray, vy: np.ndarray, mo: np.
         want = (k - 1) / (2.0 * fp[pf.FP_KLD_EPS]) * (1.0 - a + math.sqrt(a) * fp[pf.FP_KLD_Z]) ** 3
     n_new = min(max(int(math.ceil(want)), int(fp[pf.FP_N_MIN])), int(fp[pf.FP_N_MAX]))
     sel = np.minimum(((np.arange(n_new) + ur[1]) * n / n_new).astype(np.int64), n - 1)
-    x, y, u, v, m = (r[sel] for r in res)
+    x, y, u, v, m, pvv = (r[sel] for r in res)
     zr = np.empty(8 * n_new)
     _fill_uniform(rs, zr, 8 * n_new)
     zr = math.sqrt(6.0) * (zr[0::2] + zr[1::2] - 1.0)  # triangular kernel, unit variance
     h = min(fp[pf.FP_ROUGH] * n_new ** (-1.0 / 6.0), 0.9)
     a = math.sqrt(1.0 - h * h)
-    cov = np.array([[st[pf.ST_CXX] + 1e-12, st[pf.ST_CXY]], [st[pf.ST_CXY], st[pf.ST_CYY] + 1e-12]])
-    l11 = math.sqrt(cov[0, 0])
-    l21 = cov[0, 1] / l11
-    l22 = math.sqrt(max(cov[1, 1] - l21 * l21, 1e-12))
-    z1, z2, z3, z4 = zr[0::4], zr[1::4], zr[2::4], zr[3::4]
-    px[:n_new] = a * x + (1 - a) * mean[0] + h * l11 * z1
-    py[:n_new] = a * y + (1 - a) * mean[1] + h * (l21 * z1 + l22 * z2)
-    vx[:n_new] = m * (a * u + (1 - a) * mean[2] + h * math.sqrt(st[pf.ST_CVXX]) * z3)
-    vy[:n_new] = m * (a * v + (1 - a) * mean[3] + h * math.sqrt(st[pf.ST_CVYY]) * z4)
+    lo = np.linalg.cholesky(cov + 1e-12 * np.eye(4))
+    jit = (lo @ np.column_stack([zr[0::4], zr[1::4], zr[2::4], zr[3::4]]).T).T * h
+    moving = (m > 0).astype(float)
+    px[:n_new] = a * x + (1 - a) * mean[0] + jit[:, 0]
+    py[:n_new] = a * y + (1 - a) * mean[1] + jit[:, 1]
+    vx[:n_new] = moving * (a * u + (1 - a) * mean[2] + jit[:, 2])
+    vy[:n_new] = moving * (a * v + (1 - a) * mean[3] + jit[:, 3])
     mo[:n_new] = m
+    pv[:n_new] = pvv
     logw[:n_new] = -math.log(n_new)
     st[pf.ST_N] = n_new
     st[pf.ST_BINS] = k
