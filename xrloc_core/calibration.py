@@ -63,11 +63,32 @@ MIN_BLINKS = 20
 MAX_MISSING_RECEIVERS = 1
 """A point where more receivers miss the tag is likely obstructed (NLOS) rather than unlucky."""
 MIN_POINT_SEPARATION_M = 0.30
-"""Closer points carry nearly the same equations and make the fit ill-conditioned."""
+"""Advice: closer points carry nearly the same equations (the posterior decides whether it matters)."""
+SAME_POINT_M = 0.01
+"""Two points this close are the same point entered twice: refused as an input error."""
 MIN_RANGE_SPAN_M = 0.60
-"""beta and gamma are separated only by how the bias changes with distance."""
+"""Advice: beta and gamma are separated only by how the bias changes with distance."""
 MIN_RANGE_LEVEL_GAP_M = 0.15
-"""Points whose distances to the array differ less than this count as one distance level."""
+"""Advice: points whose distances to the array differ less than this count as one distance level."""
+MAX_PREDICTED_PHASE_ERROR_DEG = 5.0
+"""Refuse when the posterior predicts a phase-bias error above this (RMS over the room, receiver
+relative to the reference): 1.4 times the per-receiver phase noise of the design (3.5 deg), beyond
+which calibration error, not noise, dominates every PDoA. In simulation every point set whose fit
+missed the true bias by more than 5 deg predicted above this (tests/unit/test_calibration.py)."""
+MAX_PREDICTED_POSITION_ERROR_M = 0.03
+"""Refuse when calibration error alone is predicted to move fixes by more than this (median over
+the room): more than the filter's own p90 on a walk, so the calibration would dominate."""
+WARN_SHARE = 0.5
+"""Warn, with the predicted figure, when either prediction exceeds this share of its limit."""
+BRANCH_MARGIN = 0.5
+"""Refuse when another integer-wrap branch (a bias field differing by more than
+BRANCH_DISTINCT_DEG over the room) fits within this cost (half chi-square units: a likelihood
+ratio below e^0.5 = 1.6): the data and the prior cannot tell the two calibrations apart. (Three
+points fit every branch exactly and the prior alone ranks them: good three-point fits in
+simulation had their nearest rival 0.7 or more behind.)"""
+BRANCH_DISTINCT_DEG = 30.0
+"""Two solutions whose bias fields differ by more than this RMS over the room are different
+branches, not the same solution twice."""
 NEAR_ARRAY_WARN_M = 0.50
 """The paper blames the bias on ADC saturation close to the receivers; closer points are suspect."""
 SPREAD_WARN_RAD = math.radians(20.0)
@@ -343,18 +364,31 @@ def _check(setup: Setup, samples: Sequence[PointSamples]) -> list[str]:
     pos = np.array([s.position for s in samples])
     sep = np.linalg.norm(pos[:, None] - pos[None], axis=-1) + np.eye(len(pos)) * 1e9
     a, b = np.unravel_index(np.argmin(sep), sep.shape)
+    if sep[a, b] < SAME_POINT_M:
+        raise CalibrationError(f"points {names[a]!r} and {names[b]!r} are at the same place ({sep[a, b] * 100:.1f} cm "
+                               f"apart): one of them was entered twice; give each point its own position")
+    return warnings + geometry_advice(setup, pos, names)
+
+
+def geometry_advice(setup: Setup, positions: np.ndarray, names: Sequence[str]) -> list[str]:
+    """The rules of thumb for a good point set (positions (K, 3) m), as advice: whether the fit is
+    good enough is decided from its posterior (:func:`solve_calibration`)."""
+    out = []
+    pos = np.asarray(positions, dtype=np.float64)
+    sep = np.linalg.norm(pos[:, None] - pos[None], axis=-1) + np.eye(len(pos)) * 1e9
+    a, b = np.unravel_index(np.argmin(sep), sep.shape)
     if sep[a, b] < MIN_POINT_SEPARATION_M:
-        raise CalibrationError(f"points {names[a]!r} and {names[b]!r} are only {sep[a, b]:.2f} m apart (at least "
-                               f"{MIN_POINT_SEPARATION_M} m needed): move one of them")
+        out.append(f"points {names[a]!r} and {names[b]!r} are only {sep[a, b]:.2f} m apart: points at least "
+                   f"{MIN_POINT_SEPARATION_M} m apart carry more information")
     centre = setup.array.antennas.mean(axis=0)
     dist = np.sort(np.linalg.norm(pos - centre, axis=1))
     levels = 1 + int(np.sum(np.diff(dist) >= MIN_RANGE_LEVEL_GAP_M))
     if dist[-1] - dist[0] < MIN_RANGE_SPAN_M or levels < MIN_POINTS:
-        raise CalibrationError(f"the points are at nearly the same distance from the array ({dist[0]:.2f} .. "
-                               f"{dist[-1]:.2f} m): beta and gamma cannot be told apart; use points spanning at "
-                               f"least {MIN_RANGE_SPAN_M} m in distance, at {MIN_POINTS} distinct distances "
-                               f"{MIN_RANGE_LEVEL_GAP_M} m or more apart")
-    return warnings
+        out.append(f"the points are at similar distances from the array ({', '.join(f'{d:.2f}' for d in dist)} m): "
+                   f"beta and gamma are told apart by how the bias changes with distance; points spanning at "
+                   f"least {MIN_RANGE_SPAN_M} m, at {MIN_POINTS} distances {MIN_RANGE_LEVEL_GAP_M} m or more apart, "
+                   f"fit better")
+    return out
 
 
 def _check_receivers(stats: Sequence[_PointStats], ref: int, n: int) -> list[str]:
@@ -535,18 +569,92 @@ def _levenberg_marquardt(pb: _Problem, theta: np.ndarray) -> tuple[np.ndarray, f
     return theta, cost
 
 
-def _predicted_accuracy(setup: Setup, pb: _Problem, theta: np.ndarray, cov: np.ndarray) -> tuple[float, float]:
-    """Propagate the posterior covariance to the bias difference over the room, then to position
-    through the PDoA-only linearisation (the TDoA is assumed to have resolved the phase wraps)."""
-    room, ants, n, ref = setup.room, setup.array.antennas, pb.n, pb.ref
+def _room_points(setup: Setup) -> np.ndarray:
+    """The room grid over which calibrations are judged (M, 3), at least NEAR_ARRAY_WARN_M from
+    every receiver."""
+    room, ants = setup.room, setup.array.antennas
     xs = np.linspace(room.min[0], room.max[0], _ACCURACY_GRID)
     ys = np.linspace(room.min[1], room.max[1], _ACCURACY_GRID)
     gx, gy = np.meshgrid(xs, ys)
     p = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, room.tag_z)])
+    d = np.linalg.norm(p[:, None, :] - ants[None], axis=-1)
+    return p[d.min(axis=1) >= NEAR_ARRAY_WARN_M]
+
+
+def _field(pb: _Problem, theta: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Each receiver's phase bias relative to the reference (M, N) rad at distances d (M, N)."""
+    a, lb, g = pb.unpack(theta)
+    f = np.exp(lb + g * np.log(d / BIAS_D0_M))
+    return a + f - f[:, [pb.ref]]
+
+
+def _competing_branch(setup: Setup, pb: _Problem, theta: np.ndarray, cost: float
+                      ) -> tuple[float, int, float] | None:
+    """The best fit on another integer-wrap branch: (its cost minus ``cost``, the receiver, the
+    RMS difference of that receiver's bias field over the room in rad), or None.
+
+    For each non-reference receiver, with the reference curve and the others fixed at the optimum,
+    the profile grid of (gamma_i, B_i) (alpha_i in closed form) visits every wrap branch; its best
+    local minimum whose field differs from the optimum's by more than BRANCH_DISTINCT_DEG is
+    refined with Levenberg-Marquardt on all parameters, and kept if it is still distinct.
+    """
+    prior, n, ref = pb.prior, pb.n, pb.ref
+    d_room = np.linalg.norm(_room_points(setup)[:, None, :] - setup.array.antennas[None], axis=-1)
+    if len(d_room) == 0:
+        return None
+    best_field = _field(pb, theta, d_room)
+    g_grid = np.linspace(*prior.gamma_bounds, _GRID_GAMMA)
+    lo, hi = prior.log_b_bounds(g_grid)
+    b_grid = np.linspace(np.exp(lo), np.exp(hi), _GRID_B, axis=1)            # (G, B)
+    lb_grid = np.log(b_grid)
+    pen = prior.penalty(lb_grid, g_grid[:, None])                           # (G, B)
+    a0, lb0, g0 = pb.unpack(theta)
+    ld = np.log(pb.d / BIAS_D0_M)                                            # (K, N)
+    ldr = np.log(d_room / BIAS_D0_M)                                         # (M, N)
+    c = np.exp(lb0[ref] + g0[ref] * ld[:, ref])                              # reference curve at the points
+    cr = np.exp(lb0[ref] + g0[ref] * ldr[:, ref])                            # ... over the room
+    distinct = math.radians(BRANCH_DISTINCT_DEG)
+    found = None
+    for i in range(n):
+        if i == ref:
+            continue
+        w = pb.w[:, i]
+        u = np.exp(g_grid[:, None] * ld[None, :, i])                         # (G, K)
+        z = (w[None, None, :] * np.exp(1j * (pb.y[None, None, :, i] + c[None, None, :]
+                                              - b_grid[:, :, None] * u[:, None, :]))).sum(axis=2)
+        prof = w.sum() - np.abs(z) + pen                                     # (G, B)
+        alpha = np.angle(z)
+        # every cell's field over the room against the optimum's (this receiver only)
+        ur = np.exp(g_grid[:, None] * ldr[None, :, i])                       # (G, M)
+        fld = alpha[:, :, None] + b_grid[:, :, None] * ur[:, None, :] - cr[None, None, :]
+        diff = np.sqrt(np.mean(wrap_pi(fld - best_field[None, None, :, i]) ** 2, axis=2))
+        pad = np.pad(prof, 1, constant_values=np.inf)
+        local = np.ones_like(prof, dtype=bool)
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                if dx or dy:
+                    local &= prof <= pad[1 + dy:1 + dy + prof.shape[0], 1 + dx:1 + dx + prof.shape[1]]
+        cand = np.flatnonzero((local & (diff > distinct)).ravel())
+        if len(cand) == 0:
+            continue
+        k = cand[np.argmin(prof.ravel()[cand])]
+        gi, bi = divmod(int(k), _GRID_B)
+        a1, lb1, g1 = a0.copy(), lb0.copy(), g0.copy()
+        a1[i], lb1[i], g1[i] = alpha[gi, bi], lb_grid[gi, bi], g_grid[gi]
+        alt, alt_cost = _levenberg_marquardt(pb, pb.pack(a1, lb1, g1))
+        sep = float(np.sqrt(np.mean(wrap_pi(_field(pb, alt, d_room)[:, i] - best_field[:, i]) ** 2)))
+        if sep > distinct and (found is None or alt_cost - cost < found[0]):
+            found = (alt_cost - cost, i, sep)
+    return found
+
+
+def _predicted_accuracy(setup: Setup, pb: _Problem, theta: np.ndarray, cov: np.ndarray) -> tuple[float, float]:
+    """Propagate the posterior covariance to the bias difference over the room, then to position
+    through the PDoA-only linearisation (the TDoA is assumed to have resolved the phase wraps)."""
+    ants, n, ref = setup.array.antennas, pb.n, pb.ref
+    p = _room_points(setup)
     diff = p[:, None, :] - ants[None]
     d = np.linalg.norm(diff, axis=-1)
-    keep = d.min(axis=1) >= NEAR_ARRAY_WARN_M
-    p, diff, d = p[keep], diff[keep], d[keep]
     if len(p) == 0:
         return float("nan"), float("nan")
     a, lb, g = pb.unpack(theta)
@@ -580,8 +688,11 @@ def solve_calibration(setup: Setup, samples: Sequence[PointSamples], *, referenc
 
     ``reference`` defaults to :func:`default_reference`; its alpha and delta are 0 by definition.
     Raises :class:`CalibrationError` for unusable input (too few points or blinks, points outside the
-    room, too close together or at one distance, receivers missing); doubtful input is reported in
-    :attr:`Calibration.warnings`.
+    room or entered twice, receivers missing), and when the fit's own posterior says the calibration
+    would be poor: a predicted phase-bias error above :data:`MAX_PREDICTED_PHASE_ERROR_DEG`, a
+    predicted localization error above :data:`MAX_PREDICTED_POSITION_ERROR_M`, or another wrap
+    branch fitting within :data:`BRANCH_MARGIN`. Doubtful input (the geometric rules of thumb, a
+    prediction above half a limit) is reported in :attr:`Calibration.warnings`.
     """
     n = setup.array.n
     ref = default_reference(setup.array) if reference is None else int(reference)
@@ -596,9 +707,24 @@ def solve_calibration(setup: Setup, samples: Sequence[PointSamples], *, referenc
 
     pb = _Problem(stats, ref, n, setup.array.wavelength_m, prior)
     results = [_levenberg_marquardt(pb, t0) for t0 in _grid_candidates(pb)]
-    theta, _ = min(results, key=lambda tc: tc[1])
+    theta, best_cost = min(results, key=lambda tc: tc[1])
     j = pb.jacobian(theta)
     cov = np.linalg.pinv(j.T @ j)
+    ph_err, pos_err = _predicted_accuracy(setup, pb, theta, cov)
+    advice = geometry_advice(setup, np.array([st.position for st in stats]), [st.name for st in stats])
+    hint = (" (" + "; ".join(advice) + ")") if advice else ""
+    if not (ph_err <= math.radians(MAX_PREDICTED_PHASE_ERROR_DEG) and pos_err <= MAX_PREDICTED_POSITION_ERROR_M):
+        raise CalibrationError(
+            f"these points would give a poor calibration: predicted phase-bias error {math.degrees(ph_err):.1f} deg "
+            f"(limit {MAX_PREDICTED_PHASE_ERROR_DEG:g}) and localization error {pos_err * 100:.1f} cm (limit "
+            f"{MAX_PREDICTED_POSITION_ERROR_M * 100:g}) from calibration alone{hint}; add a point at another "
+            f"distance from the array, or re-record")
+    rival = _competing_branch(setup, pb, theta, best_cost)
+    if rival is not None and rival[0] < BRANCH_MARGIN:
+        raise CalibrationError(
+            f"two calibrations fit these points almost equally well (cost difference {rival[0]:.2f}, limit "
+            f"{BRANCH_MARGIN:g}): receiver {rival[1]}'s bias differs by {math.degrees(rival[2]):.0f} deg between "
+            f"them{hint}; add a point at another distance from the array to tell them apart")
     a, lb, g = pb.unpack(theta)
 
     # TOA offsets: a weighted mean per receiver, linear and unambiguous.
@@ -642,7 +768,11 @@ def solve_calibration(setup: Setup, samples: Sequence[PointSamples], *, referenc
             warnings.append(f"point {stats[k].name!r}, receiver {i}: phase residual "
                             f"{math.degrees(phase_res[k, i]):.1f} deg is {z[k, i]:.0f} standard errors: "
                             f"check that point's survey and line of sight")
-    ph_err, pos_err = _predicted_accuracy(setup, pb, theta, cov)
+    if ph_err > WARN_SHARE * math.radians(MAX_PREDICTED_PHASE_ERROR_DEG) \
+            or pos_err > WARN_SHARE * MAX_PREDICTED_POSITION_ERROR_M:
+        warnings.append(f"predicted calibration quality is marginal: phase-bias error {math.degrees(ph_err):.1f} deg, "
+                        f"localization error {pos_err * 100:.1f} cm from calibration alone; a point at another "
+                        f"distance from the array would improve it")
     return Calibration(
         bias=bias, reference=ref, fingerprint=setup.array.fingerprint(),
         created_utc=created_utc or datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),

@@ -24,13 +24,16 @@ from xrloc_core.sim.trajectory import figure_eight, walk
 SETUP = paper_setup()
 THREE = [(0.7, 1.0), (2.3, 1.4), (1.4, 2.6)]
 FIVE = THREE + [(1.6, 0.7), (0.5, 2.2)]
+SIMILAR = [(2.5, 1.0), (0.9, math.sqrt(1.56 ** 2 - 0.36)), (1.5, 2.5)]
+"""1.41, 1.56 and 2.50 m from the array centre: two nearly equal distances, refused by the old
+geometric rule; the fit's posterior accepts them (with advice)."""
 CAL_BLINKS = 300
 """Three seconds at 100 Hz per surveyed point."""
 WALK_S = 10.0
 RATE_HZ = 50.0
 SETTLE_SHARE = 0.2
 """The first fifth of each run (convergence from the uniform cloud) is left out of the errors."""
-CONDITIONS = ("unbiased", "uncalibrated", "three points", "five points")
+CONDITIONS = ("unbiased", "uncalibrated", "three points", "five points", "similar distances")
 
 
 def _errors(meas, truth, bias: HardwareBias | None, seed: int) -> np.ndarray:
@@ -68,6 +71,7 @@ def run_seed(seed: int) -> dict[str, np.ndarray]:
         "uncalibrated": _errors(biased, truth, None, seed),
         "three points": _errors(biased, truth, _calibrate(bias, THREE, rng), seed),
         "five points": _errors(biased, truth, _calibrate(bias, FIVE, rng), seed),
+        "similar distances": _errors(biased, truth, _calibrate(bias, SIMILAR, rng), seed),
     }
 
 
@@ -84,6 +88,7 @@ def test_calibration_restores_the_unbiased_walking_accuracy():
     assert med["uncalibrated"] > 10 * med["unbiased"]
     assert med["three points"] <= 1.2 * med["unbiased"], med
     assert med["five points"] <= 1.2 * med["unbiased"], med
+    assert med["similar distances"] <= 1.2 * med["unbiased"], med
     # Both sit at the unbiased floor, so 'at least as well' allows the floor's own scatter.
     assert med["five points"] <= 1.05 * max(med["three points"], med["unbiased"]), med
     # The tails too: calibration must not leave a wrong phase branch somewhere in the room.

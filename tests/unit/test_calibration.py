@@ -9,7 +9,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from xrloc_core.calibration import (MIN_BLINKS, BiasPrior, PointSamples, default_reference,
+from xrloc_core.calibration import (MAX_PREDICTED_PHASE_ERROR_DEG, MAX_PREDICTED_POSITION_ERROR_M, MIN_BLINKS,
+                                    WARN_SHARE, BiasPrior, PointSamples, default_reference,
                                     samples_from_measurements, solve_calibration)
 from xrloc_core.errors import CalibrationError
 from xrloc_core.geometry import paper_setup
@@ -191,18 +192,74 @@ def _samples(points, blinks=60, seed=0):
     return simulate_points(random_bias(SETUP.array.n, rng), points, rng, blinks=blinks)
 
 
+CIRCLE = [(1.5 + 1.8 * math.cos(a), 1.8 * math.sin(a)) for a in (0.6, 1.4, 2.3)]
+"""Three points on one circle around the array centre: beta and gamma cannot be separated."""
+CLOSE = [(0.7, 1.0), (0.8, 1.1), (1.4, 2.6)]
+"""Two of three points 14 cm apart: effectively two points."""
+ISSUE = [(2.5, 1.0), (0.9, math.sqrt(1.56 ** 2 - 0.36)), (1.5, 2.5)]
+"""1.41, 1.56 and 2.50 m from the array centre: the old distance-level rule refused these."""
+TWO_LEVELS = [(1.5, 0.8), (1.5, 2.5), (0.6, 2.2)]
+
+
 @pytest.mark.parametrize("points,blinks,match", [
     (THREE[:2], 60, "at least 3 surveyed points"),
     ([(0.7, 1.0), (2.3, 1.4), (3.6, 2.6)], 60, "outside the room"),
-    ([(0.7, 1.0), (0.8, 1.1), (1.4, 2.6)], 60, "apart"),
-    # Three points on one circle around the array centre: beta and gamma cannot be separated.
-    ([(1.5 + 1.8 * math.cos(a), 1.8 * math.sin(a)) for a in (0.6, 1.4, 2.3)], 60, "same distance"),
-    ([(1.5, 0.8), (1.5, 2.5), (0.6, 2.2)], 60, "same distance"),  # only two distance levels
+    ([(0.7, 1.0), (0.7, 1.004), (1.4, 2.6)], 60, "entered twice"),
     (THREE, MIN_BLINKS - 1, "record longer"),
 ])
-def test_bad_geometry_is_refused_with_advice(points, blinks, match):
+def test_unusable_input_is_refused_with_advice(points, blinks, match):
     with pytest.raises(CalibrationError, match=match):
         solve_calibration(SETUP, _samples(points, blinks))
+
+
+@pytest.mark.parametrize("points,advice", [(CIRCLE, "similar distances"), (CLOSE, "apart")], ids=["circle", "close"])
+def test_a_poor_calibration_is_refused_from_its_posterior_with_the_geometric_advice(points, advice):
+    for seed in range(3):
+        with pytest.raises(CalibrationError, match=rf"predicted phase-bias error (\d+\.\d) deg.*{advice}") as exc:
+            solve_calibration(SETUP, _samples(points, 300, seed))
+        assert float(exc.value.args[0].split("phase-bias error ")[1].split(" ")[0]) > MAX_PREDICTED_PHASE_ERROR_DEG
+
+
+@pytest.mark.parametrize("points", [ISSUE, TWO_LEVELS], ids=["issue", "two-levels"])
+def test_points_the_old_geometric_rules_refused_calibrate_well_and_warn(points):
+    for seed in range(4):
+        rng = np.random.default_rng(300 + seed)
+        bias = random_bias(SETUP.array.n, rng)
+        cal = solve_calibration(SETUP, simulate_points(bias, points, rng, blinks=300))
+        assert field_error_deg(bias, cal.bias, cal.reference) < 4.0
+        assert math.degrees(cal.predicted_phase_error_rad) < MAX_PREDICTED_PHASE_ERROR_DEG
+        # the rule of thumb stays as advice
+        assert any("similar distances" in w for w in cal.warnings), cal.warnings
+
+
+def test_marginal_quality_is_proceeded_with_and_warned_with_the_predicted_figure():
+    # fewer blinks make the same points marginal: predicted above half the limit, below the limit
+    seen = 0
+    for seed in range(6):
+        rng = np.random.default_rng(400 + seed)
+        bias = random_bias(SETUP.array.n, rng)
+        cal = solve_calibration(SETUP, simulate_points(bias, ISSUE, rng, blinks=300))
+        ph = math.degrees(cal.predicted_phase_error_rad)
+        marginal = [w for w in cal.warnings if "marginal" in w]
+        assert bool(marginal) == (ph > WARN_SHARE * MAX_PREDICTED_PHASE_ERROR_DEG
+                                  or cal.predicted_position_error_m > WARN_SHARE * MAX_PREDICTED_POSITION_ERROR_M)
+        if marginal:
+            assert f"{ph:.1f} deg" in marginal[0]
+            seen += 1
+    assert seen >= 1
+
+
+def test_an_ambiguous_wrap_branch_is_refused():
+    # three points fit every wrap branch of a receiver exactly and only the prior ranks them: with
+    # a weak prior each branch is well determined locally, but several are about as likely, and the
+    # solver must say so instead of picking one
+    weak = BiasPrior(gamma_sigma=0.3, bias_2m_log_sigma=1.5)
+    with pytest.raises(CalibrationError, match=r"two calibrations fit these points almost equally well "
+                                               r"\(cost difference 0\.\d\d, limit 0\.5\): receiver \d"):
+        solve_calibration(SETUP, _samples(THREE, 300), prior=weak)
+    # five points tell the branches apart with the same weak prior
+    cal = solve_calibration(SETUP, _samples(FIVE, 300), prior=weak)
+    assert cal.predicted_phase_error_rad < math.radians(3)
 
 
 def test_too_many_receivers_missing_at_a_point_is_refused():

@@ -59,7 +59,7 @@ def test_bad_geometry_fails_with_advice_and_writes_nothing(tmp_path, capsys, onl
     _write_inputs(tmp_path, [(0.7, 1.0), (0.8, 1.1), (1.4, 2.6)])
     assert cli.main(_args(tmp_path)) == 2
     err = capsys.readouterr().err
-    assert "xrloc calibrate:" in err and "apart" in err and "move one of them" in err
+    assert "xrloc calibrate:" in err and "poor calibration" in err and "apart" in err and "add a point" in err
     assert not (tmp_path / "out.toml").exists()
 
 
