@@ -61,7 +61,21 @@ class TagLive:
             "state": None if f is None else f.state,
             "pos": None if f is None else [f.x, f.y, f.z],
             "seq": None if f is None else f.seq,
+            "p_static": None if f is None else round(float(f.p_static), 3),
+            **self.filter_view(),
         }
+
+    def filter_view(self) -> dict[str, Any]:
+        """The filter's own estimates, where it has them: the measurement noise as multiples of
+        the declared [noise] sigmas (TDoA, PDoA) and the re-seeds so far."""
+        out: dict[str, Any] = {}
+        scale = getattr(self.filter, "noise_scale", None)
+        if scale is not None:
+            out["noise_scale"] = {"tdoa": round(float(scale[0]), 3), "pdoa": round(float(scale[1]), 3)}
+        reseeds = getattr(self.filter, "reseeds", None)
+        if reseeds is not None:
+            out["reseeds"] = int(reseeds)
+        return out
 
 
 class Pipeline:
@@ -328,6 +342,10 @@ class Pipeline:
             "filter_update_us_p99": _us(self.s_filter.quantile(0.99)),
             "read_to_publish_us_p50": _us(self.s_pipeline.quantile(0.5)),
             "read_to_publish_us_p99": _us(self.s_pipeline.quantile(0.99)),
+            "tags": {name: {"state": None if live.last_fix is None else live.last_fix.state,
+                            "p_static": None if live.last_fix is None else round(float(live.last_fix.p_static), 3),
+                            **live.filter_view()}
+                     for name, live in self.tags.items()},
         }
 
 

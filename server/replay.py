@@ -2,9 +2,11 @@
 
     xrloc replay --array ARRAY.toml [--calibration CAL.toml] --input MEAS.jsonl --output FIXES.jsonl
 
-``-`` stands for stdin / stdout. An output file is written to a temporary name beside it and renamed
-into place when the run succeeds, so a failed run never leaves a half-written FIXES.jsonl; a FIFO or a
-device (``/dev/null``) is written in place, and a symlink's target is what gets written
+``-`` stands for stdin / stdout. Every fix carries ``p_static``; at the end one line per tag on
+stderr gives the filter's noise estimate (as multiples of the declared ``[noise]``) and re-seeds.
+An output file is written to a temporary name beside it and renamed into place when the run
+succeeds, so a failed run never leaves a half-written FIXES.jsonl; a FIFO or a device
+(``/dev/null``) is written in place, and a symlink's target is what gets written
 (:mod:`xrloc_core.files`). Each tag in the input gets its own filter, created in order of first
 appearance and seeded from ``--seed`` and that order, so a replay is reproducible. A malformed line stops
 the run with its line number and the reason (exit status 2) unless ``--skip-bad`` is given, in which
@@ -86,4 +88,8 @@ def run(args: argparse.Namespace) -> int:
                 dst.flush()
     if bad:
         print(f"xrloc replay: skipped {len(bad)} malformed line(s); first: {bad[0]}", file=sys.stderr)
+    for tag, f in filters.items():
+        st, sp = f.noise_scale
+        print(f"xrloc replay: tag {tag}: state {f.state}, noise estimate {st:.2f}x TDoA, {sp:.2f}x PDoA of the "
+              f"declared [noise] (from {f.noise_blinks} converged blinks), {f.reseeds} re-seed(s)", file=sys.stderr)
     return 0

@@ -8,11 +8,12 @@ several fixes are ready at once)::
      "truth": false, "features": ["location", "truth", "status"]}
     {"type": "location", "tag": "70b3d5…", "seq": 17, "t_us": 1765650000120000,
      "pos": [x, y, z], "vel": [vx, vy], "cov": [[xx, xy], [xy, yy]], "state": "tracking",
-     "latency_us": 412}
+     "p_static": 0.97, "latency_us": 412}
     {"type": "truth", "tag": "70b3d5…", "t_us": ..., "pos": [x, y, z]}     (demo, ?truth=1)
     {"type": "status", ...}                                                   (about once a second)
 
-``t_us`` is the blink's time on the server clock (microseconds since the Unix epoch, taken when its
+``p_static`` is the filter's probability that the tag is standing still. ``t_us`` is the blink's
+time on the server clock (microseconds since the Unix epoch, taken when its
 first report was read); ``latency_us`` is measured at send time from the read of the blink's last
 report byte. Every message has a ``type`` so that subscriptions, clock sync, engine frames and a
 binary encoding can be negotiated later through new types and the ``features`` list.
@@ -73,7 +74,7 @@ def location_message(fix: Fix, tag: str, t_us: int, read_ns: int) -> Pending:
         "pos": [_r(fix.x), _r(fix.y), _r(fix.z)], "vel": [_r(fix.vx, 4), _r(fix.vy, 4)],
         "cov": [[float(f"{c[0][0]:.4g}"), float(f"{c[0][1]:.4g}")],
                 [float(f"{c[1][0]:.4g}"), float(f"{c[1][1]:.4g}")]],
-        "state": fix.state,
+        "state": fix.state, "p_static": round(float(fix.p_static), 3),
     }, separators=(",", ":"))
     return Pending(body[:-1], read_ns)
 

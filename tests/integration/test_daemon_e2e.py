@@ -119,6 +119,7 @@ async def test_ten_tags_at_100_hz_through_ptys(tmp_path):
                 for m in doc if isinstance(doc, list) else [doc]:
                     if m["type"] != "location":
                         continue
+                    assert 0.0 <= m["p_static"] <= 1.0
                     streamed += 1
                     p = emu.position(m["tag"], m["seq"])
                     if p is not None:
@@ -126,6 +127,13 @@ async def test_ten_tags_at_100_hz_through_ptys(tmp_path):
         counts = {e: live.fixes - before.get(e, 0) for e, live in d.pipeline.tags.items()}
         async with httpx.AsyncClient(base_url=d.url) as c:
             tags = (await c.get("/v1/tags")).json()
+            # every tag's filter reports its noise estimate: the emulator's noise is the declared one
+            per_tag = (await c.get("/v1/status")).json()["pipeline"]["tags"]
+            assert len(per_tag) == 10
+            for view in per_tag.values():
+                assert 0.8 < view["noise_scale"]["tdoa"] < 1.4 and 0.8 < view["noise_scale"]["pdoa"] < 1.4, view
+                assert view["state"] == "tracking" and 0.0 <= view["p_static"] <= 1.0
+            assert all("noise_scale" in t["live"] for t in tags)
             # the superframe is full (10 x 100 Hz = 1000 slots/s): one more tag is refused
             r = await c.post("/v1/tags", json={"id": "70b3d5ffffff0001", "rate_hz": 1.0})
             assert r.status_code == 409 and r.json()["error"] == "capacity", r.text

@@ -8,7 +8,8 @@ from xrloc_core.measurement import Fix
 
 
 def fix(tag: str, seq: int) -> Fix:
-    return Fix(tag, seq, seq * 0.01, 1.0 + seq * 1e-3, 2.0, 0.0, 0.1, 0.0, ((1e-4, 0.0), (0.0, 2e-4)), "tracking")
+    return Fix(tag, seq, seq * 0.01, 1.0 + seq * 1e-3, 2.0, 0.0, 0.1, 0.0, ((1e-4, 0.0), (0.0, 2e-4)), "tracking",
+               0.0625)
 
 
 async def test_slow_client_gets_latest_values_and_never_blocks_the_fast_one():
@@ -58,4 +59,5 @@ def test_location_message_shape_and_latency():
     m = location_message(fix("t", 7), "t", 123, read_ns=1_000_000)
     doc = json.loads(m.render(now_ns=1_450_000))
     assert doc == {"type": "location", "tag": "t", "seq": 7, "t_us": 123, "pos": [1.007, 2.0, 0.0],
-                   "vel": [0.1, 0.0], "cov": [[1e-4, 0.0], [0.0, 2e-4]], "state": "tracking", "latency_us": 450}
+                   "vel": [0.1, 0.0], "cov": [[1e-4, 0.0], [0.0, 2e-4]], "state": "tracking", "p_static": 0.062,
+                   "latency_us": 450}

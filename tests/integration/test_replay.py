@@ -50,9 +50,17 @@ def test_replay_files_localizes_each_tag(recording):
     assert len(fixes) >= 0.99 * len(merged)
     assert {f["tag"] for f in fixes} == {"a", "b"}
     for f in fixes:
-        assert set(f) >= {"tag", "seq", "t", "x", "y", "cov", "state"}
+        assert set(f) >= {"tag", "seq", "t", "x", "y", "cov", "state", "p_static"}
         assert f["state"] in ("converging", "tracking", "lost")
         assert np.asarray(f["cov"]).shape == (2, 2)
+    # the still tag is known to be still, the figure eight to move
+    late_p = {tag: np.median([f["p_static"] for f in fixes if f["tag"] == tag and f["t"] > 2.0]) for tag in "ab"}
+    assert late_p["b"] > 0.9 and late_p["a"] < 0.1, late_p
+    # one line per tag with the noise estimate (simulated with the declared noise)
+    for tag in "ab":
+        line = next(t for t in r.stderr.splitlines() if t.startswith(f"xrloc replay: tag {tag}:"))
+        scale = [float(w[:-1]) for w in line.split() if w.endswith("x") and w[:-1].replace(".", "").isdigit()]
+        assert len(scale) == 2 and all(0.8 < s < 1.3 for s in scale), line
     # the second half of the run, after convergence: centimetre level (strict figures live in tests/sim)
     late = [f for f in fixes if f["t"] > 2.0]
     err = [np.hypot(f["x"] - truth[f["tag"], f["seq"]][0], f["y"] - truth[f["tag"], f["seq"]][1]) for f in late]
