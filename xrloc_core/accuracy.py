@@ -132,6 +132,9 @@ class ScenarioReport:
     bound_gross_rate: float
     nees_mean: float
     nees_median: float
+    nees_core: float
+    """Mean NEES over the fixes within 20 cm: the covariance's honesty without the gross errors,
+    which dominate the plain mean."""
     converged_by_5: float
     stayed_by_5: float
     convergence_blinks_median: float
@@ -153,7 +156,7 @@ class ScenarioReport:
                 f"median {self.median_m * 100:5.2f} cm (bound {self.bound_median_m * 100:5.2f}, "
                 f"{self.median_ratio:4.2f}x)  p90 {self.p90_m * 100:5.2f} cm (bound {self.bound_p90_m * 100:5.2f}, "
                 f"{self.p90_ratio:4.2f}x)  >20cm {self.gross_rate * 100:5.2f} % (bound {self.bound_gross_rate * 100:4.2f})  "
-                f"NEES {self.nees_mean:5.2f} (median {self.nees_median:4.2f})  "
+                f"NEES {self.nees_mean:5.2f} (<20cm {self.nees_core:4.2f}, median {self.nees_median:4.2f})  "
                 f"within 5 cm by blink 5 {self.converged_by_5 * 100:3.0f} % (staying {self.stayed_by_5 * 100:3.0f} %), "
                 f"blinks median {self.convergence_blinks_median:g} max {self.convergence_blinks_max}  "
                 f"reseeds {self.reseeds}  noise est {self.noise_estimate[0]:.2f}/{self.noise_estimate[1]:.2f}x  "
@@ -267,8 +270,11 @@ def summarise(sc: Scenario, runs: Sequence[RunResult]) -> ScenarioReport:
     """Pool the runs of one scenario."""
     e = np.concatenate([r.errors for r in runs]) if runs else np.zeros(0)
     e = e if len(e) else np.array([np.inf])
-    n = np.concatenate([r.nees for r in runs]) if runs else np.zeros(0)
-    n = n[np.isfinite(n)]
+    n_all = np.concatenate([r.nees for r in runs]) if runs else np.zeros(0)
+    e_all = np.concatenate([r.errors for r in runs]) if runs else np.zeros(0)
+    ok = np.isfinite(n_all)
+    n = n_all[ok]
+    n_core = n_all[ok & (e_all <= GROSS_ERROR_M)]
     bm = np.concatenate([r.bound_mean for r in runs])
     bc = np.concatenate([r.bound_cov for r in runs])
     b_med, b_p90, b_gross = _pooled(bm, bc) if len(bm) else (math.nan, math.nan, math.nan)
@@ -278,6 +284,7 @@ def summarise(sc: Scenario, runs: Sequence[RunResult]) -> ScenarioReport:
         sc.name, sc.rate_hz, sc.noise_scale, len(runs), int(sum(len(r.errors) for r in runs)),
         float(np.median(e)), float(np.percentile(e, 90)), float(np.max(e)), float(np.mean(e > GROSS_ERROR_M)),
         b_med, b_p90, b_gross, float(np.mean(n)) if len(n) else math.nan, float(np.median(n)) if len(n) else math.nan,
+        float(np.mean(n_core)) if len(n_core) else math.nan,
         float(np.mean(conv <= 5)), float(np.mean([r.stayed and r.convergence_blinks <= 5 for r in runs])),
         float(np.median(conv)), int(np.max(conv)), int(sum(r.reseeds for r in runs)),
         (float(np.median(noise[:, 0])), float(np.median(noise[:, 1]))),

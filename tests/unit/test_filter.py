@@ -166,6 +166,66 @@ def test_guided_predict_and_linearisation_equal_numpy():
     assert np.all(b[5][moving] > 0) and np.all(b[5][~moving] == 0)
 
 
+# -- the motion model is continuous in time ----------------------------------------------------
+
+def _evolve(fp, n, total_s, h, mo0, seed):
+    """n particles at the origin at rest in regime mo0, predicted for total_s in steps of h
+    (one call of the sub-stepping predict when h == total_s)."""
+    rng = np.random.default_rng(seed)
+    px, py, vx, vy, pv = (np.full(n, 1.5) if i < 2 else np.zeros(n) for i in range(5))
+    mo = np.full(n, float(mo0))
+    rs = seed_state(seed)
+    z = np.empty(8 * n)
+    u = np.empty(2 * n + 2)
+    mats = np.zeros((4, pf.NREG, pf.NREG))
+    st = np.zeros(pf.ST_SIZE)
+    steps = int(round(total_s / h))
+    for _ in range(steps):
+        pf._predict_steps(px, py, vx, vy, mo, pv, n, h, rs, z, u, fp, mats, st)
+    assert rng is not None
+    return px, py, vx, vy, mo, pv
+
+
+@pytest.mark.parametrize("h", [0.002, 0.01, 0.1, 1.0])
+def test_regime_switches_are_rates_the_same_at_any_blink_rate(h):
+    f = TagFilter(SETUP, seed=0)
+    fp = f._fp.copy()
+    fp[pf.FP_V_MAX] = 1e9   # the walls and the cap do not matter here
+    fp[pf.FP_XMIN] = fp[pf.FP_YMIN] = -1e9
+    fp[pf.FP_XMAX] = fp[pf.FP_YMAX] = 1e9
+    g = fp[pf.FP_GEN:pf.FP_GEN + pf.NREG * pf.NREG].reshape(pf.NREG, pf.NREG)
+    lam, vec = np.linalg.eig(g * 1.0)
+    want = np.real(vec @ np.diag(np.exp(lam)) @ np.linalg.inv(vec))   # P(regime after 1 s)
+    n = 40_000
+    for r0 in range(pf.NREG):
+        mo = _evolve(fp, n, 1.0, h, r0, 7 + r0)[4]
+        got = np.bincount(mo.astype(int), minlength=pf.NREG) / n
+        np.testing.assert_allclose(got, want[r0], atol=0.012)
+
+
+@pytest.mark.parametrize("h", [0.002, 0.01, 0.1, 1.0])
+def test_white_acceleration_spread_is_the_same_at_any_blink_rate(h):
+    # one moving regime, no switching, from a known position: after T the position variance per
+    # axis is P0 T^2 + q T^3 / 3 and the velocity variance P0 + q T, whatever the step (1.0: one
+    # call, sub-stepped). P0 is the velocity variance a moving particle carries, q h / sqrt(12)
+    # for steps of h (the steady state given its positions): the only trace of the step length
+    p = FilterParams(start_rate_hz=0.0, stop_rate_hz=0.0, switch_rate_hz=0.0, share_slow=0.0, share_agile=0.0,
+                     q_walk_m2_s3=2.0, v_max_m_s=1e3, room_margin_m=1e3)
+    fp = TagFilter(SETUP, params=p, seed=0)._fp.copy()
+    n, T, q = 40_000, 1.0, 2.0
+    px, py, vx, vy, mo, pv = _evolve(fp, n, T, h, 2, 3)
+    assert np.all(mo == 2)
+    step = min(h, p.max_substep_s)
+    p0 = q * step / math.sqrt(12.0)
+    np.testing.assert_allclose(pv, p0)
+    for pos, vel in ((px, vx), (py, vy)):
+        assert np.var(pos) == pytest.approx(p0 * T ** 2 + q * T ** 3 / 3.0, rel=0.03)
+        # the velocity is a per-particle mean plus its own variance P
+        assert np.var(vel) + np.mean(pv) == pytest.approx(p0 + q * T, rel=0.03)
+        assert np.cov(pos, vel)[0, 1] == pytest.approx(p0 * T + q * T ** 2 / 2.0, rel=0.04)
+    assert p0 * T ** 2 < 0.1 * q * T ** 3 / 3.0   # ... and a small one up to 0.1 s steps
+
+
 def test_systematic_resampling_offspring_and_roundoff_clamp():
     rng = np.random.default_rng(4)
     w = rng.random(1000) ** 4
