@@ -50,7 +50,9 @@ PRIOR_POSITION_SIGMA_M = 10.0
 PRIOR_SPEED_SIGMA_M_S = 1.0
 """... and the velocity is taken as zero with this spread (the filter starts at rest too)."""
 SAMPLES_PER_POINT = 64
-"""Draws of each point's error distribution for the pooled quantiles (fixed, seeded)."""
+"""Draws of each point's error distribution for the pooled quantiles (fixed, seeded), and more
+when there are few points: at least SAMPLES_TOTAL in all."""
+SAMPLES_TOTAL = 20_000
 Q_GRID_M2_S3 = tuple(float(v) for v in np.geomspace(0.01, 300.0, 19))
 """White-acceleration densities tried by :func:`tuned_track_bound`: from a slow drift to a flick."""
 
@@ -187,7 +189,8 @@ def fisher_information(setup: Setup, points: np.ndarray, *, noise: NoiseModel | 
 
 def _pooled(mean: np.ndarray, cov: np.ndarray) -> tuple[float, float, float]:
     """Median, p90 and share above 20 cm of |e| pooled over points, e ~ N(mean, cov) per point."""
-    z = np.random.default_rng(0).standard_normal((SAMPLES_PER_POINT, 2))
+    per = min(max(SAMPLES_PER_POINT, -(-SAMPLES_TOTAL // max(len(mean), 1))), SAMPLES_TOTAL)
+    z = np.random.default_rng(0).standard_normal((per, 2))
     c = cov + np.eye(2) * 1e-18
     l11 = np.sqrt(c[:, 0, 0])
     l21 = c[:, 1, 0] / l11

@@ -119,6 +119,10 @@ class FilterParams:
     """Gaps longer than ten blinks at 100 Hz spread the cloud enough to grow it first."""
     gap_grow_density_per_m2: float = 2000.0
     """After a gap, grow the cloud to this density over its predicted 3-sigma ellipse."""
+    cov_floor_m: float = 0.0002
+    """Smallest reported position sigma per axis, and of the roughening jitter's spread: a few
+    particles carrying all the weight know nothing finer than the phase noise resolves in one blink
+    (0.8 mm per receiver). Keeps the covariance honest when a cloud collapses."""
     guide_share: float = 0.75
     """Share of a converged cloud drawn from the guided proposal (prior x the blink's linearised
     likelihood); the rest comes from the prior, so a poor linearisation cannot lose the track."""
@@ -589,6 +593,7 @@ def _pack_fp(p: FilterParams, setup: Setup, ma: ModelArrays, n_limit: int) -> np
     fp[pf.FP_GUIDE_MAX_STEP] = p.guide_max_step_m
     fp[pf.FP_GUIDE_OUTLIER] = p.guide_outlier_sigma
     fp[pf.FP_TEMPER_GUIDED] = p.temper_ess_guided
+    fp[pf.FP_COV_FLOOR] = p.cov_floor_m
     fp[pf.FP_KWAVE] = ma.kwave
     fp[pf.FP_TAG_Z] = ma.tag_z
     fp[pf.FP_Q:pf.FP_Q + pf.NREG] = (0.0, p.q_slow_m2_s3, p.q_walk_m2_s3, p.q_agile_m2_s3)

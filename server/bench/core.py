@@ -4,6 +4,8 @@
   looking hardware bias), ``TagFilter.update`` timed per call after the filter has converged, by
   the wall clock and by the thread's CPU clock (which leaves out preemption by other processes);
 - initial update latency: the first blink of a fresh filter (uniform cloud, 4500 particles);
+- the particle count while converged (the KLD floor, ``FilterParams.n_min``) and the share of
+  blinks drawn from the guided proposal;
 - numpy reference p50: :mod:`xrloc_core.kernels.reference` (same algorithm and draws, plain numpy)
   on the same converged states and blinks, in alternating blocks with the numba updates so that
   both see the same machine load; the speed-up is reference / full ``TagFilter.update``;
@@ -68,7 +70,9 @@ def bench_core(updates: int = 3000, tags: int = 64, tag_seconds: float = 4.0, th
     ns = []
     clock = time.perf_counter_ns
     tclock = time.thread_time_ns
+    guided = 0
     for m in meas[warm:]:
+        guided += f.state == "tracking"
         c0 = tclock()
         t0 = clock()
         f.update(m)
@@ -100,17 +104,17 @@ def bench_core(updates: int = 3000, tags: int = 64, tag_seconds: float = 4.0, th
         saved = []
         for m in todo[b0:b0 + 50]:
             n = h.n_particles
-            big = [a.copy() for a in (h._px, h._py, h._vx, h._vy, h._mo, h._logw)]
-            saved.append((big, n, h._rs.copy(), m.t - h._t_last, h._rho.copy(), h._ph.copy(),
-                          h._vt.copy(), h._vp.copy()))
+            big = [a.copy() for a in (h._px, h._py, h._vx, h._vy, h._mo, h._logw, h._pv)]
+            saved.append((big, n, h._rs.copy(), m.t - h._t_last, h.state == "tracking", h._st.copy(),
+                          h._lp.copy()))
             t0 = clock()
             h.update(m)
             pair.append((clock() - t0) / 1e3)
-        for big, n, rs, dt, rho, ph, vt, vp in saved:
-            st = np.zeros(pf.ST_SIZE)
+            saved[-1] += (h._rho.copy(), h._ph.copy(), h._vt.copy(), h._vp.copy())
+        for big, n, rs, dt, guide, st, lp, rho, ph, vt, vp in saved:
             t0 = clock()
-            reference.step(*big, n, dt, rs, h._fp, ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta,
-                           ma.gamma, ma.delta_m, rho, ph, vt, vp, h._lp, st)
+            reference.step(*big, n, dt, guide, rs, h._fp, ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta,
+                           ma.gamma, ma.delta_m, rho, ph, vt, vp, lp, st)
             ref.append((clock() - t0) / 1e3)
     # throughput: many tags, each task one tag's blinks in order, over a thread pool
     n_threads = threads or os.cpu_count() or 1
@@ -155,7 +159,7 @@ def bench_core(updates: int = 3000, tags: int = 64, tag_seconds: float = 4.0, th
     p50 = _pct(lat, 50)
     ref50 = _pct(ref, 50)
     return {
-        "room_m": list(room), "biased": biased, "updates": len(lat),
+        "room_m": list(room), "biased": biased, "updates": len(lat), "guided_share": guided / max(len(lat), 1),
         "particles_converged_median": float(np.median(ns)),
         "update_us_p50": p50, "update_us_p99": _pct(lat, 99),
         "update_cpu_us_p50": _pct(cpu, 50), "update_cpu_us_p99": _pct(cpu, 99),
@@ -189,7 +193,8 @@ def run(args: argparse.Namespace) -> int:
         raise XrlocError("--updates must be at least 10 and --tags at least 1")
     r = bench_core(args.updates, args.tags, threads=args.threads, room=(w, d), biased=not args.no_bias)
     print(f"xrloc bench core: {w:g} x {d:g} m room, {'calibrated bias' if r['biased'] else 'no bias'}, "
-          f"{r['updates']} converged updates (median {r['particles_converged_median']:.0f} particles)")
+          f"{r['updates']} converged updates (median {r['particles_converged_median']:.0f} particles, "
+          f"{r['guided_share'] * 100:.0f} % guided)")
     print(f"  update latency        p50 {r['update_us_p50']:8.1f} us   p99 {r['update_us_p99']:8.1f} us"
           "   (one tag, one core, wall clock)")
     print(f"  update CPU time       p50 {r['update_cpu_us_p50']:8.1f} us   p99 {r['update_cpu_us_p99']:8.1f} us"

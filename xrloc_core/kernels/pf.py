@@ -41,9 +41,10 @@ acceleration of its own density q each)."""
  FP_NOISE_GAIN, FP_NOISE_WARMUP, FP_NOISE_CLIP, FP_NOISE_LO, FP_NOISE_HI,
  # the guided proposal
  FP_GUIDE_SHARE, FP_GUIDE_INFLATION, FP_GUIDE_MAX_STEP, FP_GUIDE_OUTLIER, FP_TEMPER_GUIDED,
+ FP_COV_FLOOR,
  # the model's scalars (ModelArrays.kwave, tag_z)
- FP_KWAVE, FP_TAG_Z) = range(39)
-FP_Q = 39
+ FP_KWAVE, FP_TAG_Z) = range(40)
+FP_Q = 40
 """NREG acceleration densities (m^2/s^3) per regime (regime 0: 0)."""
 FP_GEN = FP_Q + NREG
 """The regimes' generator matrix (NREG, NREG), rates in 1/s, rows summing to zero."""
@@ -72,8 +73,8 @@ position-velocity covariances (u, v = vx, vy) and the mean of the particles' vel
 # tunables it implies, and last the packed blink (4, R): rho, phase, vt, vp (see likelihood._pack).
 (BK_T_LAST, BK_N, BK_SINCE_SEED, BK_LOOSE, BK_LOST, BK_COST, BK_STATE, BK_N_SLOW, BK_N_FAST,
  BK_LEN_SLOW, BK_LEN_FAST, BK_HEAD_SLOW, BK_HEAD_FAST, BK_NOISE_T, BK_NOISE_P,
- BK_NOISE_N) = range(ST_SIZE, ST_SIZE + 16)
-BK_LP = ST_SIZE + 16
+ BK_NOISE_N, BK_FLOOR2) = range(ST_SIZE, ST_SIZE + 17)
+BK_LP = ST_SIZE + 17
 """Likelihood tunables (LP_SIZE) at the estimated noise: what every step uses."""
 BK_RING = BK_LP + LP_SIZE
 """Slow window's flags at BK_RING .. + divergence_blinks, the fast window's after them."""
@@ -854,11 +855,12 @@ def _resample(px, py, vx, vy, mo, logw, pv, n, w, u1, u2, fp, idx, tmp, table, s
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _cholesky4(st, lo):
-    """Lower Cholesky factor lo (4, 4) of the weighted covariance of (x, y, vx, vy) in st, with a
-    tiny ridge (a degenerate cloud, e.g. all standing, has no velocity spread)."""
-    c = ((st[ST_CXX], st[ST_CXY], st[ST_CXU], st[ST_CXV]),
-         (st[ST_CXY], st[ST_CYY], st[ST_CYU], st[ST_CYV]),
+def _cholesky4(st, lo, floor2):
+    """Lower Cholesky factor lo (4, 4) of the weighted covariance of (x, y, vx, vy) in st, the
+    position variances at least floor2, with a tiny ridge (a degenerate cloud, e.g. all standing,
+    has no velocity spread)."""
+    c = ((max(st[ST_CXX], floor2), st[ST_CXY], st[ST_CXU], st[ST_CXV]),
+         (st[ST_CXY], max(st[ST_CYY], floor2), st[ST_CYU], st[ST_CYV]),
          (st[ST_CXU], st[ST_CYU], st[ST_CVXX], st[ST_CUV]),
          (st[ST_CXV], st[ST_CYV], st[ST_CUV], st[ST_CVYY]))
     for i in range(4):
@@ -895,7 +897,9 @@ def _roughen(px, py, vx, vy, mo, n, zr, st, fp, lo):
     my = (1.0 - a) * st[ST_Y]
     mu = (1.0 - a) * st[ST_VX]
     mv = (1.0 - a) * st[ST_VY]
-    _cholesky4(st, lo)
+    # the jitter never shrinks below the covariance floor: a cloud that collapsed onto a few
+    # particles is spread again instead of staying collapsed
+    _cholesky4(st, lo, fp[FP_COV_FLOOR] ** 2)
     l00 = h * lo[0, 0]
     l10 = h * lo[1, 0]
     l11 = h * lo[1, 1]
@@ -1163,7 +1167,8 @@ def _noise_lp(bk, fp):
 
 @njit(cache=True, nogil=True)
 def _noise_reset(bk, fp):
-    """Start the noise estimate at the declared noise."""
+    """Start the noise estimate at the declared noise (and keep the covariance floor at hand)."""
+    bk[BK_FLOOR2] = fp[FP_COV_FLOOR] ** 2
     bk[BK_NOISE_T] = 1.0
     bk[BK_NOISE_P] = 1.0
     bk[BK_NOISE_N] = 0.0
@@ -1215,11 +1220,13 @@ def _blink_state(bk, fp):
 @njit(cache=True, nogil=True)
 def _fix_tuple(bk, code):
     """The fix of the last step. Its covariance is the cloud's, P, plus the Monte Carlo error of
-    the weighted mean, P / ESS: the error of the reported position is both."""
+    the weighted mean, P / ESS (the error of the reported position is both), plus a floor of
+    FP_COV_FLOOR per axis: a few particles that carry all the weight say nothing finer."""
     st = bk[:ST_SIZE]
     f = 1.0 + 1.0 / max(st[ST_ESS], 1.0)
-    return (code, st[ST_X], st[ST_Y], st[ST_VX], st[ST_VY], f * st[ST_CXX], f * st[ST_CXY], f * st[ST_CYY],
-            st[ST_P_STATIC])
+    fl = bk[BK_FLOOR2]  # FP_COV_FLOOR squared, set with the noise estimate
+    return (code, st[ST_X], st[ST_Y], st[ST_VX], st[ST_VY], f * st[ST_CXX] + fl, f * st[ST_CXY],
+            f * st[ST_CYY] + fl, st[ST_P_STATIC])
 
 
 @njit(cache=True, nogil=True)

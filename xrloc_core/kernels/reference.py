@@ -210,23 +210,20 @@ def predict_guided(px, py, vx, vy, mo, pv, logw, h, za, um, fp, cum, lin) -> Non
     share = math.floor(16.0 * fp[pf.FP_GUIDE_SHARE] + 0.5)
     guided = ((np.arange(n) & 15) + 0.5) < share
     z = np.column_stack([za[0:2 * n:2], za[1:2 * n:2]])
-    new = np.empty((n, 2))
-    corr = np.zeros(n)
     eye = np.eye(2)
-    for k in range(n):
-        s = sxx[k]
-        if guided[k]:
-            b = eye + s * jm
-            cov = s * np.linalg.inv(b)
-            mean = m[k] + cov @ jm @ (mu - m[k])
-            lo = np.linalg.cholesky(cov + 1e-300 * eye) if s > 0 else np.zeros((2, 2))
-            new[k] = mean + lo @ z[k]
-            e = new[k] - mu
-            d = mu - m[k]
-            corr[k] = (0.5 * e @ jm @ e - 0.5 * d @ np.linalg.inv(np.linalg.inv(jm) + s * eye) @ d
-                       - 0.5 * math.log(np.linalg.det(b)))
-        else:
-            new[k] = m[k] + math.sqrt(s) * z[k]
+    # batched 2 x 2 algebra over the particles: B = I + S J, cov = S B^-1, mean = m + cov J (mu - m)
+    bm = eye + sxx[:, None, None] * jm
+    cov = sxx[:, None, None] * np.linalg.inv(bm)
+    d = mu - m
+    mean = m + np.einsum("nij,jk,nk->ni", cov, jm, d)
+    lo = np.zeros((n, 2, 2))
+    pos = sxx > 0
+    lo[pos] = np.linalg.cholesky(cov[pos])
+    new = np.where(guided[:, None], mean + np.einsum("nij,nj->ni", lo, z), m + np.sqrt(sxx)[:, None] * z)
+    e = new - mu
+    f = np.linalg.inv(np.linalg.inv(jm) + sxx[:, None, None] * eye)
+    corr = np.where(guided, 0.5 * np.einsum("ni,ij,nj->n", e, jm, e) - 0.5 * np.einsum("ni,nij,nj->n", d, f, d)
+                    - 0.5 * np.log(np.linalg.det(bm)), 0.0)
     logw += corr
     gain = np.divide(sxv, sxx, out=np.zeros_like(sxx), where=sxx > 0)
     u, v = _cap(u0 + gain * (new[:, 0] - m[:, 0]), v0 + gain * (new[:, 1] - m[:, 1]), fp)
@@ -336,7 +333,10 @@ def step(px: np.ndarray, py: np.ndarray, vx: np.ndarray, vy: np.ndarray, mo: np.
     zr = math.sqrt(6.0) * (zr[0::2] + zr[1::2] - 1.0)  # triangular kernel, unit variance
     h = min(fp[pf.FP_ROUGH] * n_new ** (-1.0 / 6.0), 0.9)
     a = math.sqrt(1.0 - h * h)
-    lo = np.linalg.cholesky(cov + 1e-12 * np.eye(4))
+    fl = fp[pf.FP_COV_FLOOR] ** 2
+    cr = cov.copy()
+    cr[0, 0], cr[1, 1] = max(cr[0, 0], fl), max(cr[1, 1], fl)
+    lo = np.linalg.cholesky(cr + 1e-12 * np.eye(4))
     jit = (lo @ np.column_stack([zr[0::4], zr[1::4], zr[2::4], zr[3::4]]).T).T * h
     moving = (m > 0).astype(float)
     px[:n_new] = a * x + (1 - a) * mean[0] + jit[:, 0]
