@@ -209,7 +209,10 @@ def _pair_sum(n, vt, vp, lp, work, out):
 @njit(cache=True, nogil=True, fastmath=True)
 def _pair_sum_split(n, vt, vp, lp, work, out, out_t):
     """:func:`_pair_sum` that also keeps the TDoA part: out[:n] the log-likelihood, out_t[:n] its
-    TDoA terms (the PDoA part is out - out_t). The filter's noise estimate needs both channels."""
+    TDoA terms (the PDoA part is out - out_t). The filter's noise estimate needs both channels.
+
+    The same loops as :func:`_pair_sum` on purpose: a flag inside them (one function for both)
+    stops LLVM from vectorising them and costs the filter a third of its update time."""
     nr = vt.shape[0]
     nt = 0.0
     npp = 0.0

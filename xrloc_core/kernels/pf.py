@@ -459,7 +459,9 @@ def _predict_guided(px, py, vx, vy, mo, pv, logw, n, h, za, um, fp, cum, lin, ta
     guided one gets log p~ - log L~(x) added to logw, one from the prior nothing; the caller
     weights the likelihood as for any step. The velocity follows the drawn position as in
     :func:`_predict`; everything per regime is a constant of the step, in tab (GUIDE_TABLE,
-    NREG). Same draws: za (>= 2n,) normals, um (>= n,) uniforms.
+    NREG). Same draws: za (>= 2n,) normals, um (>= n,) uniforms. (The regime draw and the cap,
+    walls and stores at the end repeat :func:`_predict`'s lines on purpose: moved into shared
+    inline helpers they stop the loop from vectorising, a third of the update's time.)
     """
     vmax = fp[FP_V_MAX]
     share = math.floor(16.0 * fp[FP_GUIDE_SHARE] + 0.5)
