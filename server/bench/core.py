@@ -50,7 +50,7 @@ def bench_core(updates: int = 3000, tags: int = 64, tag_seconds: float = 4.0, th
 
     from xrloc_core.filter import TagFilter
     from xrloc_core.geometry import paper_setup
-    from xrloc_core.kernels import pf, reference
+    from xrloc_core.kernels import reference
     from xrloc_core.sim.blinks import simulate_track
     from xrloc_core.sim.trajectory import walk
 

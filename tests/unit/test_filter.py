@@ -171,7 +171,6 @@ def test_guided_predict_and_linearisation_equal_numpy():
 def _evolve(fp, n, total_s, h, mo0, seed):
     """n particles at the origin at rest in regime mo0, predicted for total_s in steps of h
     (one call of the sub-stepping predict when h == total_s)."""
-    rng = np.random.default_rng(seed)
     px, py, vx, vy, pv = (np.full(n, 1.5) if i < 2 else np.zeros(n) for i in range(5))
     mo = np.full(n, float(mo0))
     rs = seed_state(seed)
@@ -182,7 +181,6 @@ def _evolve(fp, n, total_s, h, mo0, seed):
     steps = int(round(total_s / h))
     for _ in range(steps):
         pf._predict_steps(px, py, vx, vy, mo, pv, n, h, rs, z, u, fp, mats, st)
-    assert rng is not None
     return px, py, vx, vy, mo, pv
 
 
