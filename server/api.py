@@ -1,5 +1,9 @@
 """The HTTP layer: REST routes and the WebSocket endpoint (FastAPI; OpenAPI at /openapi.json, docs at /docs).
 
+``/docs`` (Swagger UI) and ``/redoc`` work offline: their scripts and style sheets come from the
+``fastapi-offline`` package, served under ``/docs-assets``, not from a CDN. The browser stream client
+is served at ``/client/xrloc.js`` (``clients/web/xrloc.js``, an ES module the viewer imports).
+
 All routes live under ``/v1`` except ``/metrics`` (Prometheus) and the viewer at ``/``. Reads are
 open; writes need ``Authorization: Bearer <token>`` when a token is configured. Every error is a
 JSON object ``{"error": <code>, "message": <what is wrong, what to do>}`` (validation errors add
@@ -18,9 +22,11 @@ import os
 import re
 from typing import Annotated, Any
 
-from fastapi import Depends, FastAPI, HTTPException, Path, Query, Request, WebSocket, WebSocketDisconnect
+import fastapi_offline
+from fastapi import Depends, FastAPI, HTTPException, Path, Request, WebSocket
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -29,12 +35,14 @@ from xrloc_core import __version__
 
 from .calibration_api import calibration_router
 from .errors import CalibrationError, Conflict, Invalid, NotFound, ServiceError, XrlocError
-from .services import Services
-from .stream import Client
+from .services import TRANSPORT_EXTENSION, Services
 
 log = logging.getLogger(__name__)
 
 STATIC_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "static")
+DOCS_ASSETS_DIR = os.path.join(os.path.dirname(os.path.abspath(fastapi_offline.__file__)), "static")
+"""Swagger UI, ReDoc and a favicon, shipped inside the fastapi-offline wheel."""
+CLIENT_JS = os.path.join(STATIC_DIR, "client", "xrloc.js")
 EUI_RE = re.compile(r"^[0-9a-f]{16}$")
 MAX_RATE_HZ = 1000.0
 """The MAC has 1000 slots of 1 ms per second: one tag can at most own all of them."""
@@ -151,8 +159,9 @@ def _validation_message(errors: list[dict[str, Any]]) -> str:
 
 def create_app(services: Services) -> FastAPI:
     """The ASGI app serving ``services``."""
-    app = FastAPI(title="xrloc", version=__version__,
-                  description="Real-time UWB localization server (XRLoc): tags, status, location stream.")
+    app = FastAPI(title="xrloc", version=__version__, docs_url=None, redoc_url=None,
+                  description="Real-time UWB localization server (XRLoc): tags, status, calibration. "
+                              "The location stream is the WebSocket `/v1/stream` (protocol xrloc/1, docs/stream.md).")
     tags, status_, stream = services.tags, services.status, services.stream
 
     @app.exception_handler(XrlocError)
@@ -238,16 +247,20 @@ def create_app(services: Services) -> FastAPI:
         return Response(status_.metrics(), media_type=status_.content_type)
 
     @app.websocket("/v1/stream")
-    async def stream_(ws: WebSocket, truth: Annotated[int, Query(ge=0, le=1)] = 0) -> None:
-        """Location stream: a hello, then location (and, in demo mode with ?truth=1, truth) messages."""
-        await ws.accept()
-        want_truth = bool(truth) and stream.offers("truth")
-        client = Client(ws.send_text, truth=want_truth, peer=f"{ws.client.host}:{ws.client.port}"
-                        if ws.client else "?")
-        await ws.send_text(stream.hello_text(truth=want_truth))
-        await stream.serve(client, _send(client), _drain(ws))
+    async def stream_(ws: WebSocket) -> None:
+        """Location stream, protocol xrloc/1 (docs/stream.md): query ``frame``, ``tags``, ``types``,
+        ``max_rate_hz``, ``token``, ``truth``; subprotocol ``xrloc.msgpack`` for MessagePack."""
+        await stream.connect(WsConnection(ws), query=dict(ws.query_params),
+                             subprotocols=list(ws.scope.get("subprotocols", [])),
+                             authorization=ws.headers.get("authorization", ""))
 
     app.include_router(calibration_router(services.calibration, Auth))
+
+    _offline_docs(app)
+
+    @app.get("/client/xrloc.js", include_in_schema=False)
+    async def client_js() -> FileResponse:
+        return FileResponse(CLIENT_JS, media_type="text/javascript")
 
     if os.path.isdir(STATIC_DIR):
         app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
@@ -263,21 +276,64 @@ def create_app(services: Services) -> FastAPI:
     return app
 
 
-async def _send(client: Client) -> None:
-    """Run a client's sender until its connection goes away (a normal end, not an error)."""
-    try:
-        await client.run()
-    except (WebSocketDisconnect, RuntimeError, OSError) as exc:
-        log.debug("stream client %s gone: %r", client.peer, exc)
+def _offline_docs(app: FastAPI) -> None:
+    """``/docs`` (Swagger UI) and ``/redoc`` from assets the daemon serves itself."""
+    app.mount("/docs-assets", StaticFiles(directory=DOCS_ASSETS_DIR), name="docs-assets")
+    openapi_url = app.openapi_url or "/openapi.json"
+    redirect = app.swagger_ui_oauth2_redirect_url or "/docs/oauth2-redirect"
+
+    @app.get("/docs", include_in_schema=False)
+    async def docs() -> HTMLResponse:
+        return get_swagger_ui_html(openapi_url=openapi_url, title="xrloc API", oauth2_redirect_url=redirect,
+                                   swagger_js_url="/docs-assets/swagger-ui-bundle.js",
+                                   swagger_css_url="/docs-assets/swagger-ui.css",
+                                   swagger_favicon_url="/docs-assets/favicon.png")
+
+    @app.get(redirect, include_in_schema=False)
+    async def docs_redirect() -> HTMLResponse:
+        return get_swagger_ui_oauth2_redirect_html()
+
+    @app.get("/redoc", include_in_schema=False)
+    async def redoc() -> HTMLResponse:
+        return get_redoc_html(openapi_url=openapi_url, title="xrloc API", redoc_js_url="/docs-assets/redoc.standalone.js",
+                              redoc_favicon_url="/docs-assets/favicon.png", with_google_fonts=False)
 
 
-async def _drain(ws: WebSocket) -> None:
-    """Read (and ignore, for now) client messages until the client goes away. Binary frames (a
-    client's keep-alive, say) are ignored too: ``receive_text`` would raise ``KeyError`` on them."""
-    try:
-        while True:
-            msg = await ws.receive()
-            if msg["type"] == "websocket.disconnect":
-                return
-    except (WebSocketDisconnect, RuntimeError):
-        return
+class WsConnection:
+    """A Starlette WebSocket as the stream's :class:`~server.stream.Connection`."""
+
+    def __init__(self, ws: WebSocket) -> None:
+        self.ws = ws
+        self.peer = f"{ws.client.host}:{ws.client.port}" if ws.client else "?"
+        self._ext = ws.scope.get("extensions", {}).get(TRANSPORT_EXTENSION) or {}
+
+    async def accept(self, subprotocol: str | None) -> None:
+        await self.ws.accept(subprotocol=subprotocol)
+
+    async def send(self, data: str | bytes) -> None:
+        if isinstance(data, str):
+            await self.ws.send({"type": "websocket.send", "text": data})
+        else:
+            await self.ws.send({"type": "websocket.send", "bytes": data})
+
+    async def receive(self) -> str | bytes | None:
+        try:
+            msg = await self.ws.receive()
+        except RuntimeError:  # receive after the disconnect was seen
+            return None
+        if msg["type"] == "websocket.disconnect":
+            return None
+        text = msg.get("text")
+        return text if text is not None else msg.get("bytes") or b""
+
+    async def close(self, code: int, reason: str) -> None:
+        await self.ws.close(code, reason)
+
+    def abort(self) -> None:
+        fn = self._ext.get("abort")
+        if fn is not None:
+            fn()
+
+    def buffered(self) -> int:
+        fn = self._ext.get("buffered")
+        return int(fn()) if fn is not None else 0

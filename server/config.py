@@ -18,6 +18,14 @@ The ``[array]``, ``[room]`` and ``[noise]`` tables are those of ``xrloc replay``
     api_token = ""                 # prefer the XRLOC_API_TOKEN environment variable
     dispatch = "inline"            # "inline" or "pool": where the particle filters run
     pool_workers = 2
+    max_stream_clients = 64        # WebSocket stream clients at once
+    stream_token = false           # true: the stream needs the API token too (?token=, or an auth message)
+
+    [stream]                       # docs/stream.md
+    origin = [0.0, 0.0, 0.0]       # where the array frame's origin is in the room frame (m)
+    yaw_deg = 0.0                  # the array frame's turn about the vertical in the room frame
+    tag_z_sigma_m = 0.1            # how far tags stray from [room] tag_z (1 sigma): the z variance
+    send_timeout_s = 5.0           # a client whose send blocks this long is dropped
 
     [assembly]
     timeout_s = 0.02               # a blink is complete when all receivers reported or this passed
@@ -59,6 +67,13 @@ reader unscheduled for tens of ms. Only blinks that really miss a receiver wait 
 ones go out at once), so the wait is sized for a loaded host rather than for the wire."""
 MAX_POOL_WORKERS = 16
 """More filter threads than this only contend on a small machine; the GIL-free kernels scale to cores."""
+DEFAULT_MAX_STREAM_CLIENTS = 64
+"""A room of headsets, viewers and tools; each costs a few microseconds per fix (docs/stream.md)."""
+MAX_STREAM_CLIENTS = 4096
+DEFAULT_TAG_Z_SIGMA_M = 0.1
+"""A tag worn on a wrist or held in a hand strays about 10 cm (1 sigma) from the room's tag height."""
+DEFAULT_SEND_TIMEOUT_S = 5.0
+"""A client that has not taken a frame for 5 s has stopped reading (an engine reads every frame)."""
 SECRET_KEYS = frozenset({"server.api_token"})
 
 
@@ -78,6 +93,18 @@ class ServerConfig:
     api_token: str = ""
     dispatch: str = "inline"
     pool_workers: int = 2
+    max_stream_clients: int = DEFAULT_MAX_STREAM_CLIENTS
+    stream_token: bool = False
+
+
+@dataclass(frozen=True)
+class StreamConfig:
+    """``[stream]``: the array's placement in the room frame (metres, degrees) and stream limits."""
+
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    yaw_deg: float = 0.0
+    tag_z_sigma_m: float = DEFAULT_TAG_Z_SIGMA_M
+    send_timeout_s: float = DEFAULT_SEND_TIMEOUT_S
 
 
 @dataclass(frozen=True)
@@ -100,6 +127,7 @@ class DaemonConfig:
     assembly_timeout_s: float = DEFAULT_ASSEMBLY_TIMEOUT_S
     calibration_file: str | None = None
     path: str | None = None
+    stream: StreamConfig = field(default_factory=StreamConfig)
 
     @property
     def token_required(self) -> bool:
@@ -123,6 +151,8 @@ class DaemonConfig:
             "assembly": {"timeout_s": self.assembly_timeout_s},
             "mac": {"join": self.mac.join, **dict(self.mac.options)},
             "calibration": {"file": self.calibration_file},
+            "stream": {"origin": list(self.stream.origin), "yaw_deg": self.stream.yaw_deg,
+                       "tag_z_sigma_m": self.stream.tag_z_sigma_m, "send_timeout_s": self.stream.send_timeout_s},
         }
 
 
@@ -148,6 +178,12 @@ def _float(value: Any, path: str | None, key: str, lo: float, hi: float) -> floa
     if not lo <= value <= hi:
         raise ConfigError(path, key, f"must be between {lo:g} and {hi:g}, got {value:g}")
     return float(value)
+
+
+def _bool(value: Any, path: str | None, key: str) -> bool:
+    if not isinstance(value, bool):
+        raise ConfigError(path, key, f"expected true or false, got {value!r}")
+    return value
 
 
 def _choice(value: Any, path: str | None, key: str, choices: tuple[str, ...]) -> str:
@@ -181,7 +217,7 @@ def config_from_mapping(doc: Mapping[str, Any], path: str | None = None,
                         env: Mapping[str, str] | None = None) -> DaemonConfig:
     """Validate a parsed TOML document; ``env`` (default ``os.environ``) supplies overrides."""
     env = os.environ if env is None else env
-    known = {"array", "room", "noise", "receivers", "gateway", "server", "assembly", "mac", "calibration"}
+    known = {"array", "room", "noise", "receivers", "gateway", "server", "assembly", "mac", "calibration", "stream"}
     for k in doc:
         if k not in known:
             raise ConfigError(path, k, f"unknown table (allowed: {', '.join(sorted(known))})")
@@ -207,7 +243,8 @@ def config_from_mapping(doc: Mapping[str, Any], path: str | None = None,
             raise ConfigError(path, "gateway.port", f"same device as receivers[{seen[gateway.port]}]")
 
     srv = table(doc, "server", path)
-    reject_unknown(srv, {"host", "port", "state_dir", "api_token", "dispatch", "pool_workers"}, "server", path)
+    reject_unknown(srv, {"host", "port", "state_dir", "api_token", "dispatch", "pool_workers", "max_stream_clients",
+                         "stream_token"}, "server", path)
     d = ServerConfig()
     token = _str(srv.get("api_token", d.api_token), path, "server.api_token", empty=True)
     if env.get(TOKEN_ENV):
@@ -220,7 +257,13 @@ def config_from_mapping(doc: Mapping[str, Any], path: str | None = None,
         dispatch=_choice(srv.get("dispatch", d.dispatch), path, "server.dispatch", ("inline", "pool")),
         pool_workers=_int(srv.get("pool_workers", d.pool_workers), path, "server.pool_workers", 1,
                           MAX_POOL_WORKERS),
+        max_stream_clients=_int(srv.get("max_stream_clients", d.max_stream_clients), path,
+                                "server.max_stream_clients", 1, MAX_STREAM_CLIENTS),
+        stream_token=_bool(srv.get("stream_token", d.stream_token), path, "server.stream_token"),
     )
+    if server.stream_token and not server.api_token:
+        raise ConfigError(path, "server.stream_token",
+                          f"needs a token to check: set {TOKEN_ENV} or server.api_token, or stream_token = false")
 
     asm = table(doc, "assembly", path)
     reject_unknown(asm, {"timeout_s"}, "assembly", path)
@@ -239,7 +282,21 @@ def config_from_mapping(doc: Mapping[str, Any], path: str | None = None,
     if cal_file is not None and path is not None and not os.path.isabs(cal_file):
         cal_file = os.path.join(os.path.dirname(os.path.abspath(path)), cal_file)
 
-    return DaemonConfig(setup, receivers, gateway, server, MacSettings(join, options), timeout, cal_file, path)
+    st = table(doc, "stream", path)
+    reject_unknown(st, {"origin", "yaw_deg", "tag_z_sigma_m", "send_timeout_s"}, "stream", path)
+    ds = StreamConfig()
+    origin = st.get("origin", list(ds.origin))
+    if not isinstance(origin, list) or len(origin) != 3:
+        raise ConfigError(path, "stream.origin", f"expected [x, y, z] in metres, got {origin!r}")
+    stream = StreamConfig(
+        origin=tuple(_float(v, path, f"stream.origin[{i}]", -1e4, 1e4) for i, v in enumerate(origin)),  # type: ignore[arg-type]
+        yaw_deg=_float(st.get("yaw_deg", ds.yaw_deg), path, "stream.yaw_deg", -360.0, 360.0),
+        tag_z_sigma_m=_float(st.get("tag_z_sigma_m", ds.tag_z_sigma_m), path, "stream.tag_z_sigma_m", 0.0, 10.0),
+        send_timeout_s=_float(st.get("send_timeout_s", ds.send_timeout_s), path, "stream.send_timeout_s", 0.05, 600.0),
+    )
+
+    return DaemonConfig(setup, receivers, gateway, server, MacSettings(join, options), timeout, cal_file, path,
+                        stream)
 
 
 def load_config(path: str = DEFAULT_CONFIG_PATH, env: Mapping[str, str] | None = None) -> DaemonConfig:

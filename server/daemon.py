@@ -28,6 +28,7 @@ import numpy as np
 
 from xrloc_core import calibration
 from xrloc_core.filter import TagFilter
+from xrloc_core.frames import Placement, frame_maps
 from xrloc_core.measurement import Measurement
 from xrloc_core.model import expected_phase, expected_toa
 from xrloc_core.wire import dw1000
@@ -45,7 +46,7 @@ from .ports import PortSupervisor
 from .services import Services
 from .status import StatusService
 from .store import Store
-from .stream import StreamHub, StreamService, plain_message
+from .stream import WATCH_PERIOD_S, StreamHub, StreamService, StreamSettings, plain_message
 from .tags import StoreFirstGateway, TagService
 from .tasks import LoopErrors, TaskSet, every
 from .web import WebServer
@@ -87,7 +88,8 @@ class Daemon:
         self._seed = seed
         cfg = config
         self.metrics = Metrics()
-        self.hub = StreamHub()
+        self.hub = StreamHub(lambda perf_ns=None: self.pipeline.server_time_us(perf_ns),
+                             tag_z_sigma_m=cfg.stream.tag_z_sigma_m)
         self.tasks = TaskSet("xrloc")
         self.lag = LoopLagMonitor(self.metrics)
         self.loop_errors = LoopErrors(self.metrics)
@@ -118,13 +120,21 @@ class Daemon:
                                      on_assignment=self.tags.assignment_changed, on_removed=self.tags.tag_removed,
                                      allow_join=self.tags.allow_join)
         self.tags.bind(self.pipeline, self.mac)
+        self.tags.on_event = self.hub.tag_event
+        self.hub.tag_name = self.tags.display_name
 
         # the services the API serves
         self.calibration = CalibrationService(cfg, self.pipeline, self.hub, self.tasks)
         self.status = StatusService(cfg, metrics=self.metrics, lag=self.lag, ports=self.ports,
                                     pipeline=self.pipeline, hub=self.hub, tags=self.tags, tasks=self.tasks,
                                     loop_errors=self.loop_errors, mac=self.mac, gateway=self.gateway)
-        self.stream = StreamService(self.hub, self.tasks, self.status.hello)
+        token = cfg.server.api_token if cfg.server.stream_token else ""
+        self.stream = StreamService(
+            self.hub, self.tasks, self.status.hello, tags=self.status.stream_tags,
+            settings=StreamSettings(send_timeout_s=cfg.stream.send_timeout_s,
+                                    max_clients=cfg.server.max_stream_clients, token=token,
+                                    tag_z_sigma_m=cfg.stream.tag_z_sigma_m),
+            frames=frame_maps(Placement(cfg.stream.origin, cfg.stream.yaw_deg)))
         self.web = WebServer(create_app(Services(tags=self.tags, calibration=self.calibration, status=self.status,
                                                  stream=self.stream, server=cfg.server)),
                              cfg.server.host, cfg.server.port)
@@ -133,6 +143,7 @@ class Daemon:
         self._running = False
         self._frozen = False
         self.every("status-stream", STATUS_PERIOD_S, self._publish_status)
+        self.every("stream-watch", WATCH_PERIOD_S, self.stream.watch)
 
     @property
     def url(self) -> str:

@@ -8,7 +8,8 @@ is still busy queues at most :data:`TAG_QUEUE_MAX` blinks and drops the oldest b
 
 Timing: ``read_ns`` is ``time.perf_counter_ns()`` when the bytes of a report were read; a blink's
 latency runs from the read of its last report to the WebSocket send. ``t_us`` on the stream is the
-server clock (Unix microseconds) of the blink's first report.
+blink's measurement time on the server clock (Unix microseconds): its receiver stamp mapped to the
+host clock by a :class:`~xrloc_core.clockmap.ClockMap` fed with every blink's first read time.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+from xrloc_core.clockmap import ClockMap
 from xrloc_core.geometry import Setup
 from xrloc_core.measurement import Fix, Measurement
 
@@ -118,6 +120,8 @@ class Pipeline:
         self._warn = LogOnce(log)
         # clock: perf_counter_ns for latencies, its offset to the Unix epoch for t_us
         self._epoch_offset_ns = time.time_ns() - time.perf_counter_ns()
+        self.clock = ClockMap()
+        """The module's time base (receiver stamps) -> the host's perf_counter clock."""
         m = metrics
         self.c_reports = [m.counter("xrloc_reports_total", receiver=str(i)) for i in range(setup.array.n)]
         self.c_bad_reports = m.counter("xrloc_reports_malformed_total")
@@ -204,7 +208,8 @@ class Pipeline:
         # the assembler ran on our perf_counter clock: arrival_s is the last report's read time
         self.c_blinks.inc()
         read_ns = self._read_ns or int(m.extra["arrival_s"] * 1e9)
-        first_us = self.server_time_us(int(m.extra["first_arrival_s"] * 1e9))
+        measured_s = self.clock.observe(m.t, m.extra["first_arrival_s"])
+        first_us = self.server_time_us(int(measured_s * 1e9))
         if self.observe is not None:
             try:
                 self.observe(m)
@@ -238,7 +243,7 @@ class Pipeline:
                 self._filter_failed(live, exc)
                 return
             self.s_filter.observe((time.perf_counter_ns() - t0) * 1e-9)
-            self._fixed(live, fix, t_us, read_ns)
+            self._fixed(live, fix, m, t_us, read_ns)
             return
         if self._pool is None:  # closed: nothing localizes any more
             return
@@ -262,9 +267,9 @@ class Pipeline:
             return live.filter.update(m), time.perf_counter_ns() - t0
 
         fut = self._pool.submit(run)
-        fut.add_done_callback(lambda f: loop.call_soon_threadsafe(self._pool_done, live, f, t_us, read_ns))
+        fut.add_done_callback(lambda f: loop.call_soon_threadsafe(self._pool_done, live, f, m, t_us, read_ns))
 
-    def _pool_done(self, live: TagLive, fut: Future, t_us: int, read_ns: int) -> None:
+    def _pool_done(self, live: TagLive, fut: Future, m: Measurement, t_us: int, read_ns: int) -> None:
         live.busy = False
         self._apply_bias(live)
         try:
@@ -273,7 +278,7 @@ class Pipeline:
             self._filter_failed(live, exc)
         else:
             self.s_filter.observe(dt_ns * 1e-9)
-            self._fixed(live, fix, t_us, read_ns)
+            self._fixed(live, fix, m, t_us, read_ns)
         if live.queue and self._pool is not None and self.tags.get(live.tag) is live:
             self._submit(live, *live.queue.popleft())
 
@@ -284,14 +289,15 @@ class Pipeline:
         self.c_filter_errors.inc()
         self._warn("filter", "tag %s: filter update failed: %s", live.tag, exc, exc_info=exc)
 
-    def _fixed(self, live: TagLive, fix: Fix | None, t_us: int, read_ns: int) -> None:
+    def _fixed(self, live: TagLive, fix: Fix | None, m: Measurement, t_us: int, read_ns: int) -> None:
         if fix is None or not (math.isfinite(fix.x) and math.isfinite(fix.y)):
             self.c_no_fix.inc()
             return
         live.fixes += 1
         live.last_fix = fix
         self.c_fixes.inc()
-        self.hub.publish("location", live.tag, location_message(fix, live.tag, t_us, read_ns))
+        self.hub.publish("location", live.tag, location_message(fix, live.tag, t_us, read_ns, receivers=m.n_toa,
+                                                                nlos=_nlos(m)))
         self.s_pipeline.observe((time.perf_counter_ns() - read_ns) * 1e-9)
 
     # -- management --------------------------------------------------------------------------------
@@ -346,7 +352,20 @@ class Pipeline:
                             "p_static": None if live.last_fix is None else round(float(live.last_fix.p_static), 3),
                             **live.filter_view()}
                      for name, live in self.tags.items()},
+            "clock_map": self.clock.status(),
         }
+
+
+def _nlos(m: Measurement) -> bool | None:
+    """Whether a receiver of the blink saw it out of line of sight (full diagnostic reports carry
+    the first-path power test); ``None`` when no receiver could tell (compact reports)."""
+    los = m.extra.get("los")
+    if not los:
+        return None
+    known = [v for v in los if v is not None]
+    if not known:
+        return None
+    return not all(known)
 
 
 def _us(v: float) -> float | None:

@@ -15,10 +15,16 @@ Methods raise the domain errors of :mod:`server.errors`; the API maps them to HT
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Coroutine, Protocol
+from typing import Any, Mapping, Protocol
 
 from .config import ServerConfig
-from .stream import Client
+from .stream import Connection
+
+TRANSPORT_EXTENSION = "xrloc.transport"
+"""ASGI scope extension the web server gives each WebSocket: ``{"abort": () -> None, "buffered":
+() -> int}`` (drop the connection now; bytes waiting in its send buffer). The stream's watchdog uses
+it to drop a client that stopped reading; without it a stalled client keeps its socket until TCP
+gives up."""
 
 
 class TagsApi(Protocol):
@@ -57,10 +63,8 @@ class StatusApi(Protocol):
 
 
 class StreamApi(Protocol):
-    def offers(self, feature: str) -> bool: ...
-    def hello_text(self, *, truth: bool) -> str: ...
-    async def serve(self, client: Client, sender: Coroutine[Any, Any, Any],
-                    receiver: Coroutine[Any, Any, Any]) -> None: ...
+    async def connect(self, conn: Connection, *, query: Mapping[str, str], subprotocols: list[str],
+                      authorization: str = "") -> None: ...
 
 
 @dataclass(frozen=True)

@@ -113,8 +113,13 @@ class StatusService:
             "version": __version__,
             "server_time_us": self.pipeline.server_time_us(),
             "array": self.array(),
-            "tags": [{"id": t["id"], "name": t["name"], "slot": t["slot"]} for t in self.tags.views()],
+            "tags": self.stream_tags(),
         }
+
+    def stream_tags(self) -> list[dict[str, Any]]:
+        """The tag descriptors of the stream (hello, subscriptions): id, name, slot, last state."""
+        return [{"id": t["id"], "name": t["name"], "slot": t["slot"],
+                 "state": None if t["live"] is None else t["live"]["state"]} for t in self.tags.views()]
 
     # -- /metrics ----------------------------------------------------------------------------------
 
@@ -139,6 +144,21 @@ class StatusService:
                 scrape.counter(f"xrloc_port_min_{k}_total", f"MIN decoder {k.replace('_', ' ')}, over all sessions",
                                v, lbl)
         scrape.gauge("xrloc_stream_clients", "WebSocket stream clients connected", len(self.hub))
+        st = self.hub.status()
+        scrape.counter("xrloc_stream_messages_sent_total", "Stream messages sent, over all clients", st["sent"])
+        scrape.counter("xrloc_stream_bytes_sent_total", "Stream bytes sent, over all clients", st["bytes"])
+        scrape.counter("xrloc_stream_skipped_total", "Fixes a slow client skipped (a newer one replaced them)",
+                       st["skipped_for_slow_clients"])
+        scrape.counter("xrloc_stream_rate_limited_total", "Fixes thinned by a client's max_rate_hz", st["rate_limited"])
+        scrape.counter("xrloc_stream_encodings_total", "Message encodings made (one per frame and encoding)",
+                       st["encodings"])
+        scrape.counter("xrloc_stream_send_timeouts_total", "Stream clients dropped for not reading", st["send_timeouts"])
+        for reason, n in st["refused"].items():
+            scrape.counter("xrloc_stream_refused_total", "Stream connections refused or closed, by reason", n,
+                           {"reason": reason})
+        for code, n in st["client_errors"].items():
+            scrape.counter("xrloc_stream_client_errors_total", "Error replies to client messages, by code", n,
+                           {"code": code})
         scrape.gauge("xrloc_tags_known", "Tags in the state store", self.tags.known)
         scrape.gauge("xrloc_tags_assigned", "Tags holding a MAC slot assignment", self.tags.assigned)
         scrape.gauge("xrloc_filters", "Per-tag filters running", len(self.pipeline.tags))

@@ -57,6 +57,9 @@ class TagService:
         self._tags: dict[str, TagRecord] = {}  # eui -> record, mirror of the store
         self._assign: dict[str, TagAssignment] = {}  # eui -> assignment, mirror of the store
         self._last_write: Future | None = None  # the newest store write queued by a MAC callback
+        self.on_event: Callable[[str, str, str | None], None] = lambda event, eui, name: None
+        """Told ``(event, tag, name)`` when a tag ``left`` (deleted, disabled or timed out of the MAC)
+        or was ``renamed``: the stream's tag events (the stream itself sees tags join and get lost)."""
 
     def bind(self, pipeline: Pipeline, mac: MacController | None) -> None:
         self.pipeline = pipeline
@@ -106,6 +109,16 @@ class TagService:
             return rec.enabled
         return self.join == "open"
 
+    def display_name(self, eui: str) -> str:
+        rec = self._tags.get(eui)
+        return "" if rec is None else rec.name
+
+    def _event(self, event: str, eui: str, name: str | None = None) -> None:
+        try:
+            self.on_event(event, eui, self.display_name(eui) if name is None else name)
+        except Exception as exc:  # a listener must never break the registry
+            log.error("tag event listener failed: %s", exc, exc_info=exc)
+
     def assignment_changed(self, a: TagAssignment) -> None:
         self._assign[a.eui] = a
         if a.eui not in self._tags:
@@ -115,11 +128,13 @@ class TagService:
             self._persist(self.store.save_assignment, a)
 
     def tag_removed(self, eui: str) -> None:
-        self._assign.pop(eui, None)
+        left = self._assign.pop(eui, None) is not None
         if self.pipeline is not None:
             self.pipeline.forget(eui)
         if self.store is not None:
             self._persist(self.store.clear_assignment, eui)
+        if left:
+            self._event("left", eui)
 
     def _persist(self, fn: Callable[..., Any], *args: Any) -> None:
         """Queue a store write from a MAC callback; the MAC's next downlink waits for it
@@ -209,6 +224,10 @@ class TagService:
         self._tags[eui] = await store.call(store.update_tag, eui, **changes)
         if not enabled and self.pipeline is not None:
             self.pipeline.forget(eui)
+        if "name" in changes and changes["name"] != rec.name:
+            self._event("renamed", eui)
+        if self.mac is None and rec.enabled and not enabled:
+            self._event("left", eui)
         return self.view(eui)
 
     async def delete_tag(self, eui: str) -> None:
@@ -218,10 +237,13 @@ class TagService:
         if self.mac is not None:
             self.mac.remove_tag(eui)  # a no-op for a tag the MAC does not know
         await store.call(store.delete_tag, eui)
+        name = self.display_name(eui)
         self._tags.pop(eui, None)
-        self._assign.pop(eui, None)
+        had_slot = self._assign.pop(eui, None) is not None
         if self.pipeline is not None:
             self.pipeline.forget(eui)
+        if had_slot or self.mac is None:
+            self._event("left", eui, name)
 
     def _store(self) -> Store:
         if self.store is None:

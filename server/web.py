@@ -3,6 +3,12 @@
 uvicorn's ``serve()`` would install its own SIGINT/SIGTERM handlers (the daemon owns the signals) and
 answers a bind failure with ``sys.exit()``; :class:`WebServer` binds first, so a port in use is an
 :class:`~xrloc_core.errors.XrlocError` saying what to do, and disables uvicorn's signal capture.
+
+WebSocket connections use :class:`StreamProtocol`, uvicorn's sans-I/O WebSocket protocol with small
+send buffers (so a slow stream client holds kilobytes of stale fixes, not megabytes) and an ASGI
+scope extension, :data:`~server.services.TRANSPORT_EXTENSION`, through which the stream can abort a
+client that stopped reading and see how much waits in its buffer. Per-message compression is off:
+it would compress every fix once per client, where the stream encodes it once for all.
 """
 
 from __future__ import annotations
@@ -15,8 +21,10 @@ import time
 from typing import Any, Iterator
 
 import uvicorn
+from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
 
 from .errors import XrlocError
+from .services import TRANSPORT_EXTENSION
 from .tasks import TaskSet
 
 WEB_STOP_TIMEOUT_S = 3.0
@@ -25,6 +33,34 @@ LISTEN_BACKLOG = 128
 """Pending connections: a few viewers and engine clients reconnecting at once after a restart."""
 STARTUP_TIMEOUT_S = 10.0
 """The web server binds in milliseconds; a port already in use fails fast rather than hanging."""
+WS_HIGH_WATER_BYTES = 16 * 1024
+"""A stream client's transport buffer before sends wait: about 50 fixes, a few ms of the full rate."""
+WS_SNDBUF_BYTES = 32 * 1024
+"""Kernel send buffer of a WebSocket (Linux doubles it): loopback and LAN clients drain it in
+microseconds; a stalled one holds this much stale data instead of megabytes of autotuned buffer."""
+WS_MAX_MESSAGE_BYTES = 64 * 1024
+"""Largest client message uvicorn takes (it closes with 1009 beyond); the stream itself refuses
+anything above 4 KiB with an error message, so this is a memory bound, not the protocol's limit."""
+
+
+class StreamProtocol(WebSocketsSansIOProtocol):
+    """uvicorn's WebSocket protocol with small buffers and the transport extension in the scope."""
+
+    def connection_made(self, transport: Any) -> None:
+        super().connection_made(transport)
+        transport.set_write_buffer_limits(high=WS_HIGH_WATER_BYTES)
+        sock = transport.get_extra_info("socket")
+        if sock is not None:
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, WS_SNDBUF_BYTES)
+
+    def handle_connect(self, event: Any) -> None:
+        super().handle_connect(event)
+        scope = getattr(self, "scope", None)  # absent when the handshake was refused
+        if scope is not None:
+            transport = self.transport
+            scope["extensions"][TRANSPORT_EXTENSION] = {
+                "abort": transport.abort, "buffered": transport.get_write_buffer_size}
 
 
 class _Server(uvicorn.Server):
@@ -48,7 +84,8 @@ class WebServer:
         """Bind, serve, and return once uvicorn accepts connections (:attr:`url` tells where)."""
         sock = listen(self.host, self.port)
         ucfg = uvicorn.Config(self.app, host=self.host, port=self.port, log_level="warning",
-                              lifespan="off", ws="websockets-sansio", access_log=False)
+                              lifespan="off", ws=StreamProtocol, ws_per_message_deflate=False,
+                              ws_max_size=WS_MAX_MESSAGE_BYTES, access_log=False)
         server = self._server = _Server(ucfg)
         task = self._task = tasks.spawn("web", server.serve(sockets=[sock]))
         t0 = time.monotonic()

@@ -5,6 +5,7 @@ the full system on the emulator, with the MAC, is exercised in test_daemon_e2e.p
 """
 
 import asyncio
+import time
 import json
 import signal
 import socket
@@ -26,7 +27,8 @@ SETUP = paper_setup()
 
 
 class Feeder:
-    """Blinks of static tags at ``rate_hz`` on the module time base, written to the ptys."""
+    """Blinks of static tags at ``rate_hz``, written to the ptys; the module time base runs with the
+    host's monotonic clock (as the receivers' crystal would, within ppm)."""
 
     def __init__(self, rx, tags: dict[int, tuple[float, float]], rate_hz: float = 100.0, seed: int = 0):
         self.rx = rx
@@ -37,10 +39,12 @@ class Feeder:
         self.skip: tuple[int, ...] = ()
 
     async def run(self):
+        t0 = time.perf_counter()
         while True:
+            t_s = time.perf_counter() - t0
             for addr, pos in self.tags.items():
                 toa, ph = simulate_blinks(SETUP, np.array([pos]), self.rng)
-                self.rx.write_blink(addr, self.k, self.k * self.period, toa[0], ph[0], self.skip)
+                self.rx.write_blink(addr, self.k, t_s, toa[0], ph[0], self.skip)
             self.k += 1
             await asyncio.sleep(self.period)
 
@@ -166,7 +170,7 @@ async def test_stream_hello_then_locations_with_latency(daemon, feeding):
     url = daemon.url.replace("http", "ws") + "v1/stream"
     async with websockets.connect(url) as ws:
         hello = json.loads(await ws.recv())
-        assert hello["type"] == "hello" and hello["protocol"] == 1 and not hello["truth"]
+        assert hello["type"] == "hello" and hello["protocol"] == "xrloc/1" and not hello["truth"]
         assert len(hello["array"]["antennas"]) == 6
         seen: dict[str, dict] = {}
         while len(seen) < 2 or any(m["state"] != "tracking" for m in seen.values()):
@@ -178,7 +182,7 @@ async def test_stream_hello_then_locations_with_latency(daemon, feeding):
     truth = {"addr-7": (1.2, 1.6), "addr-9": (2.1, 0.9)}
     for tag, m in seen.items():
         assert np.hypot(m["pos"][0] - truth[tag][0], m["pos"][1] - truth[tag][1]) < 0.05
-        assert m["latency_us"] >= 0 and m["t_us"] > 1.6e15 and len(m["cov"]) == 2
+        assert m["latency_us"] >= 0 and m["t_us"] > 1.6e15 and len(m["cov"]) == 3
     # truth is demo-only: asking for it on a real daemon is ignored, not an error
     async with websockets.connect(url + "?truth=1") as ws:
         assert json.loads(await ws.recv())["truth"] is False
