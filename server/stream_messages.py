@@ -80,7 +80,7 @@ def decode_client(data: str | bytes) -> Any:
         except orjson.JSONDecodeError as exc:
             raise ValueError(f"not valid JSON: {exc}") from None
     try:
-        return msgpack.unpackb(data, raw=False, strict_map_key=True, max_buffer_size=len(data))
+        return msgpack.unpackb(data, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types for bad input
         raise ValueError(f"not valid MessagePack: {exc}") from None
 

@@ -22,7 +22,7 @@ from collections import deque
 BUCKET_S = 1.0
 """Module time per minimum: 1000 blinks/s give a sharp floor, 1 Hz tags still one sample a bucket."""
 BUCKETS = 32
-"""Buckets in the fit: 32 s of history resolves a skew of 1 ppm to about 30 us over the window."""
+"""Buckets kept (the newest is open): 31 s of history resolves a skew of 1 ppm to about 30 us."""
 JUMP_BACK_S = 0.05
 """A sample this far below the fitted floor cannot be delay: the clocks stepped. (Skew over the
 window stays in the low milliseconds even at 100 ppm.)"""
@@ -61,7 +61,9 @@ class ClockMap:
         """The fitted offset (host minus module, seconds) at ``stamp_s``; ``None`` before any sample."""
         if self._fit is not None:
             t0, a, b = self._fit
-            return a + b * (stamp_s - t0)
+            off = a + b * (stamp_s - t0)
+            cur = self._minima[-1][2]  # the open bucket's floor so far, when it is lower
+            return cur if cur < off else off
         if self._minima:
             return min(m[2] for m in self._minima)
         return None
@@ -90,8 +92,9 @@ class ClockMap:
         return stamp_s + min(off, d)
 
     def _refit(self) -> None:
-        """Least squares line through the bucket minima (at least two buckets), skew clamped."""
-        pts = list(self._minima)
+        """Least squares line through the minima of the closed buckets (at least two: the newest
+        bucket has just begun and its minimum is one sample), skew clamped."""
+        pts = list(self._minima)[:-1]
         if len(pts) < 2:
             self._fit = None
             return

@@ -37,6 +37,8 @@ class Feeder:
         self.rng = np.random.default_rng(seed)
         self.k = 0
         self.skip: tuple[int, ...] = ()
+        self.stamps: dict[tuple[int, int], float] = {}
+        """(address, k) -> the earliest receiver stamp of that blink, module time (s)."""
 
     async def run(self):
         t0 = time.perf_counter()
@@ -44,6 +46,7 @@ class Feeder:
             t_s = time.perf_counter() - t0
             for addr, pos in self.tags.items():
                 toa, ph = simulate_blinks(SETUP, np.array([pos]), self.rng)
+                self.stamps[(addr, self.k)] = t_s + float(np.nanmin(toa[0]))
                 self.rx.write_blink(addr, self.k, t_s, toa[0], ph[0], self.skip)
             self.k += 1
             await asyncio.sleep(self.period)
