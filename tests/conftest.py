@@ -124,3 +124,81 @@ def daemon_config(receiver_paths, state_dir, *, token: str = "", extra: dict | N
     for k, v in (extra or {}).items():
         doc[k] = v
     return config_from_mapping(doc, None, env={})
+
+
+# -- a live `xrloc demo` for the client tests -------------------------------------------------------
+
+import json as _json  # noqa: E402
+import signal  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+import urllib.request  # noqa: E402
+
+DEMO_TAGS = 3
+DEMO_START_TIMEOUT_S = 120.0
+"""A cold numba cache compiles the filter kernels first; then the tags join over the emulated LoRa."""
+
+
+class LiveDemo:
+    """``xrloc demo`` in its own process on a free port: ``url`` (http), ``stream`` (ws), ``tags``."""
+
+    def __init__(self, folder) -> None:
+        self.folder = str(folder)
+        self.log_path = os.path.join(self.folder, "demo.log")
+        self._log = open(self.log_path, "w", encoding="utf-8")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "server.cli", "demo", "--port", "0", "--tags", str(DEMO_TAGS), "--rate", "50",
+             "--seed", "11", "--state-dir", os.path.join(self.folder, "state")],
+            stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True)
+        self.url = ""
+        self.tags: list[str] = []
+
+    def log(self) -> str:
+        with open(self.log_path, encoding="utf-8", errors="replace") as fh:
+            return fh.read()
+
+    def wait_ready(self) -> None:
+        t0 = time.monotonic()
+        while not self.url:
+            if self.proc.poll() is not None or time.monotonic() - t0 > DEMO_START_TIMEOUT_S:
+                raise RuntimeError(f"xrloc demo did not start:\n{self.log()[-3000:]}")
+            for line in self.log().splitlines():
+                if line.strip().startswith("viewer "):
+                    self.url = line.split()[-1]
+            time.sleep(0.1)
+        while True:
+            if self.proc.poll() is not None or time.monotonic() - t0 > DEMO_START_TIMEOUT_S:
+                raise RuntimeError(f"xrloc demo tags never tracked:\n{self.log()[-3000:]}")
+            with urllib.request.urlopen(self.url + "v1/tags", timeout=5) as r:
+                tags = _json.loads(r.read())
+            tracking = [t["id"] for t in tags if t["live"] and t["live"]["state"] == "tracking"]
+            if len(tracking) == DEMO_TAGS:
+                self.tags = sorted(tracking)
+                return
+            time.sleep(0.2)
+
+    @property
+    def stream(self) -> str:
+        return self.url.replace("http", "ws", 1) + "v1/stream"
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._log.close()
+
+
+@pytest.fixture(scope="session")
+def live_demo(tmp_path_factory):
+    """One ``xrloc demo`` process for the whole session (the client tests share it)."""
+    demo = LiveDemo(tmp_path_factory.mktemp("live-demo"))
+    try:
+        demo.wait_ready()
+        yield demo
+    finally:
+        demo.stop()

@@ -1,12 +1,12 @@
 // xrloc viewer: plain JavaScript and a canvas, no build step, no external resources.
 // Draws the room, the receiver array, each tag with its 95 % uncertainty ellipse and trail, and
-// (demo mode) the emulator's truth. Counters in the side panel double as a test hook.
-"use strict";
+// (demo mode) the emulator's truth. Counters in the side panel double as a test hook. The stream
+// comes through the browser client module (/client/xrloc.js), in the array frame.
+import { XrlocClient, defaultUrl } from "/client/xrloc.js";
 
 const TRAIL_S = 3.0;              // seconds of trail per tag: a few strides of a walking person
 const STALE_S = 2.0;              // a tag not heard for this long is drawn faded
 const CHI2_95_2D = 5.991;         // 95 % quantile of chi-square with 2 degrees of freedom
-const RECONNECT_MAX_MS = 5000;    // back-off cap when the daemon restarts
 const GRID_M = 0.5;
 const TRAIL_JUMP_M = 0.3;         // 30 cm between fixes 10-20 ms apart is no walk (15 m/s)
 
@@ -15,7 +15,7 @@ const state = {
   tags: new Map(),                 // id -> {fix, trail: [[t, x, y]], truth, color, lastSeen}
   counts: { messages: 0, fixes: 0, truth: 0, frames: 0, drawn: 0 },
   fixTimes: [], msgLatencyUs: null, server: null,
-  ws: null, retryMs: 250,
+  client: null,
 };
 
 const $ = (id) => document.getElementById(id);
@@ -44,26 +44,19 @@ function tagEntry(id) {
 // -- stream ---------------------------------------------------------------------------------------
 
 function streamUrl() {
-  const proto = location.protocol === "https:" ? "wss:" : "ws:";
   const params = new URLSearchParams(location.search);
   const truth = params.get("truth") === "0" ? "0" : "1";   // the server ignores truth outside demo mode
-  return `${proto}//${location.host}/v1/stream?truth=${truth}`;
+  return `${defaultUrl()}?truth=${truth}`;
 }
 
 function connect() {
-  const ws = new WebSocket(streamUrl());
-  state.ws = ws;
-  ws.onopen = () => { state.retryMs = 250; setConn("open"); };
-  ws.onclose = () => {
-    setConn("closed");
-    setTimeout(connect, state.retryMs);
-    state.retryMs = Math.min(state.retryMs * 2, RECONNECT_MAX_MS);
-  };
-  ws.onmessage = (ev) => {
-    let doc;
-    try { doc = JSON.parse(ev.data); } catch (e) { return; }
-    if (Array.isArray(doc)) doc.forEach(handle); else handle(doc);
-  };
+  const client = new XrlocClient(streamUrl(), { frame: "array" });
+  state.client = client;
+  window.xrloc = client;   // for the browser tests and the curious
+  client.addEventListener("open", () => setConn("open"));
+  client.addEventListener("close", () => setConn("closed"));
+  client.addEventListener("message", (e) => handle(e.detail));
+  client.connect();
 }
 
 function setConn(s) {
@@ -76,6 +69,7 @@ function handle(msg) {
   const now = performance.now() / 1000;
   switch (msg.type) {
     case "hello":
+      setConn("open");
       state.array = msg.array;
       state.room = msg.array.room;
       state.version = msg.version;

@@ -1,69 +1,123 @@
-"""The example Python client against the real daemon: hello first, locations after, reconnects."""
+"""The Python client package (clients/python, import xrloc_client) against a live `xrloc demo`, and
+against a daemon that restarts."""
 
 import asyncio
 import dataclasses
-import importlib.util
-import pathlib
 
 import pytest
 
 from server.daemon import Daemon
 from tests.conftest import daemon_config
 from tests.integration.test_daemon_api import Feeder
-
-CLIENT = pathlib.Path(__file__).resolve().parents[2] / "clients" / "python" / "xrloc_client.py"
-
-
-def load_client():
-    spec = importlib.util.spec_from_file_location("xrloc_client", CLIENT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from xrloc_client import Client, ClockSync, Fix, StreamError, decode_frame
 
 
 def test_frames_are_flattened_and_untyped_items_dropped():
-    c = load_client()
-    assert c.messages('{"type": "hello", "protocol": 1}') == [{"type": "hello", "protocol": 1}]
-    assert [m["seq"] for m in c.messages('[{"type": "location", "seq": 1}, 3, {"seq": 2}, '
-                                         '{"type": "location", "seq": 4}]')] == [1, 4]
+    assert decode_frame('{"type": "hello", "protocol": "xrloc/1"}') == [{"type": "hello", "protocol": "xrloc/1"}]
+    assert [m["seq"] for m in decode_frame('[{"type": "location", "seq": 1}, 3, {"seq": 2}, '
+                                           '{"type": "location", "seq": 4}]')] == [1, 4]
 
 
-async def test_client_reads_hello_then_locations_and_survives_a_restart(pty_receivers, tmp_path):
-    c = load_client()
+def test_clock_sync_takes_the_lowest_round_trip():
+    s = ClockSync(window=4)
+    # true offset 1000 us; asymmetric paths bias each sample by at most half its round trip
+    s.add(0.0, 1000.0 + 300.0, 1000.0 + 310.0, 400.0)    # rtt 390, biased
+    s.add(10.0, 1000.0 + 15.0, 1000.0 + 16.0, 22.0)      # rtt 11
+    assert s.rtt_us == pytest.approx(11.0) and abs(s.offset_us - 1000.0) <= s.rtt_us / 2
+    for k in range(4):  # the good sample ages out of the window
+        s.add(100.0 + k, 1000.0 + 200.0 + k, 1000.0 + 201.0 + k, 500.0 + k)
+    assert s.rtt_us == pytest.approx(399.0)
+
+
+def test_prediction_is_capped_at_100_ms():
+    f = Fix("t", 1, 1, 1_000_000, (1.0, 2.0, 0.0), (1.0, -1.0, 0.0), ((0.0,) * 3,) * 3, "tracking",
+            None, 6, None, 100, 1_000_200, 0.0)
+    assert f.predict(1_050_000) == pytest.approx((1.05, 1.95, 0.0))
+    assert f.predict(5_000_000) == pytest.approx((1.1, 1.9, 0.0))
+    assert f.predict(0) == pytest.approx((0.9, 2.1, 0.0))
+
+
+async def test_typed_fixes_in_the_unity_frame_with_clock_sync_and_prediction(live_demo):
+    a, b, _ = live_demo.tags
+    async with Client(live_demo.stream, frame="unity", tags=[a, b]) as c:
+        assert c.hello["protocol"] == "xrloc/1" and c.hello["frame"]["name"] == "unity"
+        tag_z = c.hello["array"]["room"]["tag_z"]
+        fixes = []
+        async for fix in c.locations():
+            fixes.append(fix)
+            if len(fixes) >= 40 and c.sync.count >= 3:
+                break
+        assert {f.tag for f in fixes} == {a, b}
+        f = fixes[-1]
+        assert f.pos[1] == pytest.approx(tag_z) and len(f.cov) == 3 and f.cov[1][1] > 0
+        assert f.state == "tracking" and f.receivers == 6 and f.t_us < f.sent_us and f.frame > 0
+        # client and server read the same clock here: the estimate must be within its own bound
+        assert abs(c.clock_offset_us) <= c.clock_rtt_us / 2 + 500, (c.clock_offset_us, c.clock_rtt_us)
+        assert abs(c.server_time_us() - f.sent_us) < 1_000_000
+        p = c.predict(f.tag, f.t_us + 50_000)
+        assert p == pytest.approx(tuple(f.pos[i] + 0.05 * f.vel[i] for i in range(3)))
+        # a subscribe changes the frame for what follows (and for a reconnect's query)
+        rep = await c.subscribe(frame="unreal")
+        assert rep["frame"] == "unreal" and c.stream_url().count("frame=unreal") == 1
+        async for fix in c.locations():
+            if fix.pos[2] == pytest.approx(100 * tag_z) and abs(fix.pos[0]) > 10:  # centimetres, z up
+                break
+        with pytest.raises(StreamError, match="unknown_frame"):
+            await c.subscribe(frame="blender")
+
+
+async def test_msgpack_client_gets_the_same_fixes(live_demo):
+    async with Client(live_demo.stream, encoding="msgpack", max_rate_hz=20) as c:
+        assert c.hello["encoding"] == "msgpack"
+        seen = set()
+        async for fix in c.locations():
+            seen.add(fix.tag)
+            if seen == set(live_demo.tags):
+                break
+        assert c.clock_offset_us is not None or (await c.ping())["type"] == "pong"
+
+
+async def test_a_refused_subscription_raises_at_connect(live_demo):
+    with pytest.raises(StreamError, match="unknown_frame"):
+        async with Client(live_demo.stream, frame="blender", reconnect=False):
+            pass
+
+
+async def test_client_survives_a_daemon_restart(pty_receivers, tmp_path):
     cfg = daemon_config(pty_receivers.paths, tmp_path / "state")
     d = Daemon(cfg, seed=1)
     await d.start()
     feeder = d.tasks.spawn("test-feeder", Feeder(pty_receivers, {7: (1.2, 1.6)}).run())
-    base = d.url.rstrip("/")
-    url = base.replace("http://", "ws://") + "/v1/stream"
-    got: list[dict] = []
+    url = d.url.replace("http://", "ws://") + "v1/stream"
     restarted = None
     try:
-        async def consume():
-            async for m in c.stream(url, types=["location"]):
-                got.append(m)
-                if sum(x["type"] == "hello" for x in got) == 2 and got[-1]["type"] == "location":
-                    return
+        async with Client(url) as c:
+            hellos = []
 
-        task = asyncio.ensure_future(consume())
-        for _ in range(400):
-            if sum(m["type"] == "location" for m in got) >= 20:
-                break
-            await asyncio.sleep(0.05)
-        assert got[0]["type"] == "hello"
-        assert {m["tag"] for m in got if m["type"] == "location"} == {"addr-7"}
-        loc = next(m for m in got if m["type"] == "location")
-        assert set(loc) >= {"tag", "seq", "t_us", "pos", "cov", "state", "latency_us"}
-        port = int(base.rsplit(":", 1)[1])
-        feeder.cancel()
-        await d.stop()
-        # the same port again: the client's back-off finds the new daemon by itself
-        cfg2 = dataclasses.replace(cfg, server=dataclasses.replace(cfg.server, port=port))
-        restarted = Daemon(cfg2, seed=1)
-        await restarted.start()
-        feeder = restarted.tasks.spawn("test-feeder", Feeder(pty_receivers, {7: (1.2, 1.6)}).run())
-        await asyncio.wait_for(task, 20.0)
-        assert sum(m["type"] == "hello" for m in got) == 2
+            async def watch():
+                async for m in c.messages():
+                    if m["type"] == "hello":
+                        hellos.append(m)
+
+            watcher = asyncio.ensure_future(watch())
+            async for fix in c.locations():
+                if fix.seq > 20:
+                    break
+            assert fix.tag == "addr-7"
+            port = d.port
+            feeder.cancel()
+            await d.stop()
+            # the same port again: the client's back-off finds the new daemon by itself
+            cfg2 = dataclasses.replace(cfg, server=dataclasses.replace(cfg.server, port=port))
+            restarted = Daemon(cfg2, seed=1)
+            await restarted.start()
+            feeder = restarted.tasks.spawn("test-feeder", Feeder(pty_receivers, {7: (1.2, 1.6)}).run())
+            async def next_fix():
+                async for f in c.locations():
+                    return f
+            f2 = await asyncio.wait_for(next_fix(), 20.0)
+            assert f2.tag == "addr-7" and c.connections == 2 and len(hellos) == 1
+            watcher.cancel()
     finally:
         feeder.cancel()
         for x in (d, restarted):

@@ -380,8 +380,9 @@ async def test_a_method_the_path_does_not_have_is_a_405_naming_the_allowed_ones(
     assert r.status_code == 405 and r.json()["error"] == "method_not_allowed" and r.json()["message"]
     assert "GET" in r.headers["allow"]  # Starlette names the first route's methods only
     assert "/v1/tags" in spec["paths"]
-    # docs/api.md says /docs needs the CDN: true as long as the page points there
-    assert "cdn.jsdelivr.net" in docs
+    # /docs loads Swagger UI from the daemon itself, never from a CDN (the browser test renders it offline)
+    assert "/docs-assets/swagger-ui-bundle.js" in docs and "http" not in docs.split("<script", 1)[1].split(">")[0]
+    assert "cdn." not in docs
 
 
 # -- deployment files agree ------------------------------------------------------------------------
