@@ -12,7 +12,7 @@ APT    := $(shell [ "$$(id -u)" = 0 ] || echo sudo) apt-get
 
 venv: $(STAMP)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml clients/python/pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || \
 	  { echo "xrloc needs Python 3.11 or newer (found $$($(PYTHON) --version))"; exit 1; }
 	@$(PYTHON) -m venv $(VENV) 2>/dev/null || { \
@@ -20,6 +20,7 @@ $(STAMP): pyproject.toml
 	  $(APT) update -qq && $(APT) install -y -qq python3-venv && $(PYTHON) -m venv $(VENV); }
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[test]'
+	$(BIN)/python -m pip install -q -e clients/python   # the stream client the tests and benches use
 	@touch $@
 
 demo: $(STAMP)
@@ -29,6 +30,7 @@ test: $(STAMP)
 	@command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1 || { \
 	  echo "headless Chromium missing (viewer tests): installing Debian's chromium"; \
 	  $(APT) update -qq && $(APT) install -y -qq chromium; }
+	@$(MAKE) -s -C clients/unity mono   # Mono for the C# client's test (run by the suite)
 	$(BIN)/python -m pytest -q
 
 clean:
