@@ -30,6 +30,8 @@ ENCODINGS = ("json", "msgpack")
 
 # msgpack.Packer is not thread-safe; every encoding happens on the event loop
 _PACKER = msgpack.Packer(use_single_float=True, use_bin_type=True)
+_REPLY_PACKER = msgpack.Packer(use_bin_type=True)
+"""Replies keep float64: a pong echoes the client's clock, microseconds since 1970 as a float."""
 _K_LATENCY = _PACKER.pack("latency_us")
 _K_SENT = _PACKER.pack("sent_us")
 
@@ -69,7 +71,7 @@ def reply(doc: dict[str, Any], encoding: str) -> str | bytes:
     """A direct reply (hello, pong, subscribed, error) ready for the wire: no per-send fields."""
     if encoding == "json":
         return orjson.dumps(doc).decode()
-    return _PACKER.pack(doc)
+    return _REPLY_PACKER.pack(doc)
 
 
 def decode_client(data: str | bytes) -> Any:
@@ -141,8 +143,13 @@ def _dec(fmap: FrameMap, base: int) -> int:
     return base - int(round(math.log10(fmap.frame.scale)))
 
 
+_log10 = math.log10
+_floor = math.floor
+
+
 def _sig(v: float) -> float:
-    return float(f"{v:.4g}")
+    # four significant digits: covariances need no more, and short numbers keep frames small
+    return round(v, 3 - _floor(_log10(-v if v < 0 else v))) if v else 0.0
 
 
 class FixMessage(Message):

@@ -126,12 +126,20 @@ class FrameMap:
         return (a0 * x + a1 * y + a2 * z, a3 * x + a4 * y + a5 * z, a6 * x + a7 * y + a8 * z)
 
     def covariance(self, c: Mat3) -> Mat3:
-        """``A C A^T`` for a symmetric 3 x 3 ``C`` (units squared)."""
-        A = self.A
-        ac = [[A[i][0] * c[0][j] + A[i][1] * c[1][j] + A[i][2] * c[2][j] for j in range(3)] for i in range(3)]
-        out = [[ac[i][0] * A[j][0] + ac[i][1] * A[j][1] + ac[i][2] * A[j][2] for j in range(3)] for i in range(3)]
-        return ((out[0][0], out[0][1], out[0][2]), (out[0][1], out[1][1], out[1][2]),
-                (out[0][2], out[1][2], out[2][2]))
+        """``A C A^T`` for a symmetric 3 x 3 ``C`` (units squared). Unrolled: this runs per fix."""
+        (a0, a1, a2), (a3, a4, a5), (a6, a7, a8) = self.A
+        (c00, c01, c02), (_, c11, c12), (_, _, c22) = c
+        # rows of A C (C symmetric)
+        r00, r01, r02 = a0 * c00 + a1 * c01 + a2 * c02, a0 * c01 + a1 * c11 + a2 * c12, a0 * c02 + a1 * c12 + a2 * c22
+        r10, r11, r12 = a3 * c00 + a4 * c01 + a5 * c02, a3 * c01 + a4 * c11 + a5 * c12, a3 * c02 + a4 * c12 + a5 * c22
+        r20, r21, r22 = a6 * c00 + a7 * c01 + a8 * c02, a6 * c01 + a7 * c11 + a8 * c12, a6 * c02 + a7 * c12 + a8 * c22
+        o00 = r00 * a0 + r01 * a1 + r02 * a2
+        o01 = r00 * a3 + r01 * a4 + r02 * a5
+        o02 = r00 * a6 + r01 * a7 + r02 * a8
+        o11 = r10 * a3 + r11 * a4 + r12 * a5
+        o12 = r10 * a6 + r11 * a7 + r12 * a8
+        o22 = r20 * a6 + r21 * a7 + r22 * a8
+        return ((o00, o01, o02), (o01, o11, o12), (o02, o12, o22))
 
     def describe(self) -> dict:
         """The frame as the stream's hello shows it: axes, units, and the full map from the array frame."""

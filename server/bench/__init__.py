@@ -1,4 +1,4 @@
-"""``xrloc bench core|wire|e2e|mac``: speed measurements that print figures (never assertions).
+"""``xrloc bench core|wire|e2e|mac|stream``: speed measurements that print figures (never assertions).
 
 Each benchmark is a module of this package with ``configure(parser)`` and ``run(args) -> int``;
 one that is not part of this build is left out of the choices. ``configure`` imports every bench
@@ -20,6 +20,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "wire": ("server.bench.wire", "MIN and report decoding, blink assembly throughput"),
     "e2e": ("server.bench.e2e", "end to end on the emulator: blink to WebSocket latency"),
     "mac": ("server.bench.mac", "MAC simulation: blink success and onboarding, with and without the MAC"),
+    "stream": ("server.bench.stream", "the stream: encode + send cost, 16-client fan-out, slow clients, clock sync"),
 }
 
 
