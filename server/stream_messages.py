@@ -188,8 +188,8 @@ class FixMessage(Message):
                                         _sig(c[1][2]), _sig(c[2][2]))
         doc: dict[str, Any] = {
             "type": "location", "tag": self.tag, "seq": self.seq, "frame": self.frame, "t_us": self.t_us,
-            "pos": [round(p[0], dp), round(p[1], dp), round(p[2], dp)],
-            "vel": [round(v[0], dv), round(v[1], dv), round(v[2], dv)],
+            "pos": [round(p[0], dp) + 0.0, round(p[1], dp) + 0.0, round(p[2], dp) + 0.0],  # no -0.0
+            "vel": [round(v[0], dv) + 0.0, round(v[1], dv) + 0.0, round(v[2], dv) + 0.0],
             "cov": [[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]],
             "state": self.state,
         }
