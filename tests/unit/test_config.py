@@ -52,6 +52,14 @@ def test_config_is_frozen(tmp_path):
     ("[gateway]\nbaudrate = 9600\n", "gateway.port"),
     ('[gateway]\nport = "/dev/ttyRX2"\n', "gateway.port"),
     ("[wat]\nx = 1\n", "wat"),
+    ("[server]\nmax_stream_clients = 0\n", "server.max_stream_clients"),
+    ('[server]\nstream_token = "yes"\n', "server.stream_token"),
+    ("[server]\nstream_token = true\n", "server.stream_token"),  # no token to check
+    ("[stream]\norigin = [1.0, 2.0]\n", "stream.origin"),
+    ("[stream]\norigin = [1.0, 2.0, nan]\n", "stream.origin[2]"),
+    ("[stream]\nyaw_deg = 720.0\n", "stream.yaw_deg"),
+    ("[stream]\nsend_timeout_s = 0.0\n", "stream.send_timeout_s"),
+    ("[stream]\nframe = \"unity\"\n", "stream.frame"),
 ])
 def test_bad_values_name_the_key(tmp_path, extra, key):
     path = write(tmp_path, RECEIVERS + extra)
@@ -129,3 +137,12 @@ def test_shipped_example_config_is_valid():
     cfg = load_config(os.path.join(here, "..", "..", "deploy", "xrloc.toml"), env={})
     assert len(cfg.receivers) == 6 and cfg.gateway is not None
     assert cfg.server.state_dir == "/var/lib/xrloc"
+
+
+def test_stream_placement_and_token(tmp_path):
+    path = write(tmp_path, RECEIVERS + '[server]\napi_token = "t"\nstream_token = true\nmax_stream_clients = 8\n'
+                 "[stream]\norigin = [1.0, 2.0, 0.5]\nyaw_deg = -90.0\ntag_z_sigma_m = 0.05\n")
+    cfg = load_config(path, env={})
+    assert cfg.stream.origin == (1.0, 2.0, 0.5) and cfg.stream.yaw_deg == -90.0 and cfg.stream.tag_z_sigma_m == 0.05
+    assert cfg.server.stream_token and cfg.server.max_stream_clients == 8
+    assert cfg.redacted()["stream"]["origin"] == [1.0, 2.0, 0.5] and cfg.redacted()["server"]["api_token"] == "***"
