@@ -35,6 +35,8 @@ def pytest_collection_modifyitems(items):
         fn = getattr(item, "obj", None)
         if fn is not None and inspect.iscoroutinefunction(fn) and "no_leaked_tasks" not in item.fixturenames:
             item.fixturenames.insert(0, "no_leaked_tasks")
+    # the tests of the live `xrloc demo` run last, so that its process loads no other test's machine
+    items.sort(key=lambda item: "live_demo" in getattr(item, "fixturenames", ()))
 
 
 # -- pseudo-terminal receivers ---------------------------------------------------------------------

@@ -193,13 +193,14 @@ def _client_process(url: str, n_clients: int, seconds: float, conn: Any) -> None
         await asyncio.gather(*(one(o) for o in outs))
         return outs
 
+    from xrloc_client import decode_frame
+
     parsed = []
     for out in asyncio.run(main()):
         rows = []
         for now, text in out:
-            doc = json.loads(text)
-            for m in doc if isinstance(doc, list) else [doc]:
-                if m.get("type") == "location":
+            for m in decode_frame(text):
+                if m["type"] == "location":
                     rows.append((now, m["tag"], m["seq"], m["latency_us"], m["t_us"]))
         parsed.append(rows)
     conn.send(parsed)

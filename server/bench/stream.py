@@ -6,7 +6,9 @@ encoding it once per client (the stdlib ``json`` and orjson).
 
 Part 2 (live): a stream server in its own process (the daemon's :class:`~server.stream.StreamService`
 and WebSocket stack behind uvicorn, fed ``--rate`` synthetic fixes per second over ``--tags`` tags,
-no filters, so its CPU is the stream's) and ``xrloc_client`` clients in two other processes. Phases:
+no filters, so its CPU is the stream's) and clients in two other processes: one ``xrloc_client``
+client (clock sync) and the slow readers in one, the other fast clients in the other, as plain
+sockets that only timestamp what they receive and parse it after the run. Phases:
 one client; ``--clients`` clients of which ``--slow`` read slowly (JSON, then MessagePack); the same
 with every client encoding for itself (the baseline). Per phase: the server's CPU per 1000 fixes,
 the fast clients' latency from publish to receive (one monotonic clock shared by the processes),
@@ -189,12 +191,10 @@ def _server_process(tags: int, rate: float, epoch_off_ns: int, conn: Any) -> Non
 
 def _client_process(url: str, n_fast: int, n_slow: int, encoding: str, seconds: float, epoch_off_ns: int,
                     conn: Any) -> None:
-    """``n_fast`` + ``n_slow`` clients; sends back per client what it measured. The first fast one is
-    an ``xrloc_client.Client`` (clock sync, typed fixes); the other fast ones only record each
-    frame and its receive time and parse after the run, so that client-side parsing (16 clients
-    x 1000 fixes/s on two cores) does not slow the server it measures."""
+    """``n_fast`` ``xrloc_client`` clients (clock sync, typed fixes) and ``n_slow`` slow readers;
+    sends back per client what it measured."""
     import websockets
-    from xrloc_client import Client, decode_frame
+    from xrloc_client import Client
 
     sub = ["xrloc.msgpack"] if encoding == "msgpack" else None
 
@@ -223,22 +223,6 @@ def _client_process(url: str, n_fast: int, n_slow: int, encoding: str, seconds: 
                     break
         out.update(kind="fast", latency=lat, offset=off)
 
-    async def recorder(out: dict) -> None:
-        frames = []
-        async with websockets.connect(url, subprotocols=sub, max_size=None, compression=None) as ws:
-            end = time.monotonic() + seconds
-            while time.monotonic() < end:
-                try:
-                    frames.append((await asyncio.wait_for(ws.recv(), 0.5), time.perf_counter_ns()))
-                except asyncio.TimeoutError:
-                    continue
-        lat = []
-        for frame, ns in frames:
-            for m in decode_frame(frame):
-                if m["type"] == "location":
-                    lat.append((ns, (ns + epoch_off_ns) / 1000.0 - m["t_us"]))
-        out.update(kind="fast", latency=lat, offset=[])
-
     async def slow(out: dict) -> None:
         got = 0
         async with websockets.connect(url, subprotocols=sub, max_size=None, compression=None) as ws:
@@ -251,12 +235,66 @@ def _client_process(url: str, n_fast: int, n_slow: int, encoding: str, seconds: 
 
     async def main() -> list[dict]:
         outs: list[dict] = [{} for _ in range(n_fast + n_slow)]
-        jobs = [(synced if i == 0 else recorder)(outs[i]) for i in range(n_fast)]
+        jobs = [synced(outs[i]) for i in range(n_fast)]
         jobs += [slow(outs[n_fast + i]) for i in range(n_slow)]
         await asyncio.gather(*jobs)
         return outs
 
     conn.send(asyncio.run(main()))
+    conn.close()
+
+
+def _recorder_process(port: int, n: int, encoding: str, seconds: float, epoch_off_ns: int, conn: Any) -> None:
+    """``n`` fast clients on plain sockets: during the run each only timestamps what ``recv`` returns;
+    the WebSocket frames are parsed after it (websockets' sans-I/O protocol). So 14 clients x 1000
+    fixes/s cost the machine a few percent of a core, not the server's two cores' worth of Python
+    client code, and the latencies are the server's, not a saturated client's."""
+    import selectors
+    import socket
+
+    from websockets.client import ClientProtocol
+    from websockets.frames import Frame
+    from websockets.uri import parse_uri
+    from xrloc_client import decode_frame
+
+    uri = parse_uri(f"ws://127.0.0.1:{port}/v1/stream")
+    sel = selectors.DefaultSelector()
+    clients = []
+    for _ in range(n):
+        proto = ClientProtocol(uri, subprotocols=["xrloc.msgpack"] if encoding == "msgpack" else None,
+                               max_size=None)
+        sock = socket.create_connection(("127.0.0.1", port))
+        req = proto.connect()
+        proto.send_request(req)
+        sock.sendall(b"".join(proto.data_to_send()))
+        chunks: list[tuple[int, bytes]] = []
+        clients.append((sock, proto, chunks))
+        sock.setblocking(False)
+        sel.register(sock, selectors.EVENT_READ, chunks)
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        for key, _ in sel.select(0.2):
+            try:
+                data = key.fileobj.recv(1 << 20)
+            except BlockingIOError:
+                continue
+            if data:
+                key.data.append((time.perf_counter_ns(), data))
+    out = []
+    for sock, proto, chunks in clients:
+        sel.unregister(sock)
+        sock.close()
+        lat = []
+        for ns, data in chunks:
+            proto.receive_data(data)
+            for ev in proto.events_received():
+                if isinstance(ev, Frame) and ev.opcode.name in ("TEXT", "BINARY"):
+                    payload = ev.data.decode() if ev.opcode.name == "TEXT" else bytes(ev.data)
+                    for m in decode_frame(payload):
+                        if m["type"] == "location":
+                            lat.append((ns, (ns + epoch_off_ns) / 1000.0 - m["t_us"]))
+        out.append({"kind": "fast", "latency": lat, "offset": []})
+    conn.send(out)
     conn.close()
 
 
@@ -288,15 +326,14 @@ async def _phase(ctx: Any, port: int, pid: int, args: argparse.Namespace, *, cli
     async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=5.0) as http:
         await http.post(f"/share/{int(share)}")
         fast = clients - slow
-        split = [(fast - fast // 2, slow - slow // 2), (fast // 2, slow // 2)]
         procs, pipes = [], []
         seconds = args.duration + 2 * SETTLE_S
-        for nf, ns in split:
-            if nf + ns == 0:
-                continue
+        jobs = [(_client_process, (url, 1, slow, encoding, seconds, epoch_off_ns))]  # the synced one + slow
+        if fast > 1:
+            jobs.append((_recorder_process, (port, fast - 1, encoding, seconds, epoch_off_ns)))
+        for target, job_args in jobs:
             parent, child = ctx.Pipe(duplex=False)
-            p = ctx.Process(target=_client_process, args=(url, nf, ns, encoding, seconds, epoch_off_ns, child),
-                            daemon=True)
+            p = ctx.Process(target=target, args=(*job_args, child), daemon=True)
             p.start()
             child.close()
             procs.append(p)
