@@ -14,11 +14,8 @@ from xrloc_core.measurement import Fix
 MAPS = frame_maps()
 
 
-def fix(seq=7, p_static=None):
-    f = Fix("t", seq, 0.07, 1.007, 2.0, 0.5, 0.1, -0.2, ((1e-4, 2e-5), (2e-5, 2e-4)), "tracking")
-    if p_static is not None:
-        object.__setattr__(f, "p_static", p_static)
-    return f
+def fix(seq=7, p_static=0.125):
+    return Fix("t", seq, 0.07, 1.007, 2.0, 0.5, 0.1, -0.2, ((1e-4, 2e-5), (2e-5, 2e-4)), "tracking", p_static)
 
 
 def decode(data):
@@ -37,12 +34,18 @@ def test_location_fields_in_the_array_frame():
     assert doc == {"type": "location", "tag": "t", "seq": 7, "frame": 42, "t_us": 123,
                    "pos": [1.007, 2.0, 0.5], "vel": [0.1, -0.2, 0.0],
                    "cov": [[1e-4, 2e-5, 0.0], [2e-5, 2e-4, 0.0], [0.0, 0.0, 0.01]], "state": "tracking",
-                   "quality": {"receivers": 5, "nlos": False}, "latency_us": 450, "sent_us": 99}
+                   "p_static": 0.125, "quality": {"receivers": 5, "nlos": False}, "latency_us": 450, "sent_us": 99}
 
 
 def test_p_static_passes_through_when_the_fix_has_it():
-    assert "p_static" not in send(location_message(fix(), "t", 1, 0))
-    assert send(location_message(fix(p_static=0.875), "t", 1, 0))["p_static"] == 0.875
+    import dataclasses
+    import types
+
+    f = fix(p_static=0.875)
+    assert send(location_message(f, "t", 1, 0))["p_static"] == 0.875
+    # a fix record without the field (another filter, an older record): no p_static on the wire
+    bare = types.SimpleNamespace(**{k: v for k, v in dataclasses.asdict(f).items() if k != "p_static"})
+    assert "p_static" not in send(location_message(bare, "t", 1, 0))
 
 
 @pytest.mark.parametrize("frame", sorted(MAPS))
