@@ -211,6 +211,7 @@ export class XrlocClient extends EventTarget {
         break;
       case "hello":
         if (this.hello && Math.abs(m.server_time_us - this.clock() - (this.sync.offsetUs || 0)) > 1e6) this.sync.reset();
+        m.receivedUs = now;   // hello.server_time_us - receivedUs: a first offset, late by one trip
         this.hello = m;
         this.connections++;
         this._retryMs = RECONNECT_BASE_MS;

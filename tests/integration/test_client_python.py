@@ -56,8 +56,11 @@ async def test_typed_fixes_in_the_unity_frame_with_clock_sync_and_prediction(liv
         assert f.pos[1] == pytest.approx(tag_z) and len(f.cov) == 3 and f.cov[1][1] > 0
         assert f.state in ("converging", "tracking", "lost") and 3 <= f.receivers <= 6
         assert f.t_us < f.sent_us and f.frame > 0
-        # client and server read the same clock here: the estimate must be within its own bound
-        assert abs(c.clock_offset_us) <= c.clock_rtt_us / 2 + 500, (c.clock_offset_us, c.clock_rtt_us)
+        # the hello's server time read on arrival is a coarse offset, late by one trip; the server
+        # clock is Unix time anchored to the monotonic clock at start, so it need not equal this
+        # machine's wall clock (xrloc bench stream measures the error against the true server clock)
+        coarse = c.hello["server_time_us"] - c.hello_received_us
+        assert abs(c.clock_offset_us - coarse) <= c.clock_rtt_us / 2 + 20_000, (c.clock_offset_us, coarse)
         assert abs(c.server_time_us() - f.sent_us) < 1_000_000
         p = c.predict(f.tag, f.t_us + 50_000)
         assert p == pytest.approx(tuple(f.pos[i] + 0.05 * f.vel[i] for i in range(3)))

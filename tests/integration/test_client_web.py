@@ -39,13 +39,14 @@ async def test_module_clock_sync_frames_subscriptions_and_prediction(live_demo, 
         const c = window.t.c, f = window.t.fixes.at(-1);
         return { hello: c.hello.frame, tags: [...new Set(window.t.fixes.map((x) => x.tag))], f,
                  offset: c.clockOffsetUs, rtt: c.clockRttUs, tagZ: c.hello.array.room.tag_z,
+                 coarse: c.hello.server_time_us - c.hello.receivedUs,
                  p: c.predict(f.tag, f.t_us + 50000), later: c.predict(f.tag, f.t_us + 5e6) };
     })()""")
     f = r["f"]
     assert r["hello"]["name"] == "unity" and r["tags"] == [a]
     assert f["pos"][1] == pytest.approx(r["tagZ"]) and len(f["cov"]) == 3 and f["quality"]["receivers"] == 6
-    # the page's clock (timeOrigin + now) and the server's are the same machine's
-    assert abs(r["offset"]) <= r["rtt"] / 2 + 2000, r
+    # the offset agrees with the hello's server time read on arrival (a coarse offset, late by one trip)
+    assert abs(r["offset"] - r["coarse"]) <= r["rtt"] / 2 + 20_000, r
     assert r["p"] == pytest.approx([f["pos"][i] + 0.05 * f["vel"][i] for i in range(3)])
     assert r["later"] == pytest.approx([f["pos"][i] + 0.1 * f["vel"][i] for i in range(3)])  # capped
     # a subscribe through the module: all tags, Godot's frame

@@ -78,6 +78,9 @@ class Client:
         self.queue_size = queue_size
         self.sync = ClockSync()
         self.hello: dict[str, Any] | None = None
+        self.hello_received_us: float | None = None
+        """When the hello arrived, on the client clock: ``hello["server_time_us"]`` minus it is a
+        first, coarse offset (late by the hello's one-way trip)."""
         self.last_error: dict[str, Any] | None = None
         self.connections = 0
         self.received = 0
@@ -315,6 +318,7 @@ class Client:
                     abs(m.get("server_time_us", 0) - self.clock() - (self.sync.offset_us or 0)) > 1e6:
                 self.sync.reset()  # another server, or its clock stepped
             self.hello = m
+            self.hello_received_us = now
             self._ws = ws
             self.connections += 1
             self._hello_event.set()

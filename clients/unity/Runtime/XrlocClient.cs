@@ -141,6 +141,8 @@ namespace Xrloc
         public readonly ClockSync Sync = new ClockSync();
 
         public long Received, Fixes, Connections, EventsDropped;
+        /// <summary>When the hello arrived (client clock): Hello["server_time_us"] minus it is a coarse offset.</summary>
+        public double HelloReceivedUs;
         public volatile bool Connected;
         public Dictionary<string, object> Hello { get { lock (gate) return hello; } }
         public Dictionary<string, object> LastError { get { lock (gate) return lastError; } }
@@ -410,6 +412,7 @@ namespace Xrloc
                     if (hello != null && Math.Abs(Json.D(Json.Get(m, "server_time_us"), 0) - Clock() - (Sync.OffsetUs ?? 0)) > 1e6)
                         Sync.Reset();  // another server, or its clock stepped
                     hello = m;
+                    HelloReceivedUs = now;
                 }
                 Interlocked.Increment(ref Connections);
                 Connected = true;

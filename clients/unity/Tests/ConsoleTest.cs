@@ -54,7 +54,12 @@ static class ConsoleTest
             Check(WaitFor(() => c.Sync.Count >= 3, 10), "clock sync pongs");
             double off = c.ClockOffsetUs.Value, rtt = c.ClockRttUs.Value;
             Console.WriteLine("     clock offset " + off.ToString("F0") + " us, round trip " + rtt.ToString("F0") + " us");
-            Check(Math.Abs(off) <= rtt / 2 + 2000, "offset to the server clock within its bound (same machine)");
+            // the hello's server time, read on arrival, is a coarse offset, late by one trip and by
+            // Mono's JIT on the first message (tens of ms): a wrong unit or sign would be far beyond
+            double coarse = Json.D(Json.Get(hello, "server_time_us")) - c.HelloReceivedUs;
+            Console.WriteLine("     offset from the hello " + coarse.ToString("F0") + " us");
+            Check(Math.Abs(off - coarse) <= rtt / 2 + 200000 && coarse <= off + rtt / 2 + 1000,
+                  "offset agrees with the hello's server time (which is never early)");
             Vec3 p;
             c.TryGetLatest(tag, out f);
             c.TryPredict(tag, out p, f.TUs + 50000);
