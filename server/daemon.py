@@ -31,9 +31,8 @@ from xrloc_core.filter import TagFilter
 from xrloc_core.frames import Placement, frame_maps
 from xrloc_core.measurement import Measurement
 from xrloc_core.model import expected_phase, expected_toa
-from xrloc_core.wire import dw1000
 from xrloc_core.wire.assembler import BlinkAssembler
-from xrloc_core.wire.min import MinDecoder, MinFrame
+from xrloc_core.wire.receive import ReceiverChannel
 
 from .api import create_app
 from .calibration_service import CalibrationService
@@ -59,6 +58,10 @@ ASSEMBLY_DEAD_AFTER = 3
 """Blinks of a tag a receiver may miss in a row before the assembler stops waiting for it: a receiver
 blocked for one tag then costs three assembly timeouts, not one per blink. One late report (a
 receiver that fell behind after a scheduling stall) makes it waited for again."""
+FIRST_OPEN_WAIT_S = 1.0
+"""Start-up waits this long for the receivers' first open attempts (a tty opens in milliseconds, in
+its own thread), so that the serving line and the first /v1/status tell how many are open; a
+receiver still opening after that is reported as not yet open and keeps being tried."""
 ASSEMBLY_YIELDS = 3
 """Loop iterations between a blink's deadline and its expiry: one for the ports' readiness to be
 polled, one for their data_received, one for the pipeline's per-iteration assembly."""
@@ -68,13 +71,6 @@ def tag_seed(seed: int, tag: str) -> int:
     """The filter seed of ``tag`` in a daemon seeded with ``seed``: the same in every process
     (``hash(str)`` is randomised per process, CRC-32 is not)."""
     return seed * 1_000_003 + zlib.crc32(tag.encode("utf-8")) % 1_000_003
-
-
-def decode_report(frame: MinFrame) -> Any:
-    """A receiver's MIN frame as a DW1000 report, or ``None`` for frames of other kinds."""
-    if frame.app_id != dw1000.REPORT_MIN_ID or frame.is_transport:
-        return None
-    return dw1000.decode_report(frame.payload)
 
 
 class Daemon:
@@ -100,12 +96,12 @@ class Daemon:
         self.pipeline = Pipeline(
             cfg.setup,
             assembler=BlinkAssembler(cfg.setup.array.n, cfg.assembly_timeout_s, dead_after=ASSEMBLY_DEAD_AFTER),
-            decode_report=decode_report, filter_factory=self._make_filter, hub=self.hub, metrics=self.metrics,
+            filter_factory=self._make_filter, hub=self.hub, metrics=self.metrics,
             dispatch=cfg.server.dispatch, pool_workers=cfg.server.pool_workers,
             tag_name=self.tags.name_of, observe=self._observe)
         self.ports = [
-            PortSupervisor(f"rx{i}", rc.port, rc.baudrate, MinDecoder,
-                           lambda frame, read_ns, i=i: self.pipeline.frame_received(i, frame, read_ns),
+            PortSupervisor(f"rx{i}", rc.port, rc.baudrate, ReceiverChannel(f"rx{i}"),
+                           lambda report, read_ns, i=i: self.pipeline.report_received(i, report, read_ns),
                            on_state=lambda name, state, i=i: self._port_state(i, state),
                            seed=None if seed is None else seed + i)
             for i, rc in enumerate(cfg.receivers)]
@@ -193,6 +189,7 @@ class Daemon:
             await self.mac.start()  # starts the gateway client too
         for i, sup in enumerate(self.ports):
             self.tasks.spawn(f"port:rx{i}", sup.run())
+        await self._first_opens(FIRST_OPEN_WAIT_S)
         self.tasks.spawn("assembly-timer", self._assembly_timer())
         for name, period_s, step in self._periodic:
             self._spawn_periodic(name, period_s, step)
@@ -202,6 +199,12 @@ class Daemon:
         gc.collect()
         gc.freeze()
         self._frozen = True
+
+    async def _first_opens(self, timeout_s: float) -> None:
+        loop = asyncio.get_running_loop()
+        end = loop.time() + timeout_s
+        while any(s.stats.state in ("closed", "opening") for s in self.ports) and loop.time() < end:
+            await asyncio.sleep(0.01)
 
     async def stop(self) -> None:
         """Stop in reverse order; safe to call twice or after a failed start."""

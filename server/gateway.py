@@ -2,8 +2,9 @@
 
 Layers, as in the other ports: :class:`server.ports.PortSupervisor` keeps the device open (open ->
 run until lost -> back off ``min(base * 2**n, 30 s)`` with jitter -> reset after a stable session);
-the pure codecs (:mod:`xrloc_core.wire.min`, :mod:`xrloc_core.wire.gateway`) turn bytes into
-messages; this module matches replies to requests by their 16-bit request id, keeps a model of the
+the pure :class:`xrloc_core.wire.receive.GatewayChannel` turns bytes into messages (plain or T-MIN
+framing: transport frames are ACKed, a RESET starts every session, and anything that is no gateway
+message is counted by reason); this module matches replies to requests by their 16-bit request id, keeps a model of the
 gateway clock, applies the radio settings whenever the port (re)opens and hands received LoRa packets
 to ``on_packet``.
 
@@ -31,8 +32,6 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, Callable
 
-import serial_asyncio
-
 from xrloc_core.errors import XrlocError
 from xrloc_core.wire.airtime import lora_airtime_s
 from xrloc_core.wire.gateway import (
@@ -48,9 +47,8 @@ from xrloc_core.wire.gateway import (
     TxNow,
     TxResult,
     TxStatus,
-    decode_frame,
 )
-from xrloc_core.wire.min import MinDecoder, MinFrame
+from xrloc_core.wire.receive import GatewayChannel
 
 from .logs import LogOnce
 from .ports import PortSupervisor
@@ -111,6 +109,7 @@ class GatewayCounters:
     busy: int = 0
     too_late: int = 0
     decode_errors: int = 0
+    """Frames from the gateway that were no gateway message (the channel's ignored frames)."""
     unmatched: int = 0
     time_queries: int = 0
     radio_configs: int = 0
@@ -226,11 +225,10 @@ class GatewayClient:
         self.counters = GatewayCounters()
         self.clock = GatewayClock()
         self.air = AirTimeline()
-        self._open_connection = open_connection
-        self._supervisor = PortSupervisor("gateway", port, baudrate, self._new_decoder, self._frame_received,
-                                          on_state=self._state_changed, seed=seed, open_connection=self._open)
+        self.channel = GatewayChannel("gateway")
+        self._supervisor = PortSupervisor("gateway", port, baudrate, self.channel, self._message_received,
+                                          on_state=self._state_changed, seed=seed, open_connection=open_connection)
         self._tasks = TaskSet("gateway")
-        self._transport: asyncio.BaseTransport | None = None
         self._pending: dict[int, asyncio.Future[Any]] = {}
         self._next_req = 0
         self._ready = asyncio.Event()
@@ -257,7 +255,11 @@ class GatewayClient:
         await self._tasks.close()
         self._fail_pending(GatewayUnavailable("gateway client stopped"))
         self._ready.clear()
-        self._transport = None
+
+    @property
+    def supervisor(self) -> PortSupervisor:
+        """The port's supervisor (its counters are exported like the receivers')."""
+        return self._supervisor
 
     @property
     def ready(self) -> bool:
@@ -360,6 +362,7 @@ class GatewayClient:
 
     def status(self) -> dict[str, Any]:
         """Port state, counters, clock model and air use, for /v1/status."""
+        self.counters.decode_errors = self.channel.ignored.total
         return {
             "port": self._supervisor.status(),
             "ready": self.ready,
@@ -382,7 +385,7 @@ class GatewayClient:
         raise GatewayUnavailable("65535 gateway requests in flight")
 
     async def _request(self, req: int, msg: Any, timeout_s: float) -> Any:
-        transport = self._transport
+        transport = self._supervisor.transport
         if transport is None:
             raise GatewayUnavailable(f"gateway {self.port} is not open")
         fut: asyncio.Future[Any] = asyncio.get_running_loop().create_future()
@@ -397,25 +400,11 @@ class GatewayClient:
         finally:
             self._pending.pop(req, None)
 
-    def _new_decoder(self) -> MinDecoder:
-        return MinDecoder()
-
-    async def _open(self, protocol_factory: Callable[[], asyncio.Protocol]) -> tuple[Any, Any]:
-        if self._open_connection is not None:
-            transport, proto = await self._open_connection(protocol_factory)
-        else:
-            loop = asyncio.get_running_loop()
-            transport, proto = await serial_asyncio.create_serial_connection(
-                loop, protocol_factory, self.port, baudrate=self.baudrate)
-        self._transport = transport
-        return transport, proto
-
     def _state_changed(self, _name: str, state: str) -> None:
         if state == "open":
             self._session += 1
             self._tasks.spawn(f"session-{self._session}", self._session_setup(self._session))
         else:
-            self._transport = None
             self._ready.clear()
             self._fail_pending(GatewayUnavailable(f"gateway {self.port} {state}"))
 
@@ -436,8 +425,9 @@ class GatewayClient:
         except XrlocError as exc:
             self.last_error = f"setup failed: {exc}"
             self._warn("setup", "gateway %s: setup failed: %s", self.port, exc)
-            if session == self._session and self._transport is not None:
-                self._transport.close()  # the supervisor backs off and reopens
+            transport = self._supervisor.transport
+            if session == self._session and transport is not None:
+                transport.close()  # the supervisor backs off and reopens
             return
         if session == self._session:
             self._ready.set()
@@ -454,15 +444,8 @@ class GatewayClient:
                 self.last_error = f"time query: {exc}"
                 self._warn("time", "gateway %s: time query failed: %s", self.port, exc)
 
-    def _frame_received(self, frame: MinFrame, read_ns: int) -> None:
-        if frame.is_ack or frame.is_reset:
-            return
-        try:
-            msg = decode_frame(frame)
-        except XrlocError as exc:
-            self.counters.decode_errors += 1
-            self._warn("decode", "gateway %s: %s", self.port, exc)
-            return
+    def _message_received(self, msg: Any, read_ns: int) -> None:
+        """A decoded gateway message (the channel counted and skipped everything else)."""
         if isinstance(msg, RxPacket):
             self.counters.rx += 1
             if self.on_packet is not None:

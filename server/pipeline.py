@@ -1,4 +1,4 @@
-"""The ingest pipeline: receiver frames -> reports -> assembled blinks -> per-tag filters -> stream.
+"""The ingest pipeline: receiver reports -> assembled blinks -> per-tag filters -> stream.
 
 Everything here runs on the event loop except the particle-filter updates, which run either
 ``inline`` (called from ``data_received``; cheapest hand-off, blocks the loop for one update) or in
@@ -83,7 +83,7 @@ class TagLive:
 class Pipeline:
     """Glue between ports, the blink assembler, the MAC, the filters and the stream hub.
 
-    ``decode_report(frame) -> report | None`` turns a MIN frame into a receiver report;
+    Reports come decoded from the ports' channels (:meth:`report_received`);
     ``assembler`` is a :class:`xrloc_core.wire.assembler.BlinkAssembler`;
     ``filter_factory(tag) -> filter`` makes a per-tag filter with ``update(m) -> Fix | None``;
     ``tag_name(m) -> str | None`` maps an assembled blink to the tag id streamed (``None`` drops it);
@@ -92,7 +92,7 @@ class Pipeline:
     :meth:`set_bias` changes it for the running ones too.
     """
 
-    def __init__(self, setup: Setup, *, assembler: Any, decode_report: Callable[[Any], Any],
+    def __init__(self, setup: Setup, *, assembler: Any,
                  filter_factory: Callable[[str], Any], hub: StreamHub, metrics: Metrics,
                  dispatch: str = "inline", pool_workers: int = 2,
                  tag_name: Callable[[Measurement], str | None] = lambda m: m.tag,
@@ -101,7 +101,6 @@ class Pipeline:
             raise ValueError(f"dispatch must be 'inline' or 'pool', got {dispatch!r}")
         self.setup = setup
         self.assembler = assembler
-        self.decode_report = decode_report
         self.filter_factory = filter_factory
         self.hub = hub
         self.metrics = metrics
@@ -116,7 +115,7 @@ class Pipeline:
         self._pool = ThreadPoolExecutor(pool_workers, thread_name_prefix="xrloc-filter") \
             if dispatch == "pool" else None
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._read_ns = 0  # read time of the report being assembled, 0 outside frame_received
+        self._read_ns = 0  # read time of the report being assembled, 0 outside report_received
         self._warn = LogOnce(log)
         # clock: perf_counter_ns for latencies, its offset to the Unix epoch for t_us
         self._epoch_offset_ns = time.time_ns() - time.perf_counter_ns()
@@ -124,7 +123,6 @@ class Pipeline:
         """The module's time base (receiver stamps) -> the host's perf_counter clock."""
         m = metrics
         self.c_reports = [m.counter("xrloc_reports_total", receiver=str(i)) for i in range(setup.array.n)]
-        self.c_bad_reports = m.counter("xrloc_reports_malformed_total")
         self.c_blinks = m.counter("xrloc_blinks_total")
         self.c_unknown = m.counter("xrloc_blinks_unknown_tag_total")
         self.c_fixes = m.counter("xrloc_fixes_total")
@@ -137,7 +135,6 @@ class Pipeline:
         m.describe("xrloc_reports_total", "Receiver reports decoded, per receiver")
         m.describe("xrloc_blinks_total", "Blinks assembled from receiver reports")
         m.describe("xrloc_fixes_total", "Location fixes published")
-        m.describe("xrloc_reports_malformed_total", "MIN frames of a report type that did not decode")
         m.describe("xrloc_blinks_unknown_tag_total", "Blinks of tags the MAC has not named, or disabled ones")
         m.describe("xrloc_filter_no_fix_total", "Filter updates that gave no fix (converging, rejected)")
         m.describe("xrloc_filter_errors_total", "Filter updates that raised")
@@ -163,16 +160,10 @@ class Pipeline:
 
     # -- ingest ------------------------------------------------------------------------------------
 
-    def frame_received(self, rx: int, frame: Any, read_ns: int) -> None:
-        """A MIN frame from receiver ``rx`` (0-based, array order), read at ``read_ns``."""
-        try:
-            report = self.decode_report(frame)
-        except Exception as exc:
-            self.c_bad_reports.inc()
-            self._warn("report", "receiver %d: malformed report: %s", rx, exc)
-            return
-        if report is None:
-            return
+    def report_received(self, rx: int, report: Any, read_ns: int) -> None:
+        """A decoded report (compact, extended or full) from receiver ``rx`` (0-based, array order),
+        its bytes read at ``read_ns``. Frames that are no report never get here: the port's channel
+        counts them by reason."""
         self.c_reports[rx].inc()
         # If the loop stalled past a blink's deadline, these bytes may well have been waiting in the
         # kernel since before it; they are assembled as of just before that deadline, so that data
@@ -333,7 +324,6 @@ class Pipeline:
             "filter_states": states,
             "reports_per_s": [round(c.rate(), 1) for c in self.c_reports],
             "reports_total": [c.value for c in self.c_reports],
-            "malformed_reports": self.c_bad_reports.value,
             "blinks_per_s": round(self.c_blinks.rate(), 1),
             "blinks_total": self.c_blinks.value,
             "assembly": self.assembler.stats.as_dict(),

@@ -13,6 +13,7 @@ import time
 from typing import Any, Callable
 
 from xrloc_core import __version__
+from xrloc_core.wire.receive import Ignored
 
 from .config import DaemonConfig
 from .exposition import CONTENT_TYPE, Exporter, Scrape
@@ -69,6 +70,7 @@ class StatusService:
             "receivers": ports,
             "receivers_open": sum(1 for p in ports if p["state"] == "open"),
             "crc_errors": sum(p["decoder"].get("crc_errors", 0) for p in ports),
+            "ignored_frames": _ignored_summary(self.ports),
             "gateway": None if self.gateway is None else _safe(self.gateway.status),
             "pipeline": self.pipeline.status(),
             "event_loop_lag_ms": {"last": _ms(self.lag.last_s), "p50": _ms(lag.quantile(0.5)),
@@ -131,18 +133,11 @@ class StatusService:
 
     def export(self, scrape: Scrape) -> None:
         """The series other parts own, read at scrape time (the pipeline's counters are in Metrics)."""
-        for s in self.ports:
-            st = s.stats
-            lbl = {"port": st.name}
-            scrape.gauge("xrloc_port_open", "1 while the receiver port is open", 1.0 if st.state == "open" else 0.0,
-                         lbl)
-            scrape.counter("xrloc_port_bytes_total", "Bytes read from the port", st.bytes, lbl)
-            scrape.counter("xrloc_port_frames_total", "MIN frames decoded from the port", st.frames, lbl)
-            scrape.counter("xrloc_port_losses_total", "Times the open port was lost", st.losses, lbl)
-            scrape.counter("xrloc_port_handler_errors_total", "Frame handlers that raised", st.handler_errors, lbl)
-            for k, v in s.decoder_stats().items():
-                scrape.counter(f"xrloc_port_min_{k}_total", f"MIN decoder {k.replace('_', ' ')}, over all sessions",
-                               v, lbl)
+        sups = list(self.ports)
+        if self.gateway is not None:
+            sups.append(self.gateway.supervisor)
+        for s in sups:
+            export_port(scrape, s)
         scrape.gauge("xrloc_stream_clients", "WebSocket stream clients connected", len(self.hub))
         st = self.hub.status()
         scrape.counter("xrloc_stream_messages_sent_total", "Stream messages sent, over all clients", st["sent"])
@@ -174,6 +169,55 @@ class StatusService:
                         scrape.counter(f"xrloc_mac_{k}_total", f"MAC: {k.replace('_', ' ')}", v)
                     else:
                         scrape.gauge(f"xrloc_mac_{k}", f"MAC: {k.replace('_', ' ')}", v)
+
+
+def export_port(scrape: Scrape, sup: PortSupervisor) -> None:
+    """One port's series, labelled ``port``: state, traffic both ways, the MIN decoder's and the
+    T-MIN transport's counters, reports by kind and ignored frames by reason."""
+    st = sup.stats
+    lbl = {"port": st.name}
+    scrape.gauge("xrloc_port_open", "1 while the port is open", 1.0 if st.state == "open" else 0.0, lbl)
+    scrape.counter("xrloc_port_bytes_total", "Bytes read from the port", st.bytes, lbl)
+    scrape.counter("xrloc_port_frames_total", "Reports or messages the port delivered", st.frames, lbl)
+    scrape.counter("xrloc_port_sent_bytes_total", "Bytes written to the port (RESET, ACK, NACK, requests)",
+                   st.bytes_sent, lbl)
+    scrape.counter("xrloc_port_write_dropped_total", "Control frames dropped because the device did not read",
+                   st.write_dropped, lbl)
+    scrape.counter("xrloc_port_losses_total", "Times the open port was lost", st.losses, lbl)
+    scrape.counter("xrloc_port_handler_errors_total", "Frame handlers that raised", st.handler_errors, lbl)
+    ch = sup.channel.status()
+    for k, v in ch.get("decoder", {}).items():
+        scrape.counter(f"xrloc_port_min_{k}_total", f"MIN decoder {k.replace('_', ' ')}, over all sessions", v, lbl)
+    for k, v in ch.get("transport", {}).items():
+        scrape.counter(f"xrloc_port_transport_{k}_total", f"T-MIN transport {k.replace('_', ' ')}, over all sessions",
+                       v, lbl)
+    for kind, v in ch.get("reports", {}).items():
+        scrape.counter("xrloc_port_reports_total", "Receiver reports by kind (compact, extended, full)", v,
+                       {**lbl, "kind": kind})
+    ignored = ch.get("ignored", {}).get("by_reason", {})
+    for reason in IGNORED_REASONS:
+        scrape.counter("xrloc_port_ignored_frames_total", "Frames not used, by reason (docs/protocols.md 1.2)",
+                       ignored.get(reason, 0), {**lbl, "reason": reason})
+
+
+IGNORED_REASONS = tuple(r.value for r in Ignored)
+
+
+def _ignored_summary(ports: list[PortSupervisor]) -> dict[str, Any]:
+    """Ignored frames over all receiver ports: total, by reason, and the running totals in words
+    (``rx2: 120 frames with MIN id 5 ignored: not a receiver report``)."""
+    total = 0
+    by_reason: dict[str, int] = {}
+    lines: list[str] = []
+    for s in ports:
+        ig = getattr(s.channel, "ignored", None)
+        if ig is None:
+            continue
+        total += ig.total
+        for r, n in ig.by_reason.items():
+            by_reason[r] = by_reason.get(r, 0) + n
+        lines += ig.lines()
+    return {"total": total, "by_reason": by_reason, "lines": lines}
 
 
 def _safe(fn: Callable[[], dict[str, Any]]) -> dict[str, Any]:

@@ -223,12 +223,17 @@ async def test_garbage_and_bad_crc_are_counted_and_skipped(daemon, feeding, pty_
         pty_receivers.write(1, encode_frame(0, b"\x00\x01\x02"))  # valid frame, malformed report
     fixes = pipe.c_fixes.value
     await wait_for(lambda: daemon.ports[0].decoder_stats().get("crc_errors", 0) >= 5)
-    await wait_for(lambda: pipe.c_bad_reports.value >= 5)
+    await wait_for(lambda: daemon.ports[1].channel.ignored.total >= 5)
     await wait_for(lambda: pipe.c_fixes.value > fixes + 20)
     async with client(daemon) as c:
         st = (await c.get("/v1/status")).json()
         text = (await c.get("/metrics")).text
-    assert st["crc_errors"] >= 5 and st["pipeline"]["malformed_reports"] >= 5
+    assert st["crc_errors"] >= 5
+    assert st["ignored_frames"]["by_reason"] == {"bad_length": 5}
+    assert st["receivers"][1]["ignored"]["by_id"] == {"bad_length:0": 5}
+    assert st["ignored_frames"]["lines"] == ["rx1: 5 frames with MIN id 0 ignored: receiver report of a length no "
+                                             "firmware sends"]
+    assert 'xrloc_port_ignored_frames_total{port="rx1",reason="bad_length"} 5.0' in text
     assert st["receivers"][0]["state"] == "open"
     assert 'xrloc_port_min_crc_errors_total{port="rx0"}' in text
     assert "# TYPE xrloc_fixes_total counter" in text

@@ -149,7 +149,7 @@ def _pool_pipeline(filter_factory):
     from server.stream import StreamHub
     from xrloc_core.geometry import paper_setup
 
-    return Pipeline(paper_setup(), assembler=None, decode_report=lambda f: None, filter_factory=filter_factory,
+    return Pipeline(paper_setup(), assembler=None, filter_factory=filter_factory,
                     hub=StreamHub(), metrics=Metrics(), dispatch="pool", pool_workers=1)
 
 
@@ -295,11 +295,11 @@ async def test_port_errors_are_short_and_a_lost_port_says_when_it_is_back(pty_re
     import logging
 
     from server.ports import PortSupervisor
-    from xrloc_core.wire.min import MinDecoder
+    from xrloc_core.wire.receive import ReceiverChannel
 
     caplog.set_level(logging.INFO, logger="server.ports")
     pty_receivers.unplug(0)
-    sup = PortSupervisor("rx0", pty_receivers.paths[0], 115200, MinDecoder, lambda f, t: None, seed=0)
+    sup = PortSupervisor("rx0", pty_receivers.paths[0], 115200, ReceiverChannel("rx0"), lambda f, t: None, seed=0)
     task = asyncio.create_task(sup.run())
     try:
         await wait_for(lambda: sup.stats.last_error != "", timeout_s=5)

@@ -24,7 +24,7 @@ from xrloc_core.wire.gateway import (
     TxStatus,
     decode_frame,
 )
-from xrloc_core.wire.min import MinDecoder
+from xrloc_core.wire.min import TRANSPORT_BIT, MinDecoder, encode_frame
 
 import server.gateway
 from server.gateway import GatewayClient, GatewayRejected, GatewayTimeout, GatewayUnavailable
@@ -42,6 +42,7 @@ class ScriptedGateway:
         self.ppm = ppm
         self.clock = clock
         self.received: list[object] = []
+        self.control: list[object] = []
         self.mute: set[type] = set()
         self.refuse_radio = False
         self.fd: int | None = None
@@ -54,6 +55,7 @@ class ScriptedGateway:
         return int(round((h + self.offset_s + self.ppm * 1e-6 * h) * 1e6))
 
     def plug(self) -> None:
+        self.control = []  # this session's
         m, s = os.openpty()
         tty.setraw(m)
         tty.setraw(s)
@@ -82,6 +84,9 @@ class ScriptedGateway:
         except OSError:
             return
         for frame in self._dec.feed(data):
+            if frame.is_transport:  # T-MIN control frames (the RESET of every session): a plain-MIN
+                self.control.append(frame)  # gateway ignores them, as the protocol requires
+                continue
             msg = decode_frame(frame)
             self.received.append(msg)
             if type(msg) in self.mute:
@@ -175,13 +180,22 @@ async def test_received_packets_reach_the_callback_and_garbage_is_counted(gatewa
     bad[10] ^= 0x01  # a payload bit flipped: the CRC no longer matches
     os.write(gateway.fd, bytes(bad))
     gateway.send(RxPacket(987_654_999, -80.0, -2.0, b"second"))
+    # a gateway firmware that queues its messages with T-MIN: delivered once, in order, and ACKed
+    third = RxPacket(987_655_000, -80.0, -2.0, b"third")
+    framed = encode_frame(TRANSPORT_BIT | 0x22, third.encode(), seq=0)
+    os.write(gateway.fd, framed + framed)  # the second is a retransmission: a duplicate
+    os.write(gateway.fd, encode_frame(0x05, b"\x07 a log line"))  # no gateway message: counted
     for _ in range(100):
-        if len(got) == 2:
+        if len(got) == 3 and gateway.control[1:]:
             break
         await asyncio.sleep(0.01)
-    assert [p.packet for p in got] == [b"\x01\x01join", b"second"]
+    assert [p.packet for p in got] == [b"\x01\x01join", b"second", b"third"]
     assert got[0].gateway_time_us == 987_654_321 and got[0].rssi_dbm == -71.25 and got[0].snr_db == 7.5
-    assert client.status()["port"]["decoder"]["crc_errors"] >= 1 and client.counters.rx == 2
+    st = client.status()
+    assert st["port"]["decoder"]["crc_errors"] >= 1 and client.counters.rx == 3
+    assert st["port"]["ignored"]["by_reason"] == {"duplicate": 1, "unexpected_id": 1}
+    assert st["counters"]["decode_errors"] == 2
+    assert gateway.control[0].is_reset and any(f.is_ack and f.seq == 1 for f in gateway.control[1:])
 
 
 async def test_a_failing_packet_handler_is_counted_not_raised(gateway, client):
@@ -234,6 +248,7 @@ async def test_losing_the_port_fails_requests_and_reconnects_with_the_radio_set_
     gateway.plug()
     assert await client.wait_ready(5.0)
     assert len(gateway.of(SetRadio)) == 2  # applied again on the new session
+    assert gateway.control[0].is_reset  # the new session's transport starts with a RESET
     assert (await client.transmit(b"back")).status == TxStatus.SENT
     assert client.status()["port"]["losses"] >= 1
 

@@ -111,7 +111,7 @@ def test_transport_gap_is_nacked_and_reports_come_out_in_order():
     frames = [encode_frame(0x80, CompactReport(1, s, 0, s, 1, 1).encode(), seq=s) for s in range(4)]
     got, send = ch.feed(frames[0] + frames[2] + frames[3], 0.0)
     assert [r.seq for r in got] == [0]
-    assert send == [encode_ack(1), encode_nack(1, 2)]
+    assert send == [encode_nack(1, 2)]  # the NACK at once (the ACK of 0 was delayed: the NACK carries it)
     got, send = ch.feed(frames[1], 0.01)
     assert [r.seq for r in got] == [1, 2, 3] and send == [encode_ack(4)]
 
@@ -133,7 +133,8 @@ def test_gateway_channel_decodes_messages_plain_or_transport_and_counts_the_rest
     broken = encode_frame(0x22, b"\x01")                       # RX_PACKET far too short
     msgs, send = ch.feed(reply + as_transport + echoed + broken, 0.0)
     assert msgs == [TimeReply(5, 1234), TxResult(6, 0, 99)]
-    assert send == [encode_ack(1)]
+    assert send == []                                          # the ACK is delayed by up to 3 ms
+    assert ch.next_deadline() == pytest.approx(0.003) and ch.tick(0.003) == [encode_ack(1)]
     assert ch.ignored.by_reason == {"unexpected_id": 1, "bad_message": 1}
     warnings = ch.take_warnings()
     assert warnings[0].startswith("gw: 1 frame with MIN id 3 ignored: not a gateway message")

@@ -13,6 +13,9 @@ from hypothesis import strategies as st
 
 from xrloc_core.wire.min import MinDecoder, MinFrame, encode_frame
 from xrloc_core.wire.transport import (
+    ACK_DELAY_S,
+    ACK_EVERY,
+    NACK_REPEAT_S,
     RESYNC_AFTER,
     Transport,
     encode_ack,
@@ -137,6 +140,46 @@ def test_periodic_ack_while_the_peer_is_active_then_keepalive():
     assert d == pytest.approx(3.25, abs=1e-6)
 
 
+def test_nack_repeated_while_the_gap_stays_open():
+    # beyond the reference: the retransmission the first NACK asked for may be lost as well
+    rx = Transport(nack_repeat_s=0.004)  # 4 ms here: round numbers
+    rx.received(_data(0), 0.0)
+    assert rx.received(_data(2), 0.001)[1] == [encode_nack(1, 2)]
+    assert rx.received(_data(3), 0.003)[1] == []                  # within the repeat period
+    assert rx.next_deadline() == pytest.approx(0.005)
+    assert rx.received(_data(4), 0.0051)[1] == [encode_nack(1, 2)]  # the next early frame repeats it
+    assert rx.tick(0.0092) == [encode_nack(1, 2)]                  # and so does the timer
+    got, send = rx.received(_data(1), 0.010)
+    assert [f.seq for f in got] == [1, 2, 3, 4] and send == [encode_ack(5)]
+    assert rx.tick(0.02) == [] and rx.stats.nacks_sent == 3
+
+
+def test_delayed_ack_every_few_frames_or_after_a_delay():
+    rx = Transport(ack_every=4, ack_delay_s=0.003)
+    sends = [rx.received(_data(s), s * 1e-3)[1] for s in range(4)]
+    assert sends == [[], [], [], [encode_ack(4)]]                 # the 4th frame, at once
+    assert rx.received(_data(4), 0.0045)[1] == []
+    assert rx.next_deadline() == pytest.approx(0.0075)
+    assert rx.tick(0.007) == []
+    assert rx.tick(0.0076) == [encode_ack(5)]                     # 3 ms after the first un-ACKed one
+    # a gap is NACKed at once whatever the delay
+    assert rx.received(_data(6), 0.008)[1] == [encode_nack(5, 6)]
+    assert rx.stats.acks_sent == 2
+
+
+def test_host_options_keep_every_frame_and_cost_fewer_writes():
+    slim = dict(nack_repeat_s=NACK_REPEAT_S, ack_every=ACK_EVERY, ack_delay_s=ACK_DELAY_S)
+    accepted, delivered, mcu, host = _run_pair(2, 0.0, 0.0, 0.0, 0.0, 0.0, rate_hz=1000.0, host_options=slim)
+    assert delivered == accepted and mcu.stats.refused == 0
+    assert host.stats.acks_sent < 0.3 * len(accepted)
+    # with corruption (about 1 % of bytes: a fifth of the frames), repeated NACKs keep the window open
+    ref = _run_pair(4, 0.0, 0.01, 0.0, 0.0, 1.5, rate_hz=1000.0)
+    new = _run_pair(4, 0.0, 0.01, 0.0, 0.0, 1.5, rate_hz=1000.0, host_options=slim)
+    for accepted, delivered, mcu, _ in (ref, new):
+        assert delivered == accepted
+    assert new[2].stats.refused < 0.01 * len(new[0]) and ref[2].stats.refused > 0.2 * len(new[0])
+
+
 # -- sending --------------------------------------------------------------------------------------
 
 def test_sender_window_of_16_then_refuses_and_counts():
@@ -245,10 +288,10 @@ class _Link:
 
 
 def _run_pair(seed: int, loss: float, flip: float, dup: float, reorder: float, bad_s: float,
-              rate_hz: float = 500.0, total_s: float = 3.5):
+              rate_hz: float = 500.0, total_s: float = 3.5, host_options: dict | None = None):
     rng = random.Random(seed)
     mcu = Transport(stash=False)
-    host = Transport()
+    host = Transport(**(host_options or {}))
     up = _Link(rng, loss, flip, dup, reorder)     # mcu -> host
     down = _Link(rng, loss, flip, dup, reorder)   # host -> mcu
     down.write(host.open(0.0), 0.0)
@@ -284,6 +327,11 @@ def _run_pair(seed: int, loss: float, flip: float, dup: float, reorder: float, b
 def test_every_accepted_frame_is_delivered_once_in_order_after_the_link_recovers(seed, loss, flip, dup,
                                                                                 reorder, bad_s):
     accepted, delivered, mcu, host = _run_pair(seed, loss, flip, dup, reorder, bad_s)
+    assert delivered == accepted
+    assert mcu.unacked == 0 and host.stashed == 0
+    # the same with the host-side options (repeated NACKs, delayed ACKs)
+    accepted, delivered, mcu, host = _run_pair(seed, loss, flip, dup, reorder, bad_s, host_options=dict(
+        nack_repeat_s=NACK_REPEAT_S, ack_every=ACK_EVERY, ack_delay_s=ACK_DELAY_S))
     assert delivered == accepted
     assert mcu.unacked == 0 and host.stashed == 0
 

@@ -33,7 +33,13 @@ from . import dw1000
 from .dw1000 import COMPACT_REPORT_B, EXTENDED_REPORT_B, FULL_REPORT_B, REPORT_TYPE, CompactReport, FullReport
 from .gateway import decode_message
 from .min import MAX_PAYLOAD_B, TRANSPORT_BIT, MinDecoder, MinFrame
-from .transport import Transport
+from .transport import ACK_DELAY_S, ACK_EVERY, NACK_REPEAT_S, Transport
+
+
+def host_transport() -> Transport:
+    """The host end of a port's T-MIN link: the reference's rules, with repeated NACKs and delayed
+    ACKs (:mod:`~xrloc_core.wire.transport`), which the reference MCU accepts as they are."""
+    return Transport(nack_repeat_s=NACK_REPEAT_S, ack_every=ACK_EVERY, ack_delay_s=ACK_DELAY_S)
 
 
 class ReportKind(str, Enum):
@@ -164,7 +170,7 @@ class ReceiverChannel:
         self.name = name
         self.diag_tag = diag_tag
         self.decoder = MinDecoder(max_payload=MAX_PAYLOAD_B)
-        self.transport = transport if transport is not None else Transport()
+        self.transport = transport if transport is not None else host_transport()
         self.ignored = IgnoredFrames(name)
         self.kinds = {k.value: 0 for k in ReportKind}
 
@@ -237,7 +243,7 @@ class GatewayChannel:
     def __init__(self, name: str = "gateway", *, transport: Transport | None = None) -> None:
         self.name = name
         self.decoder = MinDecoder(max_payload=MAX_PAYLOAD_B)
-        self.transport = transport if transport is not None else Transport()
+        self.transport = transport if transport is not None else host_transport()
         self.ignored = IgnoredFrames(name)
         self.messages = 0
 

@@ -31,6 +31,19 @@ range it names at once. An ACK more than the window ahead is spurious (an old se
 Defaults are the reference's: window 16 (the MCU's FIFO of 16 frames and 1024 payload bytes), ACK
 repeat 25 ms, retransmission 50 ms, idle time-out 1 s. ``stash=False`` gives the MCU's receiver,
 which keeps no early frames and sends no NACKs.
+
+Two host-side options go beyond the reference, both within its rules (every ACK is cumulative, and
+the reference MCU answers any NACK by resending the range it names):
+
+* ``nack_repeat_s``: while a gap stays open, the NACK is repeated this often (on the next early
+  frame, or at :meth:`Transport.tick`). The reference NACKs a gap once; if that retransmission is
+  lost too, the sender's window fills behind the gap and new frames are refused until its 50 ms
+  time-out - at 1000 reports/s, 35 reports lost per port. One repeat after a round trip closes most
+  such gaps while the window still has room.
+* ``ack_every`` / ``ack_delay_s``: in-order frames are ACKed every ``ack_every`` frames or
+  ``ack_delay_s`` after the first one not yet ACKed, whichever comes first (a *delayed ACK*, as TCP
+  has). The sender's window of 16 frames lasts 16 ms at 1000 reports/s; an ACK every 4 frames or
+  3 ms keeps it nearly empty at a quarter of the writes.
 """
 
 from __future__ import annotations
@@ -60,6 +73,15 @@ its MCU stops retransmitting a full window because it hears nothing, and the hos
 because it receives nothing. One 11-byte ACK every half second ends that."""
 RESYNC_HOLDOFF_S = 0.1
 """Least time between two resynchronising RESETs: the peer needs a moment to act on one."""
+NACK_REPEAT_S = 0.003
+"""A host end's NACK repeat while a gap stays open (``nack_repeat_s``): three USB frames of 1 ms, a
+round trip of the NACK and its retransmission. Repeating sooner only costs a duplicate; later lets
+the window fill (1 % of bytes corrupted at 1000 reports/s: 4 ms loses ~1.2 % to a full window in
+the link model of the tests, 3 ms ~0.5 %, the reference's single NACK ~40 %)."""
+ACK_EVERY = 4
+ACK_DELAY_S = 0.003
+"""A host end's delayed ACK: every 4 in-order frames, or 3 ms after the first one not yet ACKed.
+The sender's 16-frame window then never holds more than about 4 frames plus a round trip."""
 
 _SEQ = 0xFF
 
@@ -141,13 +163,18 @@ class Transport:
                  fifo_bytes: int = FIFO_BYTES, ack_period_s: float = ACK_PERIOD_S,
                  retransmit_s: float = RETRANSMIT_S, idle_timeout_s: float = IDLE_TIMEOUT_S,
                  stash: bool = True, resync_after: int = RESYNC_AFTER,
-                 keepalive_s: float | None = KEEPALIVE_S) -> None:
+                 keepalive_s: float | None = KEEPALIVE_S, nack_repeat_s: float | None = None,
+                 ack_every: int = 1, ack_delay_s: float = 0.0) -> None:
         if not 1 <= window <= 127 or not 1 <= rx_window <= 127:
             raise ValueError("window and rx_window must be 1..127 (sequence numbers are 8 bits)")
         if fifo_frames < window:
             raise ValueError("fifo_frames must be at least the window")
         if min(ack_period_s, retransmit_s, idle_timeout_s) <= 0:
             raise ValueError("ack_period_s, retransmit_s and idle_timeout_s must be positive")
+        if nack_repeat_s is not None and nack_repeat_s <= 0:
+            raise ValueError("nack_repeat_s must be positive (or None: NACK a gap once)")
+        if ack_every < 1 or ack_delay_s < 0 or (ack_every > 1 and ack_delay_s <= 0):
+            raise ValueError("ack_every must be >= 1 and ack_delay_s >= 0 (positive when ack_every > 1)")
         self.window = window
         self.rx_window = rx_window
         self.fifo_frames = fifo_frames
@@ -158,6 +185,9 @@ class Transport:
         self.stash = stash
         self.resync_after = resync_after
         self.keepalive_s = keepalive_s if stash else None
+        self.nack_repeat_s = nack_repeat_s if stash else None
+        self.ack_every = ack_every
+        self.ack_delay_s = ack_delay_s
         self.stats = TransportStats()
         self.dropped: str | None = None
         """Why the last frame given to :meth:`received` was dropped (``"duplicate"``,
@@ -171,6 +201,9 @@ class Transport:
         """Next sequence number wanted from the peer."""
         self._stash: dict[int, MinFrame] = {}
         self._nack_outstanding: int | None = None
+        self._last_nack = -float("inf")
+        self._pending_acks = 0            # in-order frames delivered and not yet ACKed
+        self._ack_due: float | None = None
         self._last_ack = now
         self._last_heard = now           # anything at all: the peer is connected
         self._last_frame = -float("inf")  # a transport frame: the peer is active
@@ -257,15 +290,24 @@ class Transport:
             st.delivered += len(out)
             send: list[bytes]
             if self._stash and self._nack_outstanding is None:
-                early = min(self._stash, key=lambda s: (s - self.rn) & _SEQ)
+                early = self._earliest_stashed()
                 if (early - self.rn) & _SEQ < self.rx_window:
                     self._nack_outstanding = early
                     send = [self._nack(early, now)]
                 else:  # stale leftovers (cannot happen with in-window stashing; kept bounded anyway)
                     self._stash.clear()
                     send = [self._ack(now)]
+            elif self._stash and self._nack_due(now):
+                send = [self._nack(self._earliest_stashed(), now)]
             else:
-                send = [self._ack(now)]
+                self._pending_acks += len(out)
+                # a closed gap is ACKed at once: the sender's window has been stuck behind it
+                if self._pending_acks >= self.ack_every or len(out) > 1:
+                    send = [self._ack(now)]
+                else:
+                    if self._ack_due is None:
+                        self._ack_due = now + self.ack_delay_s
+                    send = []
             return out, send
         if self.stash and ahead < self.rx_window:
             self._stale_run = 0
@@ -275,6 +317,8 @@ class Transport:
             if self._nack_outstanding is None:
                 self._nack_outstanding = seq
                 return [], [self._nack(seq, now)]
+            if self._nack_due(now):
+                return [], [self._nack(self._earliest_stashed(), now)]
             return [], []
         behind = (self.rn - seq) & _SEQ
         if 0 < behind <= self.rx_window:
@@ -294,14 +338,25 @@ class Transport:
             return [], out_frames
         return [], []
 
+    def _earliest_stashed(self) -> int:
+        return min(self._stash, key=lambda s: (s - self.rn) & _SEQ)
+
+    def _nack_due(self, now: float) -> bool:
+        """A gap is still open and its NACK is to be repeated now (``nack_repeat_s``)."""
+        return self.nack_repeat_s is not None and now - self._last_nack >= self.nack_repeat_s
+
     def _ack(self, now: float) -> bytes:
         self.stats.acks_sent += 1
         self._last_ack = now
+        self._pending_acks = 0
+        self._ack_due = None
         return encode_ack(self.rn)
 
     def _nack(self, early: int, now: float) -> bytes:
         self.stats.nacks_sent += 1
-        self._last_ack = now
+        self._last_ack = self._last_nack = now
+        self._pending_acks = 0  # a NACK acknowledges everything before rn too
+        self._ack_due = None
         return encode_nack(self.rn, early)
 
     def _ack_received(self, frame: MinFrame, now: float) -> list[bytes]:
@@ -366,7 +421,11 @@ class Transport:
                 out.append(self._put(f, now))
             self.stats.retransmitted += len(due)
         since_ack = now - self._last_ack
-        if since_ack > self.ack_period_s and now - self._last_frame < self.idle_timeout_s:
+        if self._stash and self._nack_due(now):
+            out.append(self._nack(self._earliest_stashed(), now))
+        elif self._ack_due is not None and now >= self._ack_due:
+            out.append(self._ack(now))
+        elif since_ack > self.ack_period_s and now - self._last_frame < self.idle_timeout_s:
             out.append(self._ack(now))
         elif self._keepalive() and since_ack > self.keepalive_s:
             out.append(self._ack(now))
@@ -386,6 +445,10 @@ class Transport:
             t = oldest + self.retransmit_s
             if t < self._last_heard + self.idle_timeout_s:
                 cands.append(t)
+        if self._ack_due is not None:
+            cands.append(self._ack_due)
+        if self._stash and self.nack_repeat_s is not None:
+            cands.append(self._last_nack + self.nack_repeat_s)
         if self._last_frame + self.idle_timeout_s > self._last_ack + self.ack_period_s:
             cands.append(self._last_ack + self.ack_period_s + 1e-9)
         elif self._keepalive():
