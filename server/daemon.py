@@ -54,6 +54,9 @@ log = logging.getLogger(__name__)
 
 STATUS_PERIOD_S = 1.0
 """Status messages on the stream, for the viewer's panel."""
+PROVISIONAL_FORGET_S = 10.0
+"""A tag localized under its report address (not joined) and unheard this long is dropped: it joined
+under another address, or left. Bounds what unknown blinks can hold."""
 ASSEMBLY_DEAD_AFTER = 3
 """Blinks of a tag a receiver may miss in a row before the assembler stops waiting for it: a receiver
 blocked for one tag then costs three assembly timeouts, not one per blink. One late report (a
@@ -140,6 +143,10 @@ class Daemon:
         self._frozen = False
         self.every("status-stream", STATUS_PERIOD_S, self._publish_status)
         self.every("stream-watch", WATCH_PERIOD_S, self.stream.watch)
+        if self.mac is not None:
+            self.mac.reports_seen = self._reports_seen
+            self.every("provisional-tags", PROVISIONAL_FORGET_S / 2,
+                       lambda: self.pipeline.forget_silent(self.tags.provisional, PROVISIONAL_FORGET_S))
 
     @property
     def url(self) -> str:
@@ -266,6 +273,12 @@ class Daemon:
         if self.mac is not None:
             # the slot monitor works on the receivers' time base (m.t), not the host clock
             self.mac.observe_blink(int(m.tag), m.seq, m.t)
+
+    def _reports_seen(self) -> tuple[int, int]:
+        """(compact, extended) reports from all receivers so far: the MAC's short-id width follows."""
+        compact = sum(p.channel.kinds["compact"] for p in self.ports)
+        extended = sum(p.channel.kinds["extended"] for p in self.ports)
+        return compact, extended
 
     def _port_state(self, rx: int, state: str) -> None:
         # only a port that was open and went away is waited for no more; one still opening at

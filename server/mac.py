@@ -2,12 +2,16 @@
 
 The paper's gateway (section 5) does three things, and so does :class:`MacController`:
 
-* **Discovery and onboarding.** A tag announces itself with JOIN_REQUEST (EUI-64, wanted rate). If
-  ``allow_join(eui)`` agrees (or the tag was added through :meth:`MacController.add_tag`), the
-  controller takes an 8-bit short id (the tag address in the UWB compact report) and a
-  collision-free slot class from :class:`xrloc_core.schedule.Schedule`, and sends SLOT_ASSIGNMENT,
-  repeated every ``assign_retry_s`` until the tag is heard blinking in its slot (or
-  ``assign_attempts`` are spent; a later join request starts over).
+* **Discovery and onboarding**, in seconds (docs/mac.md). Before it joins, a tag blinks unscheduled
+  with its factory address (its EUI's low 16 bits, or 8 with 13-byte reports), and the receivers hear
+  it: :meth:`MacController.observe_blink` hands every address nobody holds to the onboarding queue
+  (:class:`xrloc_core.onboarding.Onboarding`), which runs *join rounds* (JOIN_SLOTS: a polled slot
+  per heard address, plus open slots for tags the receivers cannot hear). A JOIN_REQUEST (EUI-64,
+  wanted rate) is admitted when ``allow_join(eui)`` agrees (or the tag was added through
+  :meth:`MacController.add_tag`): a short id (the tag address the UWB reports carry) and a
+  collision-free slot class from :class:`xrloc_core.schedule.Schedule`, answered by JOIN_ACCEPT, up
+  to 15 tags a packet, which carries the time, so the tag blinks in its slot at once. An accept not
+  confirmed (the tag heard in its slot) is repeated; the gateway transmits nothing while a round lasts.
 * **Global time sync.** A TIME_SYNC broadcast every ``sync_period_s`` (default 100 s) carries the
   gateway time at which it goes on air (sent with TX_AT, so the stamp is exact) and the superframe
   number. A tag that just joined gets extra syncs after ``join_sync_delays_s`` so it can discipline
@@ -23,9 +27,13 @@ Tags unheard for ``silence_timeout_s`` time out: their slots and short id are fr
 controller makes on its own (joins, re-slots, tags moved to make room); :meth:`add_tag` and
 :meth:`set_rate` return theirs to the caller. Callbacks that raise are logged and counted.
 
-Rules of the air: assignments, re-slots and leaves go through one sender task, syncs through the
-sync task, and all of them through the gateway client's air-time book, so nothing is sent on top of
-anything else; no method blocks the event loop.
+Short ids are 16 bits when the receivers send extended (14-byte) reports and 8 bits (1..254) with
+13-byte ones: ``short_id_bits = "auto"`` (the default) follows the reports seen
+(:meth:`MacController.reports_seen`), 8 or 16 fixes it.
+
+Rules of the air: one downlink at a time. Accepts, rounds, re-slots and leaves go through one
+sender task, syncs through the sync task, both under one lock and never inside a join round's
+listening window, and all through the gateway client's air-time book; no method blocks the loop.
 """
 
 from __future__ import annotations
@@ -39,6 +47,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
 from xrloc_core.errors import ConfigError, FrameError, XrlocError
+from xrloc_core.onboarding import OPEN_SLOTS, POLL_ROUND, POLL_SETTLE_S, AcceptPlan, Onboarding, RoundPlan
 from xrloc_core.schedule import (
     DRIFT_TOLERANCE_S,
     Allocation,
@@ -48,14 +57,20 @@ from xrloc_core.schedule import (
     SlotEvent,
     SlotMonitor,
 )
-from xrloc_core.wire.mac import SHORT_ID_MAX_COMPACT as SHORT_ID_MAX  # the 13-byte report's 8-bit address
+from xrloc_core.wire.airtime import lora_airtime_s
 from xrloc_core.wire.mac import (
+    JOIN_SLOTS_FLAG_8BIT,
+    POLL_MAX,
+    SHORT_ID_MAX,
+    SHORT_ID_MAX_COMPACT,
     SHORT_ID_MIN,
+    AcceptEntry,
+    JoinAccept,
     JoinRequest,
+    JoinSlots,
     Leave,
     LeaveReason,
     Reslot,
-    SlotAssignment,
     TimeSync,
     decode_mac,
 )
@@ -76,10 +91,21 @@ ASSIGN_RETRY_S = 1.0
 sync too, and a lost downlink should cost a second, not a join period."""
 ASSIGN_ATTEMPTS = 10
 """Give up repeating after this many; the tag's next join request starts over."""
-JOIN_SYNC_DELAYS_S = (0.3, 10.0, 40.0)
-"""Extra syncs after a join: one right after the assignment (a tag blinks in its slot only once it has a
-time reference), then two more so it can learn its rate (10 s and 40 s baselines) before the 100 s
-period; an undisciplined 10 ppm tag stays inside the guard for 36 s."""
+JOIN_SYNC_DELAYS_S = (10.0, 40.0)
+"""Extra syncs after a join, so the tag can learn its rate (10 s and 40 s baselines from the accept,
+which carries the time itself) before the 100 s period; an undisciplined 10 ppm tag stays inside
+the guard for 36 s."""
+RESLOT_SYNC_DELAY_S = 0.3
+"""A sync this soon after a re-slot: a tag that drifted needs a fresh time reference."""
+DOWNLINK_LEAD_S = 0.05
+"""A JOIN_ACCEPT or JOIN_SLOTS is booked this far ahead of the gateway clock (it carries its own
+transmit time, like a sync): serial and loop latency are a few ms; a late one is refused TOO_LATE
+by the gateway and simply built again."""
+SENDER_POLL_S = 0.02
+"""The sender looks at the onboarding queue at least this often (a round waits for addresses to
+settle, an accept for its repeat time); joins, new addresses and queued downlinks wake it at once."""
+SENDER_RETRY_S = 0.1
+"""After a downlink the gateway could not send, the sender waits this long before the next try."""
 MIN_SYNC_GAP_S = 1.0
 """Extra syncs closer than this to another are merged: one reference serves every tag."""
 RESLOT_HOLDOFF_S = 3.0
@@ -102,6 +128,7 @@ SLOT_US_TOLERANCE = 1e-6
 """slot_s * 1e6 may miss a whole number by float round-off (0.001 * 1e6), never by more."""
 MIN_SUPERFRAME_S = 0.1
 """TIME_SYNC numbers superframes in 32 bits: at 0.1 s or longer that lasts 13.6 years of gateway uptime."""
+SHORT_ID_BITS = ("auto", 8, 16)
 SETTLE_S = 0.05
 """After the sync that gives a tag its time reference, blinks older than this were unscheduled."""
 
@@ -131,6 +158,13 @@ class MacConfig:
     reslot_lead_superframes: int = RESLOT_LEAD_SUPERFRAMES
     sync_lead_s: float = SYNC_LEAD_S
     tick_s: float = TICK_S
+    short_id_bits: int | str = "auto"
+    """Short ids (= report tag addresses): ``"auto"`` 16 bits once the receivers are seen sending
+    extended reports only, else 8; or fixed at 8 or 16."""
+    poll_round: int = POLL_ROUND
+    open_slots: int = OPEN_SLOTS
+    poll_settle_s: float = POLL_SETTLE_S
+    downlink_lead_s: float = DOWNLINK_LEAD_S
 
     def __post_init__(self) -> None:
         def bad(key: str, msg: str) -> ConfigError:
@@ -140,7 +174,8 @@ class MacConfig:
             return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
         positive = ("sync_period_s", "slot_s", "silence_timeout_s", "assign_retry_s", "min_sync_gap_s",
-                    "drift_tolerance_s", "loss_window_s", "sync_lead_s", "tick_s")
+                    "drift_tolerance_s", "loss_window_s", "sync_lead_s", "tick_s", "poll_settle_s",
+                    "downlink_lead_s")
         for key in positive:
             v = getattr(self, key)
             if not number(v) or not v > 0:
@@ -164,6 +199,15 @@ class MacConfig:
             raise bad("superframe_slots", f"superframe_slots * slot_s must be at least {MIN_SUPERFRAME_S:g} s "
                                           "(TIME_SYNC numbers superframes in 32 bits), "
                                           f"got {self.superframe_s:g} s")
+        if self.short_id_bits not in SHORT_ID_BITS or isinstance(self.short_id_bits, bool):
+            raise bad("short_id_bits", f'must be "auto", 8 or 16, got {self.short_id_bits!r}')
+        if not isinstance(self.poll_round, int) or isinstance(self.poll_round, bool) \
+                or not 1 <= self.poll_round <= POLL_MAX:
+            raise bad("poll_round", f"must be an integer 1..{POLL_MAX} (addresses a JOIN_SLOTS carries), "
+                                    f"got {self.poll_round!r}")
+        if not isinstance(self.open_slots, int) or isinstance(self.open_slots, bool) \
+                or not 0 <= self.open_slots <= 255:
+            raise bad("open_slots", f"must be an integer 0..255, got {self.open_slots!r}")
         if not isinstance(self.join, str) or self.join not in ("open", "registered"):
             raise bad("join", f'must be "open" or "registered", got {self.join!r}')
         if self.drift_tolerance_s >= self.slot_s / 2:
@@ -193,6 +237,7 @@ class Gateway(Protocol):
     async def transmit(self, packet: bytes, *, at_us: int | None = None) -> Any: ...
     def gateway_time_us(self, host_s: float | None = None) -> int | None: ...
     def earliest_start_us(self, at_us: int, n_bytes: int) -> int: ...
+    def airtime_s(self, n_bytes: int) -> float: ...
     def status(self) -> dict[str, Any]: ...
 
 
@@ -205,10 +250,8 @@ class _Tag:
     alloc: Allocation
     epoch: int
     state: str = "reserved"
-    """reserved (added, never heard) -> assigning (join seen, assignment out) -> active (heard in slot)."""
+    """reserved (added, never heard) -> assigning (join seen, accept out) -> active (heard in slot)."""
     last_heard: float | None = None
-    assign_attempts: int = 0
-    next_assign: float = 0.0
     watch_after: float | None = None
     """Loop time after which its blinks are checked against the slot (its time reference is out)."""
     waiting_sync: bool = False
@@ -234,6 +277,11 @@ class _Counters:
     joins_refused: int = 0
     """Accepted but no capacity (slots or short ids)."""
     assignments_sent: int = 0
+    """Tags' entries in JOIN_ACCEPTs sent (first ones and repeats)."""
+    accepts_sent: int = 0
+    """JOIN_ACCEPT packets sent."""
+    join_rounds: int = 0
+    """JOIN_SLOTS packets sent (join rounds)."""
     syncs_sent: int = 0
     sync_failures: int = 0
     reslots: int = 0
@@ -304,12 +352,21 @@ class MacController:
                                    confirm_blinks=cfg.confirm_blinks, drift_blinks=cfg.drift_blinks,
                                    loss_window_s=cfg.loss_window_s, loss_threshold=cfg.loss_threshold,
                                    loss_min=cfg.loss_min)
+        airtime = getattr(gateway, "airtime_s", None) or lora_airtime_s
+        self.onboarding = Onboarding(self.schedule, airtime=airtime, address_bits=16, poll_round=cfg.poll_round,
+                                     open_slots=cfg.open_slots, assign_retry_s=cfg.assign_retry_s,
+                                     assign_attempts=cfg.assign_attempts, poll_settle_s=cfg.poll_settle_s,
+                                     confirm_periods=cfg.confirm_blinks + 2.0)
+        self._airtime = airtime
         self.counters = _Counters()
         self._tags: dict[str, _Tag] = {}
         self._by_short: dict[int, str] = {}
         self._queue: asyncio.Queue[_Downlink] | None = None
         self._tasks = TaskSet("mac")
         self._wake_sync: asyncio.Event | None = None
+        self._wake_sender: asyncio.Event | None = None
+        self._air: asyncio.Lock | None = None
+        self._sending = "downlink"
         self._extra_syncs: list[float] = []
         self._next_sync = 0.0
         self._last_sync: dict[str, Any] | None = None
@@ -317,6 +374,10 @@ class MacController:
         """Short id -> (last owner, loop time freed)."""
         self._unassigned: dict[str, None] = {}
         """Tags heard joining that got no short id (policy, capacity): they blink with factory addresses."""
+        self._bits = 16 if cfg.short_id_bits == 16 else 8
+        self.reports_seen: Callable[[], tuple[int, int]] | None = None
+        """``() -> (compact, extended)``: reports of each kind seen from the receivers so far (the
+        daemon sets it); with ``short_id_bits = "auto"`` it decides the width of new short ids."""
         self._warn = LogOnce(log)
         self._running = False
         gateway.on_packet = self.packet_received
@@ -330,6 +391,8 @@ class MacController:
         self._running = True
         self._queue = asyncio.Queue()
         self._wake_sync = asyncio.Event()
+        self._wake_sender = asyncio.Event()
+        self._air = asyncio.Lock()
         self._next_sync = self._now()
         await self.gateway.start()
         self._tasks.spawn("sender", self._sender())
@@ -344,6 +407,11 @@ class MacController:
         await self.gateway.stop()
 
     # -- the daemon's API -----------------------------------------------------------------------
+
+    @property
+    def address_bits(self) -> int:
+        """Width of the short ids handed out now: 8 (13-byte reports) or 16 (extended reports)."""
+        return self._bits
 
     def restore(self, assignments: list[TagAssignment]) -> None:
         """Reinstate persisted assignments exactly (no new slots, no callbacks). A record that clashes
@@ -416,18 +484,30 @@ class MacController:
         self._drop(tag)
 
     def observe_blink(self, short_id: int, seq: int, rx_time_s: float) -> None:
-        """Every assembled blink: tag address ``short_id``, sequence number, receiver time (s)."""
+        """Every assembled blink: tag address ``short_id``, sequence number, receiver time (s).
+
+        An address nobody holds is an unjoined tag's factory address: the onboarding queue polls it
+        in its next join round."""
         eui = self._by_short.get(short_id)
+        now = self._now()
         if eui is None:
+            pending = self.onboarding.eui_of_factory(short_id)
+            tag = self._tags.get(eui_text(pending)) if pending is not None else None
+            if tag is not None:  # blinking with its factory address until its accept arrives
+                tag.last_heard = now
+                return
             self.counters.unknown_blinks += 1
+            self.onboarding.address_heard(short_id, now)
+            self._wake()
             return
         tag = self._tags[eui]
         if tag.state == "reserved":
             # Not told its short id yet: whoever blinks with that address is another tag (a factory
-            # address of an unassigned tag).
+            # address of an unassigned tag) - or this one, with a factory address equal to its id.
             self.counters.unknown_blinks += 1
+            self.onboarding.address_heard(short_id, now)
+            self._wake()
             return
-        now = self._now()
         tag.last_heard = now
         tag.blinks += 1
         if tag.watch_after is not None and now >= tag.watch_after:
@@ -438,8 +518,18 @@ class MacController:
         for ev in self.monitor.observe(eui, seq, rx_time_s):
             self._event(tag, ev, now)
 
-    def eui_for(self, short_id: int) -> str | None:
-        return self._by_short.get(short_id)
+    def eui_for(self, address: int) -> str | None:
+        """The tag a report's address names: its short id, or the factory address it blinks with
+        while its accept is under way; ``None`` for an unjoined tag."""
+        eui = self._by_short.get(address)
+        if eui is not None:
+            return eui
+        pending = self.onboarding.eui_of_factory(address)
+        return None if pending is None else eui_text(pending)
+
+    def factory_address(self, eui: str) -> int:
+        """The address ``eui`` blinks with before it joins: its low 16 bits (8 with 13-byte reports)."""
+        return eui_int(eui) & ((1 << self._bits) - 1)
 
     def assignment(self, eui: str) -> TagAssignment | None:
         tag = self._tags.get(eui)
@@ -460,10 +550,12 @@ class MacController:
             }
         occ = self.schedule.occupancy()
         c = self.counters
+        ob = self.onboarding.status()
         return {
             "running": self._running,
             "join": self.config.join,
             "sync_period_s": self.config.sync_period_s,
+            "short_id_bits": self._bits,
             # flat figures first (exported as metrics), then the detail
             "occupancy": occ["fraction"],
             "used_slots": occ["used_slots"],
@@ -471,17 +563,21 @@ class MacController:
             "max_free_rate_hz": occ["max_free_rate_hz"],
             "tags_assigned": len(self._tags),
             "tags_active": sum(1 for t in self._tags.values() if t.state == "active"),
+            "tags_waiting": ob["waiting"],
             "syncs": c.syncs_sent,
             "reslots": c.reslots,
             "moves": c.moves,
             "joins": c.joins,
             "joins_refused": c.joins_refused,
             "joins_rejected": c.joins_rejected,
+            "join_rounds": c.join_rounds,
+            "accepts": c.accepts_sent,
             "timeouts": c.timeouts,
             "uplink_errors": c.uplink_errors,
             "downlink_failures": c.downlink_failures,
             "schedule": occ,
             "counters": c.as_dict(),
+            "onboarding": ob,
             "last_sync": self._last_sync,
             "tags": tags,
             "gateway": self.gateway.status(),
@@ -521,7 +617,7 @@ class MacController:
                 self._warn(f"reject:{eui}", "MAC: join of %s refused by the join policy", eui)
                 return
             try:
-                tag = self._allocate(eui, rate_hz)
+                tag = self._allocate(eui, rate_hz, epoch=self._current_superframe())
             except (CapacityError, ScheduleError) as exc:
                 self.counters.joins_refused += 1
                 self._note_unassigned(eui)
@@ -531,15 +627,12 @@ class MacController:
             self._call(self.on_assignment, tag.assignment())
         self.counters.joins_accepted += 1
         now = self._now()
-        if tag.state == "assigning" and tag.assign_attempts and now < tag.next_assign:
-            return  # a repeat is already on its way
         tag.state = "assigning"
         tag.last_heard = now
-        tag.assign_attempts = 0
-        tag.next_assign = now
         self.monitor.forget(eui)
         tag.watch_after = None
-        self._assign(tag, now)
+        self.onboarding.admit(eui_int(eui), tag.short_id, tag.alloc, now, factory=self.factory_address(eui))
+        self._wake()
 
     def _note_unassigned(self, eui: str) -> None:
         self._unassigned.pop(eui, None)
@@ -559,14 +652,18 @@ class MacController:
 
     # -- assignments ----------------------------------------------------------------------------
 
-    def _allocate(self, eui: str, rate_hz: float) -> _Tag:
+    def _allocate(self, eui: str, rate_hz: float, *, epoch: int | None = None) -> _Tag:
         short = self._free_short_id(eui)
         if short is None:
             g = self.schedule.grant(rate_hz)
+            most = self._short_id_max()
+            why = ("the receivers send 13-byte reports with an 8-bit tag address" if most == SHORT_ID_MAX_COMPACT
+                   else "16-bit short ids")
             raise CapacityError(rate_hz, g.rate_hz, g.period_slots, self.schedule.free_slots,
                                 self.schedule.superframe_slots, self.schedule.max_free_rate_hz(),
-                                message=f"all {SHORT_ID_MAX - SHORT_ID_MIN + 1} short ids are in use "
-                                        f"(the UWB report has an 8-bit tag address); remove a tag first")
+                                message=f"all {most - SHORT_ID_MIN + 1} short ids are in use ({why}); "
+                                        f"remove a tag first")
+        moved_any = False
         try:
             alloc = self.schedule.allocate(eui, rate_hz)
         except CapacityError:
@@ -577,7 +674,12 @@ class MacController:
             alloc = self.schedule.get(eui)
             for a in moved:
                 self._moved(self._tags[a.key], a)
-        tag = _Tag(eui, short, alloc, self._effective_superframe())
+            moved_any = bool(moved)
+        # A join takes slots that are free now: its accept holds from the current superframe. Slots
+        # freed by tags moved away are handed over a few superframes ahead, as their re-slots take effect.
+        if epoch is None or moved_any:
+            epoch = self._effective_superframe()
+        tag = _Tag(eui, short, alloc, epoch)
         self._tags[eui] = tag
         self._by_short[short] = eui
         return tag
@@ -590,49 +692,31 @@ class MacController:
             self._send_reslot(tag)
         self._call(self.on_assignment, tag.assignment())
 
-    def _free_short_id(self, eui: str) -> int | None:
-        """The EUI's low byte when free, else the lowest free id.
+    def _short_id_max(self) -> int:
+        return SHORT_ID_MAX if self._bits == 16 else SHORT_ID_MAX_COMPACT
 
-        Before it has a short id a tag blinks with its factory address, its EUI's low byte; keeping
-        that as its short id means its address never changes, and no other tag is given an address
-        that an unassigned tag may still be blinking with. An id freed less than a silence timeout
-        ago goes to another tag only when nothing else is left: its old owner may not have heard
-        the leave and still blink with it.
+    def _free_short_id(self, eui: str) -> int | None:
+        """The EUI's factory address when free, else the lowest free id.
+
+        Before it has a short id a tag blinks with its factory address (the EUI's low 16 bits, or
+        its low byte with 13-byte reports); keeping that as its short id means its address never
+        changes, and no other tag is given an address that an unassigned tag may still be blinking
+        with. An id freed less than a silence timeout ago goes to another tag only when nothing else
+        is left: its old owner may not have heard the leave and still blink with it.
         """
         now = self._now()
+        most = self._short_id_max()
         quarantined = {s for s, (owner, t) in self._freed.items()
                        if owner != eui and now - t < self.config.silence_timeout_s}
-        own = eui_int(eui) & 0xFF
-        if SHORT_ID_MIN <= own <= SHORT_ID_MAX and own not in self._by_short and own not in quarantined:
+        own = self.factory_address(eui)
+        if SHORT_ID_MIN <= own <= most and own not in self._by_short and own not in quarantined:
             return own
-        taken_by_factory = {eui_int(t) & 0xFF for t in self._unassigned}
+        taken_by_factory = {self.factory_address(t) for t in self._unassigned}
         for avoid in (taken_by_factory | quarantined, quarantined, set()):
-            for s in range(SHORT_ID_MIN, SHORT_ID_MAX + 1):
+            for s in range(SHORT_ID_MIN, most + 1):
                 if s not in self._by_short and s not in avoid:
                     return s
         return None
-
-    def _assign(self, tag: _Tag, now: float) -> None:
-        tag.assign_attempts += 1
-        tag.next_assign = now + self.config.assign_retry_s
-        eui = tag.eui
-
-        def build() -> bytes | None:
-            t = self._tags.get(eui)
-            if t is None or t.state != "assigning":
-                return None
-            a = t.alloc
-            return SlotAssignment(eui_int(eui), t.short_id, a.slot, a.period_slots, t.epoch).encode()
-
-        def sent() -> None:
-            t = self._tags.get(eui)
-            if t is not None and t.watch_after is None and not self.monitor.watching(eui):
-                t.waiting_sync = True  # it blinks in its slot once the next sync gives it the time
-            self.counters.assignments_sent += 1
-
-        self._enqueue(_Downlink("assignment", build, eui=eui, sent=sent))
-        self._request_syncs(now, self.config.join_sync_delays_s if tag.assign_attempts == 1
-                            else self.config.join_sync_delays_s[:1])
 
     def _send_reslot(self, tag: _Tag) -> None:
         eui = tag.eui
@@ -658,7 +742,7 @@ class MacController:
 
         # Sent or not, watch it again after the next sync: still off means another correction.
         self._enqueue(_Downlink("reslot", build, eui=eui, sent=sent, failed=sent))
-        self._request_syncs(self._now(), self.config.join_sync_delays_s[:1])
+        self._request_syncs(self._now(), (RESLOT_SYNC_DELAY_S,))
 
     def _send_leave(self, short_id: int, reason: int) -> None:
         self.counters.leaves_sent += 1
@@ -672,6 +756,7 @@ class MacController:
         if tag.eui in self.schedule:
             self.schedule.free(tag.eui)
         self.monitor.forget(tag.eui)
+        self.onboarding.remove(eui_int(tag.eui))
 
     # -- slot policing --------------------------------------------------------------------------
 
@@ -680,11 +765,14 @@ class MacController:
             if tag.state != "active":
                 log.info("MAC: tag %s heard in slot %d/%d", tag.eui, tag.alloc.slot, tag.alloc.period_slots)
             tag.state = "active"
+            self.onboarding.confirmed(eui_int(tag.eui))
             return
         if ev.kind == "drift":
             self.counters.drift_events += 1
         else:
             self.counters.loss_events += 1
+        if tag.state == "assigning":
+            return  # not heard in its slot yet: its accept may be lost, and is repeated anyway
         if now - tag.last_correction < self.config.reslot_holdoff_s:
             return
         if ev.kind == "drift":
@@ -696,9 +784,12 @@ class MacController:
         # Losing blinks: who is off? Correct the offender; if everyone keeps time, move the victim.
         # A tag whose correction is still on its way (sent, not yet watched again) is the likely
         # offender too: give that correction time before moving anyone.
+        # Tags still waiting for their accept, or to be polled, blink unscheduled: they are the likely
+        # interferers, and will be slotted without anyone moving.
         tol = self.config.drift_tolerance_s
-        pending = any(t is not tag and t.correcting for t in self._tags.values())
-        offenders = [t for t in self._tags.values() if t is not tag
+        pending = self.onboarding.waiting > 0 or any(
+            t is not tag and (t.correcting or t.state == "assigning") for t in self._tags.values())
+        offenders = [t for t in self._tags.values() if t is not tag and t.state == "active"
                      and (r := self.monitor.residual_s(t.eui)) is not None and abs(r) > tol
                      and now - t.last_correction >= self.config.reslot_holdoff_s]
         if abs(ev.residual_s) > tol:
@@ -719,26 +810,62 @@ class MacController:
                  ev.loss_fraction * 100, alloc.slot)
         self._moved(tag, alloc)
 
-    # -- tasks ----------------------------------------------------------------------------------
+    # -- the sender: accepts, join rounds, re-slots, leaves --------------------------------------
+
+    def _wake(self) -> None:
+        if self._wake_sender is not None:
+            self._wake_sender.set()
 
     def _enqueue(self, d: _Downlink) -> None:
         if self._queue is None:
-            return  # not started: the assignment is sent when the tag asks again
+            return  # not started: the tag is told when it asks again
         self._queue.put_nowait(d)
+        self._wake()
 
     async def _sender(self) -> None:
-        assert self._queue is not None
+        assert self._queue is not None and self._wake_sender is not None
         while True:
-            d = await self._queue.get()
             await self._until_ready()
+            self._sending = "downlink"
             try:
-                await self._send_downlink(d)
+                busy = await self._send_next()
             except Exception as exc:  # a packet that cannot be built or encoded must not stop the sender
                 self.counters.task_errors += 1
                 self.counters.downlink_failures += 1
-                self._warn(f"loop:sender:{d.kind}", "MAC: %s dropped: %s", d.kind, exc, exc_info=exc)
+                self._warn(f"loop:sender:{self._sending}", "MAC: %s dropped: %s", self._sending, exc, exc_info=exc)
+                busy = False
+            if busy:
+                continue
+            self._wake_sender.clear()
+            wait = SENDER_POLL_S
+            listen = self.onboarding.listening_until() - self._now()
+            if listen > 0:
+                wait = listen  # nothing goes out while a join round listens
+            await _wait(self._wake_sender, wait)
+
+    async def _send_next(self) -> bool:
+        """Send one downlink if one is due; returns whether the sender should look again at once."""
+        assert self._queue is not None and self._air is not None
+        if self._now() < self.onboarding.listening_until():
+            return False
+        if not self._queue.empty():
+            d = self._queue.get_nowait()
+            self._sending = d.kind
+            try:
+                await self._send_downlink(d)
+            except Exception:
                 if d.failed is not None:
                     self._call(lambda _: d.failed(), None)
+                raise
+            return True
+        plan = self.onboarding.next_downlink(self._now())
+        if plan is None:
+            return False
+        self._sending = "accept" if isinstance(plan, AcceptPlan) else "join round"
+        ok = await self._send_plan(plan)
+        if not ok:
+            await asyncio.sleep(SENDER_RETRY_S)
+        return ok
 
     async def _until_ready(self) -> None:
         """Hold downlinks while the gateway is opening or away; repeats are rebuilt when it is back."""
@@ -764,7 +891,93 @@ class MacController:
             if d.failed is not None:
                 d.failed()
 
+    async def _send_plan(self, plan: AcceptPlan | RoundPlan) -> bool:
+        """One JOIN_ACCEPT or JOIN_SLOTS, timed (it carries its own transmit time, as a sync does)."""
+        slot_us = int(round(self.config.slot_s * 1e6))
+        slots = self.config.superframe_slots
+        superframe_us = self.config.superframe_s * 1e6
+        if isinstance(plan, AcceptPlan):
+            tags = [t for g in plan.tags if (t := self._tags.get(eui_text(g.eui))) is not None
+                    and t.state == "assigning"]
+            if not tags:
+                for g in plan.tags:  # all left or were removed meanwhile
+                    self.onboarding.remove(g.eui)
+                return True
+            entries = tuple(AcceptEntry(eui_int(t.eui), t.short_id, t.alloc.slot, t.alloc.period_slots) for t in tags)
+            size = len(JoinAccept(0, 0, 0, entries, slot_us, slots).encode())
+            epoch = [0]
+
+            def build(at_us: int) -> bytes:
+                sf = int(at_us // superframe_us)
+                # the slots are the tags' from the accept's superframe on (later for slots handed over)
+                epoch[0] = max([sf, *(t.epoch for t in tags)])
+                return JoinAccept(at_us, sf, epoch[0], entries, slot_us, slots).encode()
+            kind = "accept"
+        else:
+            flags = JOIN_SLOTS_FLAG_8BIT if self._bits == 8 else 0
+            slot_ms = max(1, int(round(plan.slot_s * 1000)))
+            size = len(JoinSlots(0, 0, slot_ms, plan.open_slots, plan.polled, flags).encode())
+
+            def build(at_us: int) -> bytes:
+                return JoinSlots(at_us, int(at_us // superframe_us), slot_ms, plan.open_slots, plan.polled,
+                                 flags).encode()
+            kind = "join round"
+        sent = await self._timed(size, build, self.config.downlink_lead_s, kind)
+        if sent is None:
+            self.counters.downlink_failures += 1
+            return False
+        start, air, _at_us = sent
+        self.onboarding.sent(plan, start, air)
+        self._time_carried(start)
+        if isinstance(plan, AcceptPlan):
+            self.counters.accepts_sent += 1
+            self.counters.assignments_sent += len(tags)
+            settle = start + air + SETTLE_S
+            for t in tags:
+                t.epoch = epoch[0]
+                # it blinks in its slot from the accept on: watch it from then
+                t.waiting_sync = False
+                t.watch_after = max(settle, self._host_time_of_superframe(epoch[0]))
+            self._request_syncs(start, self.config.join_sync_delays_s)
+        else:
+            self.counters.join_rounds += 1
+        return True
+
+    async def _timed(self, size: int, build: Callable[[int], bytes], lead_s: float,
+                     kind: str) -> tuple[float, float, int] | None:
+        """A packet that carries its own transmit time: booked ``lead_s`` ahead of the gateway clock,
+        built for that time and sent with TX_AT, all under the air lock (nothing can move its start).
+        Returns (loop time it started, air time, gateway start us) or ``None``."""
+        gw = self.gateway
+        assert self._air is not None
+        async with self._air:
+            await self._listening()
+            now_us = gw.gateway_time_us()
+            if now_us is None:
+                return None
+            at_us = gw.earliest_start_us(now_us + int(lead_s * 1e6), size)
+            packet = build(at_us)
+            res = await self._tx(packet, at_us, kind)
+        if res is None:
+            return None
+        started_us = int(getattr(res, "t_us", 0) or at_us)
+        now_gw = gw.gateway_time_us()
+        # the result comes back as the packet goes on air: its start is now, give or take the serial hop
+        start = self._now() - max(0.0, ((now_gw if now_gw is not None else started_us) - started_us) * 1e-6)
+        return start, self._airtime(len(packet)), started_us
+
     async def _transmit(self, packet: bytes, at_us: int | None, kind: str) -> Any:
+        """An untimed downlink (re-slot, leave), under the air lock."""
+        assert self._air is not None
+        async with self._air:  # one downlink at a time, and none while a join round listens
+            await self._listening()
+            return await self._tx(packet, at_us, kind)
+
+    async def _listening(self) -> None:
+        while (wait := self.onboarding.listening_until() - self._now()) > 0:
+            await asyncio.sleep(wait)
+
+    async def _tx(self, packet: bytes, at_us: int | None, kind: str) -> Any:
         try:
             res = await self.gateway.transmit(packet, at_us=at_us)
         except GatewayUnavailable as exc:
@@ -779,6 +992,8 @@ class MacController:
             return None
         return res
 
+    # -- syncs ----------------------------------------------------------------------------------
+
     def _request_syncs(self, now: float, delays: tuple[float, ...]) -> None:
         gap = self.config.min_sync_gap_s
         for d in delays:
@@ -790,6 +1005,11 @@ class MacController:
         if self._wake_sync is not None:
             self._wake_sync.set()
 
+    def _time_carried(self, t: float) -> None:
+        """A downlink that carries the time went out at ``t``: extra syncs close to it are served."""
+        gap = self.config.min_sync_gap_s
+        self._extra_syncs = [x for x in self._extra_syncs if abs(x - t) >= gap]
+
     async def _sync_loop(self) -> None:
         assert self._wake_sync is not None
         while True:
@@ -797,10 +1017,7 @@ class MacController:
             wait = due - self._now()
             if wait > 0:
                 self._wake_sync.clear()
-                try:
-                    await asyncio.wait_for(self._wake_sync.wait(), wait)
-                except asyncio.TimeoutError:
-                    pass
+                await _wait(self._wake_sync, wait)
                 continue
             now = self._now()
             self._extra_syncs = [t for t in self._extra_syncs if t > now + self.config.min_sync_gap_s]
@@ -822,23 +1039,22 @@ class MacController:
 
     async def _send_sync(self) -> bool:
         gw = self.gateway
-        if not gw.ready:
+        if not gw.ready or self._air is None:
             return False
-        now_us = gw.gateway_time_us()
-        if now_us is None:
-            return False
-        size = len(TimeSync(0, 0).encode())
-        at_us = gw.earliest_start_us(now_us + int(self.config.sync_lead_s * 1e6), size)
         superframe_us = self.config.superframe_s * 1e6
-        packet = TimeSync(at_us, int(at_us // superframe_us), int(round(self.config.slot_s * 1e6)),
-                          self.config.superframe_slots).encode()
+
+        def build(at_us: int) -> bytes:
+            return TimeSync(at_us, int(at_us // superframe_us), int(round(self.config.slot_s * 1e6)),
+                            self.config.superframe_slots).encode()
+
         sent_at = self._now()
-        res = await self._transmit(packet, at_us, "sync")
-        if res is None:
+        sent = await self._timed(len(TimeSync(0, 0).encode()), build, self.config.sync_lead_s, "sync")
+        if sent is None:
             return False
+        _start, _air, at_us = sent
         self.counters.syncs_sent += 1
-        self._last_sync = {"gateway_time_us": int(getattr(res, "t_us", at_us) or at_us),
-                           "superframe": int(at_us // superframe_us), "host_time_s": sent_at}
+        self._last_sync = {"gateway_time_us": at_us, "superframe": int(at_us // superframe_us),
+                           "host_time_s": sent_at}
         self._refresh_epochs(int(at_us // superframe_us))
         # Tags that were waiting for a time reference blink in their slots from now on.
         settle = self._now() + SETTLE_S
@@ -866,6 +1082,8 @@ class MacController:
                 self._send_reslot(tag)
             self._call(self.on_assignment, tag.assignment())
 
+    # -- housekeeping ---------------------------------------------------------------------------
+
     async def _housekeeping(self) -> None:
         while True:
             await asyncio.sleep(self.config.tick_s)
@@ -876,10 +1094,11 @@ class MacController:
 
     def _tick(self, now: float) -> None:
         cfg = self.config
+        self._update_bits()
         for tag in list(self._tags.values()):
-            # A tag still being assigned may be quiet while it waits for its epoch or a lost downlink
+            # A tag still being assigned may be quiet while it waits for its epoch or a lost accept
             # is repeated: its silence counts once the repeats are spent.
-            assigning = tag.state == "assigning" and tag.assign_attempts < cfg.assign_attempts
+            assigning = tag.state == "assigning" and self.onboarding.pending(eui_int(tag.eui))
             if (not assigning and tag.last_heard is not None
                     and now - tag.last_heard > cfg.silence_timeout_s):
                 log.info("MAC: tag %s silent for %.0f s: removed", tag.eui, now - tag.last_heard)
@@ -887,12 +1106,26 @@ class MacController:
                 self._send_leave(tag.short_id, LeaveReason.TIMEOUT)
                 self._drop(tag)
                 self._call(self.on_removed, tag.eui)
-                continue
-            if tag.state == "assigning" and now >= tag.next_assign:
-                if tag.assign_attempts < cfg.assign_attempts:
-                    self._assign(tag, now)
+
+    def _update_bits(self) -> None:
+        """``short_id_bits = "auto"``: 16-bit ids once the receivers send extended reports only."""
+        if self.config.short_id_bits != "auto" or self.reports_seen is None:
+            return
+        compact, extended = self.reports_seen()
+        bits = 16 if extended and not compact else 8
+        if bits != self._bits:
+            log.info("MAC: the receivers send %s reports: %d-bit short ids from now on",
+                     "extended" if bits == 16 else "13-byte", bits)
+            if bits == 8 and any(t.short_id > SHORT_ID_MAX_COMPACT for t in self._tags.values()):
+                self._warn("bits", "MAC: receivers send 13-byte reports again: tags with short ids above "
+                                   "%d cannot be told apart by them", SHORT_ID_MAX_COMPACT)
+            self._bits = bits
 
     # -- helpers --------------------------------------------------------------------------------
+
+    def _current_superframe(self) -> int:
+        us = self.gateway.gateway_time_us()
+        return 0 if us is None else int(us // (self.config.superframe_s * 1e6))
 
     def _host_time_of_superframe(self, superframe: int) -> float:
         """Loop time at which ``superframe`` starts, by the gateway clock (now if unknown)."""
@@ -918,6 +1151,16 @@ class MacController:
             self.counters.callback_errors += 1
             self._warn("callback", "MAC: callback %s failed: %s", getattr(cb, "__name__", cb), exc,
                        exc_info=exc)
+
+
+async def _wait(event: asyncio.Event, timeout_s: float) -> None:
+    """Until ``event`` is set or ``timeout_s`` passed. (``asyncio.wait_for`` on 3.11 can swallow a
+    cancellation that coincides with the event; ``asyncio.timeout`` cannot.)"""
+    try:
+        async with asyncio.timeout(timeout_s):
+            await event.wait()
+    except TimeoutError:
+        pass
 
 
 def config_from_options(options: dict[str, Any], join: str = "open") -> MacConfig:

@@ -130,6 +130,7 @@ class Pipeline:
         self.c_filter_errors = m.counter("xrloc_filter_errors_total")
         self.c_dropped = m.counter("xrloc_blinks_dropped_busy_total")
         self.c_tap_errors = m.counter("xrloc_tap_errors_total")
+        self.c_renamed = m.counter("xrloc_tags_renamed_total")
         self.s_filter = m.summary("xrloc_filter_update_seconds")
         self.s_pipeline = m.summary("xrloc_read_to_publish_seconds")
         m.describe("xrloc_reports_total", "Receiver reports decoded, per receiver")
@@ -140,6 +141,7 @@ class Pipeline:
         m.describe("xrloc_filter_errors_total", "Filter updates that raised")
         m.describe("xrloc_blinks_dropped_busy_total", "Blinks dropped because the tag's filter was behind")
         m.describe("xrloc_tap_errors_total", "Measurement taps (calibration capture) that raised")
+        m.describe("xrloc_tags_renamed_total", "Waiting tags whose track went on under their EUI-64 once joined")
         m.describe("xrloc_filter_update_seconds", "Particle filter update time")
         m.describe("xrloc_read_to_publish_seconds", "From the last report byte read to the fix publish")
 
@@ -296,6 +298,32 @@ class Pipeline:
     def forget(self, tag: str) -> None:
         """Drop a tag's filter (deleted, or left the MAC)."""
         self.tags.pop(tag, None)
+
+    def rename(self, was: str, tag: str) -> bool:
+        """The tag localized as ``was`` is ``tag`` from now on (a waiting tag joined the MAC): its
+        filter carries on, so its track continues without a jump, and the stream's clients hear of
+        it (a ``tag`` event ``identified``, with ``was``) before its first fix under the new name. Nothing happens when ``was`` is
+        unknown or ``tag`` already has a filter."""
+        live = self.tags.get(was)
+        if live is None or tag in self.tags:
+            return False
+        del self.tags[was]
+        live.tag = tag
+        if hasattr(live.filter, "tag"):
+            live.filter.tag = tag
+        self.tags[tag] = live
+        self.hub.tag_event("identified", tag, was=was)
+        self.c_renamed.inc()
+        return True
+
+    def forget_silent(self, names: Callable[[str], bool], silent_s: float) -> int:
+        """Drop the filters of tags ``names`` selects that no blink reached for ``silent_s``; returns
+        how many (provisional tags that joined under another address, or left)."""
+        cut = time.time() - silent_s
+        gone = [t for t, live in self.tags.items() if live.last_seen_s < cut and names(t)]
+        for t in gone:
+            del self.tags[t]
+        return len(gone)
 
     def set_bias(self, bias: Any) -> None:
         """Use the hardware bias ``bias`` from now on: for every filter made later, and for every

@@ -27,7 +27,7 @@ from .tags import TagService
 from .tasks import LoopErrors, TaskSet
 
 MAC_COUNTS = frozenset({"syncs", "reslots", "moves", "joins", "joins_refused", "joins_rejected", "timeouts",
-                        "uplink_errors", "downlink_failures"})
+                        "uplink_errors", "downlink_failures", "join_rounds", "accepts"})
 """The MAC status figures that only grow (exported as counters); its other numbers go up and down."""
 
 

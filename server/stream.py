@@ -438,17 +438,24 @@ class StreamHub:
 
     # -- tag events --------------------------------------------------------------------------------
 
-    def tag_event(self, event: str, tag: str, name: str | None = None) -> None:
+    def tag_event(self, event: str, tag: str, name: str | None = None, was: str | None = None) -> None:
         """A ``tag`` message to every client that takes them: ``joined`` (its first fix since the
         daemon started or the tag left), ``lost`` (silent, or the filter lost it), ``found`` (a fix
-        again), from the hub itself; ``left`` and ``renamed`` from the tag registry."""
+        again), from the hub itself; ``left`` and ``renamed`` (a new display name) from the tag
+        registry; ``identified`` from the pipeline, with ``was``: a tag localized under its report
+        address before it joined the MAC goes on under its EUI-64, the same track."""
         if event == "left":
             self._live.pop(tag, None)
-        msg = plain_message({"type": "tag", "event": event, "tag": tag,
-                             "name": self.tag_name(tag) if name is None else name,
-                             "t_us": self.server_time_us(None)}, tag)
+        doc = {"type": "tag", "event": event, "tag": tag,
+               "name": self.tag_name(tag) if name is None else name, "t_us": self.server_time_us(None)}
+        if was is not None:
+            doc["was"] = was
+            live = self._live.pop(was, None)
+            if live is not None:
+                self._live[tag] = live
+        msg = plain_message(doc, tag)
         for c in self._clients:
-            if "tag" in c.types and (c.tags is None or tag in c.tags):
+            if "tag" in c.types and (c.tags is None or tag in c.tags or (was is not None and was in c.tags)):
                 c.push_event(msg)
 
     def _fix_seen(self, tag: str, msg: FixMessage) -> None:

@@ -13,7 +13,9 @@ store does not hold, and a daemon killed with ``kill -9`` and restarted knows ev
 
 Tag identity: tags are named by their EUI-64 (16 hex digits) once the MAC has told us who a short
 address is; without a gateway (no MAC), tags blink unscheduled and are named ``addr-<n>`` by the
-one-byte address in the receiver reports (:func:`unscheduled_name`).
+address in the receiver reports (:func:`unscheduled_name`). With the MAC and ``join = "open"``, a tag
+that has not joined yet is localized under that provisional name from its unscheduled blinks while it
+waits, and its track goes on under its EUI-64 once it joins (:meth:`Pipeline.rename`).
 """
 
 from __future__ import annotations
@@ -95,7 +97,8 @@ class TagService:
             return unscheduled_name(addr)
         eui = self.mac.eui_for(addr)
         if eui is None:
-            return None
+            # not joined yet: localized while it waits, unless only registered tags may join
+            return unscheduled_name(addr) if self.join == "open" else None
         rec = self._tags.get(eui)
         if rec is not None and not rec.enabled:
             return None
@@ -126,6 +129,13 @@ class TagService:
             self._tags[a.eui] = TagRecord(a.eui, "", a.rate_hz, True, False, now, now)
         if self.store is not None:
             self._persist(self.store.save_assignment, a)
+        if self.pipeline is not None and self.mac is not None:
+            # it was localized by its factory address while it waited: the same track goes on
+            self.pipeline.rename(unscheduled_name(self.mac.factory_address(a.eui)), a.eui)
+
+    def provisional(self, name: str) -> bool:
+        """A pipeline tag named by its report address only (no record: not joined)."""
+        return name not in self._tags and name.startswith("addr-")
 
     def tag_removed(self, eui: str) -> None:
         left = self._assign.pop(eui, None) is not None

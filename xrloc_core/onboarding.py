@@ -20,6 +20,11 @@ the gateway knows who is waiting without asking. It therefore *polls*:
 Tags the receivers do not hear join by unsolicited requests (binary exponential back-off, the tag
 side) or in open slots. :class:`Onboarding` decides what to send; the caller owns the radio and the
 clock (all times are the caller's seconds) and the syncs.
+
+Admission either happens here (:meth:`Onboarding.join_heard`: a short id from :class:`ShortIds` and
+slots from the schedule, as the simulated room's reference controller does) or in the caller
+(:meth:`Onboarding.admit`: the daemon's MAC applies its join policy, reservations and short-id rules
+and hands over the result); the round and accept queue is the same for both.
 """
 
 from __future__ import annotations
@@ -51,6 +56,9 @@ POLL_SETTLE_S = 0.2
 """A round that would poll fewer than ``poll_round`` addresses waits until no new address has come
 for this long: tags switched on together are all heard within a few of their blinks (10 ms at
 100 Hz), and a round of 50 costs little more air than a round of 5."""
+CONFIRM_PERIODS = 2.0
+"""Blink periods a tag has to be heard in its slot after the accept (on top of ``assign_retry_s``)
+before the accept is repeated: a caller that confirms after several blinks passes more."""
 ASSIGN_ATTEMPTS = 10
 UNKNOWN_FORGET_S = 5.0
 """An address not heard on UWB for this long is not polled (it left, or it was a corrupted report)."""
@@ -106,6 +114,10 @@ class Joined:
     accepts_sent: int = 0
     next_accept: float = 0.0
     confirmed: bool = False
+    owned: bool = True
+    """Its short id and slots were allocated here (:meth:`Onboarding.join_heard`), not by the caller."""
+    factory: int | None = None
+    """The address it blinks with until its accept arrives (its EUI's low bits)."""
 
 
 @dataclass(frozen=True)
@@ -151,7 +163,7 @@ class Onboarding:
     def __init__(self, schedule: Schedule, *, airtime: Callable[[int], float], address_bits: int = 16,
                  poll_round: int = POLL_ROUND, open_slots: int = OPEN_SLOTS,
                  assign_retry_s: float = ASSIGN_RETRY_S, assign_attempts: int = ASSIGN_ATTEMPTS,
-                 poll_settle_s: float = POLL_SETTLE_S) -> None:
+                 poll_settle_s: float = POLL_SETTLE_S, confirm_periods: float = CONFIRM_PERIODS) -> None:
         if not 1 <= poll_round <= POLL_MAX:
             raise ValueError(f"poll_round must be 1..{POLL_MAX}")
         self.schedule = schedule
@@ -162,6 +174,7 @@ class Onboarding:
         self.assign_retry_s = assign_retry_s
         self.assign_attempts = assign_attempts
         self.poll_settle_s = poll_settle_s
+        self.confirm_periods = confirm_periods
         self._last_new = -math.inf
         self.slot_s = join_slot_s(airtime)
         self.tags: dict[int, Joined] = {}
@@ -199,18 +212,47 @@ class Onboarding:
                 self.ids.free(short)
                 self.counters.refused += 1
                 return None
-            tag = Joined(eui, short, alloc, t)
-            self.tags[eui] = tag
-            self._by_short[short] = eui
-            self._factory[self.ids.factory(eui)] = eui
-        elif tag.confirmed or tag.accepts_sent:
+            tag = Joined(eui, short, alloc, t, factory=self.ids.factory(eui))
+            self._insert(tag)
+        else:
+            self._again(tag, t)
+        self._unknown.pop(self.ids.factory(eui), None)
+        self._unknown.pop(tag.short_id, None)
+        return tag
+
+    def admit(self, eui: int, short_id: int, alloc: Allocation, t: float, *, factory: int) -> Joined:
+        """Queue the JOIN_ACCEPT of a tag the caller admitted itself (``short_id`` and ``alloc`` are
+        the caller's, never freed here; ``factory``: the address it blinks with until then). A tag
+        already queued takes the new id and slots; one that asks again is answered at once."""
+        self.counters.joins += 1
+        tag = self.tags.get(eui)
+        if tag is None:
+            tag = Joined(eui, short_id, alloc, t, owned=False, factory=factory)
+            self._insert(tag)
+        else:
+            if tag.short_id != short_id:
+                self._by_short.pop(tag.short_id, None)
+                self._by_short[short_id] = eui
+                tag.short_id = short_id
+            tag.alloc = alloc
+            self._again(tag, t)
+        self._unknown.pop(factory, None)
+        self._unknown.pop(short_id, None)
+        return tag
+
+    def _insert(self, tag: Joined) -> None:
+        self.tags[tag.eui] = tag
+        self._by_short[tag.short_id] = tag.eui
+        if tag.factory is not None:
+            self._factory[tag.factory] = tag.eui
+
+    @staticmethod
+    def _again(tag: Joined, t: float) -> None:
+        if tag.confirmed or tag.accepts_sent:
             # asked again: it lost its assignment (or never heard the accept); answer at once
             tag.confirmed = False
             tag.accepts_sent = 0
             tag.next_accept = t
-        self._unknown.pop(self.ids.factory(eui), None)
-        self._unknown.pop(tag.short_id, None)
-        return tag
 
     def confirmed(self, eui: int) -> None:
         """The tag was heard in its slot: no more accepts for it."""
@@ -219,18 +261,38 @@ class Onboarding:
             tag.confirmed = True
 
     def remove(self, eui: int) -> None:
+        """Forget a tag (left, removed); what was allocated here is freed."""
         tag = self.tags.pop(eui, None)
         if tag is None:
             return
-        self._by_short.pop(tag.short_id, None)
-        if self._factory.get(self.ids.factory(eui)) == eui:
-            del self._factory[self.ids.factory(eui)]
+        if self._by_short.get(tag.short_id) == eui:
+            del self._by_short[tag.short_id]
+        if tag.factory is not None and self._factory.get(tag.factory) == eui:
+            del self._factory[tag.factory]
+        if not tag.owned:
+            return
         self.ids.free(tag.short_id)
         key = f"{eui:016x}"
         if key in self.schedule:
             self.schedule.free(key)
 
+    def pending(self, eui: int) -> bool:
+        """Whether the tag's accept is still being repeated (sent or due, not confirmed, attempts left)."""
+        tag = self.tags.get(eui)
+        return tag is not None and not tag.confirmed and tag.accepts_sent < self.assign_attempts
+
+    def eui_of_factory(self, address: int) -> int | None:
+        """The tag that blinks with factory ``address`` while its accept is under way, else ``None``."""
+        eui = self._factory.get(address)
+        tag = None if eui is None else self.tags.get(eui)
+        return eui if tag is not None and not tag.confirmed else None
+
     # -- outputs --------------------------------------------------------------------------------
+
+    @property
+    def waiting(self) -> int:
+        """Addresses heard that nobody holds: unjoined tags blinking unscheduled."""
+        return len(self._unknown)
 
     def listening_until(self) -> float:
         """While a join round lasts the gateway must not transmit."""
@@ -268,7 +330,7 @@ class Onboarding:
             for g in plan.tags:
                 c.repeats += g.accepts_sent > 0
                 g.accepts_sent += 1
-                g.next_accept = end + self.assign_retry_s + 2.0 / g.alloc.rate_hz
+                g.next_accept = end + self.assign_retry_s + self.confirm_periods / g.alloc.rate_hz
             return
         c.rounds += 1
         c.polled += len(plan.polled)

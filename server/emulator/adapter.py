@@ -32,7 +32,8 @@ LDE_THRESH_PER_NOISE = 13
 
 
 def compact_report(r: RawReport) -> CompactReport:
-    """The compact (13-byte) report of one simulated reception."""
+    """The compact report of one simulated reception (13 bytes, or 14 with ``encode(extended=True)``:
+    the tag address then has 16 bits)."""
     return CompactReport(r.address, r.seq, r.rcphase, r.rx_stamp, r.fp_i, r.fp_q)
 
 
@@ -75,6 +76,12 @@ def downlink_message(packet: bytes, tags: list[SimTag]) -> object:
         return sim_mac.TimeSync(msg.gateway_time_us * 1e-6)
     if isinstance(msg, wire_mac.SlotAssignment):
         return sim_mac.SlotAssign(msg.eui, msg.slot_offset, msg.period_slots, msg.epoch, msg.short_id)
+    if isinstance(msg, wire_mac.JoinAccept):
+        return sim_mac.JoinAccept(tuple(sim_mac.SlotAssign(e.eui, e.slot_offset, e.period_slots, msg.epoch, e.short_id)
+                                        for e in msg.entries), msg.gateway_time_us * 1e-6)
+    if isinstance(msg, wire_mac.JoinSlots):
+        bits = 8 if msg.flags & wire_mac.JOIN_SLOTS_FLAG_8BIT else 16
+        return sim_mac.JoinSlots(msg.polled, msg.open_slots, msg.slot_ms * 1e-3, bits, msg.gateway_time_us * 1e-6)
     by_short = {t.address: t for t in tags if t.assignment is not None}
     if isinstance(msg, wire_mac.Reslot):
         tag = by_short.get(msg.short_id)

@@ -21,9 +21,10 @@ import signal
 from dataclasses import dataclass
 
 from xrloc_core.errors import XrlocError
-from xrloc_core.sim.scenario import Scenario, room_config
+from xrloc_core.sim.scenario import Scenario, max_tags, room_config
 
 from .emulator import Emulator, EmulatorOptions, format_paths
+from .firmware import FRAMINGS
 
 FAULT_KINDS = ("vanish", "silence", "noise", "flips", "gateway")
 _FAULT_RE = re.compile(r"^(?P<kind>[a-z]+)(?::(?P<rx>\d+))?@(?P<start>[0-9.]+)(?:\+(?P<dur>[0-9.]+))?"
@@ -90,7 +91,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
                    help="receivers' clock at start (17.1 to cross the 40-bit wrap after 0.1 s)")
     g.add_argument("--seed", type=int, default=0)
     o = parser.add_argument_group("output")
-    o.add_argument("--reports", choices=("compact", "full"), default="compact")
+    o.add_argument("--reports", choices=("compact", "extended", "full"), default="compact",
+                   help="compact (13 B, 8-bit tag addresses: up to 254 tags), extended (14 B, 16-bit "
+                        "addresses: up to 1000 tags) or full (183 B diagnostic, one tag)")
+    o.add_argument("--min-id", default="0", metavar="N[,N...]",
+                   help="MIN application id of the receivers' reports, 0..63 (default 0); a comma list "
+                        "gives one per receiver")
+    o.add_argument("--framing", default="plain", metavar="F[,F...]",
+                   help="plain MIN frames, or transport: T-MIN (ACKed, 16-frame window); a comma list "
+                        "gives one per receiver (default plain)")
     o.add_argument("--dir", metavar="DIR", help="run directory for symlinks and config (default: a temp dir)")
     o.add_argument("--truth-port", type=int, default=0, help="ground-truth TCP port (0: any free, -1: none)")
     o.add_argument("--server-port", type=int, default=8000, help="daemon port written into the config")
@@ -118,7 +127,25 @@ def schedule_faults(emu, faults: list[FaultSpec]) -> None:
                 emu.call_later(f.start_s + f.duration_s, setter, f.rx, 0.0)
 
 
+def _list_option(flag: str, text: str, kind, ok, expected: str, n: int):
+    """``5`` -> 5, ``0,5,0,5,0,5`` -> (0, 5, 0, 5, 0, 5); a bad value is a :class:`UsageError` naming
+    ``flag`` and what it expects."""
+    try:
+        parts = [kind(p.strip()) for p in str(text).split(",")]
+    except ValueError:
+        parts = []
+    if not parts or not all(ok(p) for p in parts) or len(parts) not in (1, n):
+        raise UsageError(f"{flag} {text}: expected {expected}, or {n} of them separated by commas (one per "
+                         f"receiver)")
+    return parts[0] if len(parts) == 1 else tuple(parts)
+
+
 def run(args: argparse.Namespace) -> int:
+    if not args.script:
+        most = max_tags(16 if args.reports == "extended" else 8)
+        if not 1 <= args.tags <= most:
+            hint = " (--reports extended carries 16-bit addresses: up to 1000)" if most < 1000 else ""
+            raise UsageError(f"--tags {args.tags}: must be 1..{most} with {args.reports} reports{hint}")
     faults = []
     for text in args.fault:
         try:
@@ -130,10 +157,15 @@ def run(args: argparse.Namespace) -> int:
                             trajectory="script" if args.script else args.trajectory, script_path=args.script,
                             bias=args.bias, noise_scale=args.noise_scale, nlos_prob=args.nlos, miss_prob=args.miss,
                             multipath_plane_m=args.multipath, mac=args.mac, capture_db=args.capture_db,
-                            lora_loss_prob=args.lora_loss, rx_clock_start_s=args.rx_clock_start, seed=args.seed)
+                            lora_loss_prob=args.lora_loss, rx_clock_start_s=args.rx_clock_start, seed=args.seed,
+                            address_bits=16 if args.reports == "extended" else 8)
         # Built here, before any terminal is opened: a bad script is refused with nothing to undo.
         room = room_config(scenario)
-        options = EmulatorOptions(scenario, run_dir=args.dir, reports=args.reports,
+        n = scenario.setup.array.n
+        min_id = _list_option("--min-id", args.min_id, int, lambda v: 0 <= v <= 63, "a MIN id 0..63", n)
+        framing = _list_option("--framing", args.framing, str, lambda v: v in FRAMINGS,
+                               f"one of {', '.join(FRAMINGS)}", n)
+        options = EmulatorOptions(scenario, run_dir=args.dir, reports=args.reports, min_id=min_id, framing=framing,
                                   truth_port=None if args.truth_port < 0 else args.truth_port,
                                   server_port=args.server_port)
     except ValueError as exc:

@@ -1,7 +1,9 @@
 """The hardware emulator: the simulated room played in real time onto seven pseudo-terminals.
 
-Six receivers (``rx0`` .. ``rx5``, antenna order) write MIN-framed DW1000 reports, compact by default
-or full diagnostic; the gateway (``gateway``) speaks the LoRa host protocol of
+Six receivers (``rx0`` .. ``rx5``, antenna order) write MIN-framed DW1000 reports (compact by default,
+extended with 16-bit tag addresses, or full diagnostic) on any MIN application id, plain or with the
+T-MIN transport (:mod:`server.emulator.firmware`: the MCU's window of 16 frames, retransmissions,
+reports refused while the window is full); the gateway (``gateway``) speaks the LoRa host protocol of
 :mod:`xrloc_core.wire.gateway`. Whoever opens the gateway drives the MAC: its TX_NOW / TX_AT requests
 go on the simulated air with their LoRa air time (half duplex: the gateway hears nothing meanwhile), and
 the tags' join requests come back as RX_PACKET indications with RSSI, SNR and gateway time.
@@ -37,9 +39,10 @@ from xrloc_core.sim.scenario import Scenario, room_config
 from xrloc_core.wire import gateway as gw
 from xrloc_core.wire.airtime import lora_airtime_s
 from xrloc_core.wire.dw1000 import REPORT_MIN_ID
-from xrloc_core.wire.min import MinDecoder, encode_frame
+from xrloc_core.wire.min import ID_MASK, MinDecoder
 
 from .adapter import compact_report, downlink_message, full_report, uplink_packet
+from .firmware import FRAMINGS, ReceiverFirmware
 from .pty import PtyPort
 from .truth import TruthHub
 
@@ -51,18 +54,23 @@ TICK_S = 1e-3
 TX_AT_HORIZON_S = 300.0
 """The gateway refuses TX_AT further ahead than this (TOO_FAR): three sync periods of 100 s."""
 
-REPORT_FORMATS = ("compact", "full")
+REPORT_FORMATS = ("compact", "extended", "full")
 
 
 @dataclass(frozen=True)
 class EmulatorOptions:
     """``scenario``: the room; ``run_dir``: where the symlinks, config and emulator.json go (a new
-    temporary directory by default); ``reports``: "compact" or "full"; ``truth_port``: TCP port of the
-    ground-truth stream (0: any free port, ``None``: none); ``server_*``: written into the daemon config."""
+    temporary directory by default); ``reports``: "compact" (13 B, 8-bit tag addresses), "extended"
+    (14 B, 16-bit addresses: up to 1000 tags) or "full"; ``min_id`` and ``framing`` ("plain" or
+    "transport"): how the receivers frame them, one value for all or a tuple with one per receiver
+    (firmware builds may differ between boards); ``truth_port``: TCP port of the ground-truth stream
+    (0: any free port, ``None``: none); ``server_*``: written into the daemon config."""
 
     scenario: Scenario = field(default_factory=Scenario)
     run_dir: str | None = None
     reports: str = "compact"
+    min_id: int | tuple[int, ...] = REPORT_MIN_ID
+    framing: str | tuple[str, ...] = "plain"
     truth_port: int | None = 0
     server_host: str = "127.0.0.1"
     server_port: int = 8000
@@ -71,12 +79,38 @@ class EmulatorOptions:
     def __post_init__(self) -> None:
         if self.reports not in REPORT_FORMATS:
             raise ValueError(f"reports must be one of {REPORT_FORMATS}, got {self.reports!r}")
+        for f in _each(self.framing):
+            if f not in FRAMINGS:
+                raise ValueError(f"framing must be one of {FRAMINGS}, got {f!r}")
+        for m in _each(self.min_id):
+            if not isinstance(m, int) or not 0 <= m <= ID_MASK:
+                raise ValueError(f"min_id must be 0..{ID_MASK} (a MIN application id), got {m!r}")
+        n = self.scenario.setup.array.n
+        for name in ("min_id", "framing"):
+            v = getattr(self, name)
+            if isinstance(v, tuple) and len(v) != n:
+                raise ValueError(f"{name} has {len(v)} values for {n} receivers")
+        bits = 16 if self.reports == "extended" else 8
+        if self.scenario.address_bits != bits:
+            raise ValueError(f"{self.reports} reports carry {bits}-bit tag addresses, the scenario has "
+                             f"{self.scenario.address_bits}-bit ones")
+
+    def per_receiver(self, name: str) -> list:
+        """``min_id`` or ``framing`` of each receiver."""
+        v = getattr(self, name)
+        return list(v) if isinstance(v, tuple) else [v] * self.scenario.setup.array.n
+
+
+def _each(v) -> tuple:
+    return v if isinstance(v, tuple) else (v,)
 
 
 @dataclass
 class EmulatorCounters:
     reports: int = 0
     reports_dropped: int = 0
+    reports_refused: int = 0
+    """Reports a receiver's T-MIN window had no room for (16 frames unacknowledged), over all receivers."""
     late_reports: int = 0
     max_late_s: float = 0.0
     uplinks: int = 0
@@ -130,7 +164,10 @@ class Emulator:
         self.run_dir = options.run_dir or tempfile.mkdtemp(prefix="xrloc-emulator-")
         os.makedirs(self.run_dir, exist_ok=True)
         n = cfg.setup.array.n
-        self.receivers = [PtyPort(f"rx{i}", self.run_dir) for i in range(n)]
+        self.firmware = [ReceiverFirmware(m, f) for m, f in zip(options.per_receiver("min_id"),
+                                                                 options.per_receiver("framing"))]
+        self.receivers = [PtyPort(f"rx{i}", self.run_dir, data_received=functools.partial(self._receiver_bytes, i))
+                          for i in range(n)]
         self.gateway = PtyPort("gateway", self.run_dir, data_received=self._host_bytes)
         self._decoder = MinDecoder()
         self._silent_until = [0.0] * n
@@ -231,7 +268,8 @@ class Emulator:
             "receivers": self.receiver_paths, "receiver_links": self.receiver_links,
             "gateway": self.gateway_path, "gateway_link": self.gateway_link,
             "config": self.config_path, "truth_port": self.truth_port, "pid": os.getpid(),
-            "mac": self.room.mac, "reports": self.options.reports,
+            "mac": self.room.mac, "reports": self.options.reports, "min_id": self.options.min_id,
+            "framing": self.options.framing,
             "tags": [{"name": t.name, "eui": f"{t.eui:016x}", "address": t.address, "rate_hz": t.rate_hz}
                      for t in self.room.tags],
         }
@@ -240,6 +278,7 @@ class Emulator:
         """Counters of the emulator, the simulation and every port."""
         return {"emulator": asdict(self.counters), "sim": asdict(self.sim.counters),
                 "ports": {p.name: asdict(p.counters) for p in [*self.receivers, self.gateway]},
+                "firmware": {p.name: fw.status() for p, fw in zip(self.receivers, self.firmware)},
                 "truth": {"published": self.truth.published, "dropped": self.truth.dropped}}
 
     # -- faults ---------------------------------------------------------------------------------------
@@ -261,6 +300,7 @@ class Emulator:
         p = self.receivers[receiver]
         if not p.is_open:
             p.counters.reopened += 1
+            self.firmware[receiver].restart()  # re-plugged: the MCU boots afresh
             p.open(self._loop)
 
     def silence(self, receiver: int, duration_s: float) -> None:
@@ -314,29 +354,45 @@ class Emulator:
                 self._uplink(out, now)
             elif isinstance(out, TxDoneOutput):
                 pass  # TX_RESULT went out when the packet started
-        # One write per port and tick: the frames of a tick are due together anyway.
+        # One write per port and tick: the frames of a tick are due together anyway. With T-MIN the
+        # window decides what goes now (new reports, retransmissions after 50 ms).
         for rx, frames in self._batch.items():
+            fw = self.firmware[rx]
+            if fw.transport is not None and self.receivers[rx].is_open:
+                frames += fw.tick(now)
             if frames:
-                self.counters.reports_dropped += len(frames) - self.receivers[rx].write_frames(frames)
+                self._write(rx, frames)
                 frames.clear()
+
+    def _write(self, rx: int, frames: list[bytes]) -> None:
+        p = self._flip_prob[rx]
+        if p > 0:
+            frames = [self._flip(f, p) for f in frames]
+        self.counters.reports_dropped += len(frames) - self.receivers[rx].write_frames(frames)
 
     def _report(self, out: ReceiverOutput, now: float) -> None:
         """Queue the MIN frame of one report for this tick's write (unless the receiver is silent or gone)."""
         r = out.report
         late = now - out.t
-        if late > 2 * TICK_S:
+        behind = late > 2 * TICK_S
+        if behind:
             self.counters.late_reports += 1
             self.counters.max_late_s = max(self.counters.max_late_s, late)
         if now < self._silent_until[r.receiver] or not self.receivers[r.receiver].is_open:
             self.counters.reports_dropped += 1
             return
-        rep = full_report(r) if self.options.reports == "full" else compact_report(r)
-        frame = encode_frame(REPORT_MIN_ID, rep.encode())
-        p = self._flip_prob[r.receiver]
-        if p > 0:
-            frame = self._flip(frame, p)
+        kind = self.options.reports
+        payload = full_report(r).encode() if kind == "full" else compact_report(r).encode(extended=kind == "extended")
+        if not self.firmware[r.receiver].report(payload, self._batch[r.receiver], behind):
+            self.counters.reports_refused += 1
+            return
         self.counters.reports += 1
-        self._batch[r.receiver].append(frame)
+
+    def _receiver_bytes(self, rx: int, data: bytes) -> None:
+        """What the host wrote to receiver ``rx`` (its RESETs, ACKs and NACKs)."""
+        out = self.firmware[rx].host_bytes(data, self.now())
+        if out:
+            self._write(rx, out)
 
     def _flip(self, frame: bytes, p: float) -> bytes:
         arr = np.frombuffer(frame, dtype=np.uint8).copy()

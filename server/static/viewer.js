@@ -13,7 +13,7 @@ const TRAIL_JUMP_M = 0.3;         // 30 cm between fixes 10-20 ms apart is no wa
 const state = {
   array: null, room: null, version: "",
   tags: new Map(),                 // id -> {fix, trail: [[t, x, y]], truth, color, lastSeen}
-  counts: { messages: 0, fixes: 0, truth: 0, frames: 0, drawn: 0 },
+  counts: { messages: 0, fixes: 0, truth: 0, frames: 0, drawn: 0, renamed: 0 },
   fixTimes: [], msgLatencyUs: null, server: null,
   client: null,
 };
@@ -95,6 +95,20 @@ function handle(msg) {
     case "status":
       state.server = msg;
       break;
+    case "tag": {         // tag events; "identified": a waiting tag joined, its track goes on under its EUI-64
+      if (msg.event !== "identified" || !msg.was) break;
+      const old = state.tags.get(msg.was);
+      if (old) {
+        const t = tagEntry(msg.tag);
+        t.fix = t.fix || old.fix;
+        t.trail = old.trail.concat(t.trail);
+        t.color = old.color;
+        t.lastSeen = Math.max(t.lastSeen, old.lastSeen);
+        state.tags.delete(msg.was);
+      }
+      state.counts.renamed++;
+      break;
+    }
     case "calibration":   // progress of a calibration session (docs/calibration.md)
       if (msg.text) { $("banner").textContent = msg.text; $("banner").hidden = false; }
       break;

@@ -10,7 +10,8 @@ import pytest
 
 from xrloc_core.errors import ConfigError
 from xrloc_core.wire.gateway import TxStatus
-from xrloc_core.wire.mac import JoinRequest, Leave, LeaveReason, Reslot, SlotAssignment, TimeSync, decode_mac
+from xrloc_core.wire.mac import (JOIN_SLOTS_FLAG_8BIT, JoinAccept, JoinRequest, JoinSlots, Leave, LeaveReason,
+                                 Reslot, TimeSync, decode_mac)
 
 from server.gateway import GatewayUnavailable
 from server.mac import CapacityError, MacConfig, MacController, TagAssignment, config_from_options
@@ -57,11 +58,14 @@ class FakeGateway:
     def earliest_start_us(self, at_us, n_bytes):
         return at_us
 
+    def airtime_s(self, n_bytes):
+        return 1e-4 * n_bytes  # a fast radio: the tests' time goes into the MAC's own timing
+
     async def transmit(self, packet, *, at_us=None):
         if not self.ready:
             raise GatewayUnavailable("gateway fake is not ready (opening)")
         await asyncio.sleep(0)
-        if self.fail_next and at_us is not None:  # fail timed transmissions (syncs) only
+        if self.fail_next and isinstance(decode_mac(packet), TimeSync):  # fail syncs only
             self.fail_next -= 1
 
             @dataclass
@@ -84,13 +88,17 @@ class FakeGateway:
     def of(self, kind):
         return [t.msg for t in self.sent if isinstance(t.msg, kind)]
 
+    def entries(self):
+        """Every tag entry of every JOIN_ACCEPT sent, in order (first ones and repeats)."""
+        return [e for a in self.of(JoinAccept) for e in a.entries]
+
     def join(self, eui: int, rate_hz: float = 100.0) -> None:
         self.on_packet(Rx(JoinRequest(eui, rate_hz, 3000).encode()))
 
 
 FAST = dict(sync_period_s=0.5, silence_timeout_s=2.0, assign_retry_s=0.05, assign_attempts=5,
             join_sync_delays_s=(0.02, 0.2), min_sync_gap_s=0.01, reslot_holdoff_s=0.0, tick_s=0.01,
-            sync_lead_s=0.01)
+            sync_lead_s=0.01, poll_settle_s=0.02, downlink_lead_s=0.005)
 
 
 async def until(cond, timeout_s: float = 3.0) -> None:
@@ -153,15 +161,20 @@ def eui(i: int) -> str:
     return f"{EUI0 + i:016x}"
 
 
-async def test_join_assigns_a_slot_and_repeats_until_heard(mac):
+async def test_join_is_accepted_with_the_time_and_repeated_until_heard(mac):
     gw = mac.gateway
     gw.join(EUI0 + 1, 100.0)
-    await until(lambda: len(gw.of(SlotAssignment)) >= 3)  # repeated: the tag has not blinked yet
-    a = gw.of(SlotAssignment)[0]
+    await until(lambda: len(gw.entries()) >= 3)  # repeated: the tag has not blinked yet
+    a = gw.entries()[0]
     assert a.eui == EUI0 + 1 and a.period_slots == 10 and 1 <= a.short_id <= 254
     assert mac.eui_for(a.short_id) == eui(1)
-    assert mac.events["assigned"] == [TagAssignment(eui(1), a.short_id, a.slot_offset, 10, 100.0, a.epoch)]
-    await until(lambda: gw.of(TimeSync))  # the tag needs a time reference to use its slot
+    first = next(t for t in gw.sent if isinstance(t.msg, JoinAccept))
+    # the accept carries its own transmit time and superframe, like a sync: the tag can blink in its
+    # slot at once, from the accept's superframe on
+    assert first.msg.gateway_time_us == first.at_us and first.msg.superframe == first.at_us // 1_000_000
+    assert first.msg.epoch == first.msg.superframe
+    assert mac.events["assigned"] == [TagAssignment(eui(1), a.short_id, a.slot_offset, 10, 100.0,
+                                                    mac.events["assigned"][0].epoch)]
     b = Blinks(mac)
     for _ in range(100):
         b.superframe()
@@ -169,30 +182,31 @@ async def test_join_assigns_a_slot_and_repeats_until_heard(mac):
             break
         await asyncio.sleep(0.02)
     assert mac.status()["tags"][eui(1)]["state"] == "active"
-    n = len(gw.of(SlotAssignment))
-    await asyncio.sleep(0.2)
-    assert len(gw.of(SlotAssignment)) == n  # heard in its slot: no more repeats
+    n = len(gw.entries())
+    await asyncio.sleep(0.3)
+    assert len(gw.entries()) == n  # heard in its slot: no more repeats
 
 
 async def test_repeats_stop_after_the_attempts(mac):
     gw = mac.gateway
     gw.join(EUI0 + 2)
-    await until(lambda: len(gw.of(SlotAssignment)) == 5)
-    await asyncio.sleep(0.3)
-    assert len(gw.of(SlotAssignment)) == 5
+    await until(lambda: len(gw.entries()) == 5)
+    await asyncio.sleep(0.5)
+    assert len(gw.entries()) == 5
     gw.join(EUI0 + 2)  # asks again: starts over with the same slot
-    await until(lambda: len(gw.of(SlotAssignment)) >= 6)
-    assert len({(m.short_id, m.slot_offset) for m in gw.of(SlotAssignment)}) == 1
+    await until(lambda: len(gw.entries()) >= 6)
+    assert len({(m.short_id, m.slot_offset) for m in gw.entries()}) == 1
 
 
 async def test_ten_tags_at_100_hz_get_distinct_slots_and_the_eleventh_is_refused(mac):
     gw = mac.gateway
     for i in range(11):
         gw.join(EUI0 + i, 100.0)
-    await until(lambda: len({m.eui for m in gw.of(SlotAssignment)}) == 10)
+    await until(lambda: len({m.eui for m in gw.entries()}) == 10)
     await asyncio.sleep(0.05)
-    msgs = {m.eui: m for m in gw.of(SlotAssignment)}
+    msgs = {m.eui: m for m in gw.entries()}
     assert EUI0 + 10 not in msgs
+    assert len(gw.of(JoinAccept)[0].entries) == 10  # one packet answers all of them
     assert sorted(m.slot_offset for m in msgs.values()) == list(range(10))
     assert len({m.short_id for m in msgs.values()}) == 10
     st = mac.status()
@@ -213,7 +227,7 @@ async def test_join_policy_and_malformed_uplinks(mac):
     await asyncio.sleep(0.05)
     c = mac.status()["counters"]
     assert c["joins_rejected"] == 1 and c["uplink_errors"] == 3 and c["uplinks"] == 4
-    assert gw.of(SlotAssignment) == [] and mac.status()["tags"] == {}
+    assert gw.entries() == [] and mac.status()["tags"] == {}
 
 
 async def test_syncs_carry_their_own_air_time_and_superframe(mac):
@@ -254,18 +268,18 @@ async def test_a_failing_encoder_stops_neither_downlinks_nor_syncs(mac, monkeypa
     gw = mac.gateway
     await until(lambda: gw.of(TimeSync))
     n_syncs = len(gw.of(TimeSync))
-    assignments = fail_first(monkeypatch, SlotAssignment, 2)
+    assignments = fail_first(monkeypatch, JoinAccept, 2)
     syncs = fail_first(monkeypatch, TimeSync, 2)
     caplog.set_level("DEBUG", logger="server.mac")
-    gw.join(EUI0 + 1)  # its assignment and its extra sync both fail twice, then go out
-    await until(lambda: gw.of(SlotAssignment) and len(gw.of(TimeSync)) > n_syncs)
+    gw.join(EUI0 + 1)  # its accept and its extra sync both fail twice, then go out
+    await until(lambda: gw.entries() and len(gw.of(TimeSync)) > n_syncs)
     assert assignments[0] >= 3 and syncs[0] >= 3
-    assert gw.of(SlotAssignment)[0].eui == EUI0 + 1
+    assert gw.entries()[0].eui == EUI0 + 1
     c = mac.status()["counters"]
     assert c["task_errors"] == 4 and c["downlink_failures"] == 2
     mac.remove_tag(eui(1))  # the sender still works for other kinds too
     await until(lambda: gw.of(Leave))
-    for what in ("assignment dropped", "sync failed"):
+    for what in ("accept dropped", "sync failed"):
         levels = [r.levelname for r in caplog.records if what in r.getMessage()]
         assert levels == ["WARNING", "DEBUG"], (what, levels)
 
@@ -281,8 +295,8 @@ async def test_downlinks_wait_quietly_for_a_gateway_that_is_opening(caplog):
         await asyncio.sleep(0.1)  # several assignment repeats and sync attempts fall in here
         assert m.gateway.sent == []
         m.gateway.ready = True
-        await until(lambda: m.gateway.of(SlotAssignment) and m.gateway.of(TimeSync))
-        assert m.gateway.of(SlotAssignment)[0].eui == EUI0 + 1
+        await until(lambda: m.gateway.entries() and m.gateway.of(TimeSync))
+        assert m.gateway.entries()[0].eui == EUI0 + 1
         c = m.status()["counters"]
         assert c["downlink_failures"] == 0 and c["sync_failures"] == 0
     finally:
@@ -294,9 +308,9 @@ async def joined(mac, n, rate=100.0):
     gw = mac.gateway
     for i in range(n):
         gw.join(EUI0 + 100 + i, rate)
-    await until(lambda: len({m.eui for m in gw.of(SlotAssignment)}) == n)
+    await until(lambda: len({m.eui for m in gw.entries()}) == n)
     b = Blinks(mac)
-    # The tags blink in their slots once the controller has sent them a sync after their assignment.
+    # The tags blink in their slots from their accept on (it carries the time).
     for _ in range(100):
         b.superframe()
         if all(t["state"] == "active" for t in mac.status()["tags"].values()):
@@ -412,10 +426,10 @@ async def test_registered_tag_gets_its_reserved_slot_on_join(mac):
     reserved = mac.add_tag(eui(7), 50.0)
     assert reserved.rate_hz == 50.0 and reserved.period_slots == 20
     assert mac.add_tag(eui(7), 50.0) == reserved  # idempotent
-    assert mac.gateway.of(SlotAssignment) == []  # nobody to tell yet
+    assert mac.gateway.entries() == []  # nobody to tell yet
     mac.gateway.join(EUI0 + 7, 100.0)
-    await until(lambda: mac.gateway.of(SlotAssignment))
-    m = mac.gateway.of(SlotAssignment)[0]
+    await until(lambda: mac.gateway.entries())
+    m = mac.gateway.entries()[0]
     assert (m.short_id, m.slot_offset, m.period_slots) == (reserved.short_id, reserved.slot, 20)
     assert mac.events["assigned"] == []  # the daemon already has it from add_tag
 
@@ -482,8 +496,8 @@ async def test_registered_join_policy_without_callback():
         gw.join(EUI0 + 1)
         m.add_tag(eui(2), 10.0)
         gw.join(EUI0 + 2)
-        await until(lambda: gw.of(SlotAssignment))
-        assert {x.eui for x in gw.of(SlotAssignment)} == {EUI0 + 2}
+        await until(lambda: gw.entries())
+        assert {x.eui for x in gw.entries()} == {EUI0 + 2}
         assert m.status()["counters"]["joins_rejected"] == 1
     finally:
         await m.stop()
@@ -535,7 +549,7 @@ async def test_a_tag_being_assigned_is_not_timed_out_while_repeats_remain():
     try:
         gw.join(EUI0 + 1)
         await asyncio.sleep(0.4)  # silent for twice the timeout, but still being assigned
-        assert removed == [] and len(gw.of(SlotAssignment)) >= 3
+        assert removed == [] and len(gw.entries()) >= 2
         await until(lambda: removed == [eui(1)], timeout_s=3.0)  # repeats spent, still silent
     finally:
         await m.stop()
@@ -592,3 +606,116 @@ def test_bad_tag_ids_and_rates_are_clear_errors_that_change_nothing():
     assert m.status()["tags"] == {} and m.status()["used_slots"] == 0
     m.restore([TagAssignment("zz", 1, 0, 10, 100.0, 0)])  # a corrupt record is skipped
     assert m.status()["tags"] == {}
+
+
+# -- onboarding: join rounds from the addresses the receivers hear -----------------------------------
+
+async def test_heard_addresses_are_polled_in_one_round_and_answered_in_one_accept(mac):
+    gw = mac.gateway
+    await until(lambda: gw.of(TimeSync))
+    for k in range(3):  # unjoined tags blink with their factory addresses (the EUI's low byte)
+        for a in (0x11, 0x22, 0x33):
+            mac.observe_blink(a, k, 10.0 + k * 0.01)
+    await until(lambda: gw.of(JoinSlots))
+    round_ = gw.of(JoinSlots)[0]
+    assert round_.polled == (0x11, 0x22, 0x33) and round_.open_slots == 2
+    assert round_.flags == JOIN_SLOTS_FLAG_8BIT  # 8-bit ids (no extended reports seen)
+    assert round_.slot_ms == 4  # a request (16 B x 0.1 ms on the fake radio) + 2 ms guard, whole ms
+    tx = next(t for t in gw.sent if isinstance(t.msg, JoinSlots))
+    assert round_.gateway_time_us == tx.at_us  # it carries the time, like a sync
+    for a in (0x11, 0x22, 0x33):  # each answers in its slot
+        gw.join(EUI0 + a, 100.0)
+    await until(lambda: gw.of(JoinAccept))
+    accept = gw.of(JoinAccept)[0]
+    assert sorted(e.short_id for e in accept.entries) == [0x11, 0x22, 0x33]  # the factory addresses
+    assert mac.status()["join_rounds"] == 1 and mac.status()["accepts"] == 1
+    assert mac.status()["onboarding"]["polled"] == 3 and mac.status()["tags_waiting"] == 0
+    # their own addresses are not polled again
+    mac.observe_blink(0x22, 9, 11.0)
+    await asyncio.sleep(0.1)
+    assert len(gw.of(JoinSlots)) == 1
+
+
+async def test_nothing_goes_on_air_while_a_round_listens():
+    m = make_mac(poll_settle_s=0.01, sync_period_s=0.05)
+    gw = m.gateway
+    sent_at = []
+    real = gw.transmit
+
+    async def stamped(packet, *, at_us=None):
+        res = await real(packet, at_us=at_us)
+        sent_at.append((time.monotonic(), type(decode_mac(packet)).__name__))
+        return res
+    gw.transmit = stamped
+    m.onboarding.slot_s = 0.05  # join slots of 50 ms: 5 polled + 2 open slots listen for 0.35 s
+    await m.start()
+    try:
+        await until(lambda: gw.of(TimeSync))
+        for a in range(1, 6):
+            m.observe_blink(a, 0, 1.0)
+        await until(lambda: gw.of(JoinSlots))
+        listen_end = m.onboarding.listening_until()
+        r = next(t for t, kind in sent_at if kind == "JoinSlots")
+        assert listen_end - r == pytest.approx(0.35, abs=0.02)
+        await asyncio.sleep(0.5)
+        quiet = [kind for t, kind in sent_at if r < t < listen_end]
+        assert quiet == [], quiet  # syncs fell due every 50 ms, yet none was sent inside the round
+        assert sum(1 for t, kind in sent_at if t > listen_end and kind == "TimeSync") >= 2
+    finally:
+        await m.stop()
+
+
+async def test_short_ids_are_16_bits_once_the_receivers_send_extended_reports():
+    m = make_mac()
+    seen = [(0, 0)]
+    m.reports_seen = lambda: seen[0]
+    await m.start()
+    try:
+        gw = m.gateway
+        m._tick(time.monotonic())
+        assert m.address_bits == 8
+        seen[0] = (0, 500)  # extended (14-byte) reports only
+        m._tick(time.monotonic())
+        assert m.address_bits == 16 and m.status()["short_id_bits"] == 16
+        m.observe_blink(0x1234, 0, 1.0)
+        await until(lambda: gw.of(JoinSlots))
+        assert gw.of(JoinSlots)[0].polled == (0x1234,) and gw.of(JoinSlots)[0].flags == 0
+        gw.join(0x70B3D59000001234, 1.0)
+        await until(lambda: gw.entries())
+        assert gw.entries()[0].short_id == 0x1234  # the EUI's low 16 bits
+        for i in range(300):  # beyond 254 tags
+            m.add_tag(eui(0x1000 + i), 1.0)
+        assert max(m.assignment(eui(0x1000 + i)).short_id for i in range(300)) > 254
+        seen[0] = (10, 500)  # a receiver sends 13-byte reports again: new ids are 8 bits
+        m._tick(time.monotonic())
+        assert m.address_bits == 8
+    finally:
+        await m.stop()
+
+
+def test_fixed_short_id_bits_ignore_the_reports():
+    m = MacController(FakeGateway(), MacConfig(**{**FAST, "short_id_bits": 16}))
+    m.reports_seen = lambda: (100, 0)
+    m._tick(time.monotonic())
+    assert m.address_bits == 16
+    with pytest.raises(ConfigError) as err:
+        MacConfig(short_id_bits=12)
+    assert err.value.key == "mac.short_id_bits"
+
+
+async def test_a_tag_waiting_for_its_accept_is_named_by_its_factory_address():
+    m = make_mac()
+    m.reports_seen = lambda: (0, 1)
+    m._tick(time.monotonic())  # 16-bit ids
+    taken = m.add_tag(eui(0x0042), 10.0)  # a registered tag holds id 0x42 ...
+    await m.start()
+    try:
+        gw = m.gateway
+        gw.join(0x5555000000000042, 10.0)  # ... so this tag, factory address 0x42 as well, gets another
+        await until(lambda: gw.entries())
+        other = m.assignment("5555000000000042")
+        assert other.short_id != 0x42 and taken.short_id == 0x42
+        assert m.eui_for(other.short_id) == "5555000000000042"
+        assert m.eui_for(0x42) == eui(0x0042)  # the id's owner comes first
+    finally:
+        await m.stop()

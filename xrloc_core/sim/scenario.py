@@ -60,6 +60,9 @@ class Scenario:
     rx_clock_start_s: float = 0.0
     tag_ppm_max: float = 10.0
     seed: int | None = 0
+    address_bits: int = 8
+    """Tag addresses in the receiver reports: 8 (13-byte compact reports, at most 254 tags) or 16
+    (14-byte extended reports, up to the superframe's 1000 tags at 1 Hz)."""
     setup: Setup = field(default_factory=paper_setup)
 
     def __post_init__(self) -> None:
@@ -67,8 +70,17 @@ class Scenario:
             raise ValueError(f"trajectory must be one of {', '.join(TRAJECTORIES)}, got {self.trajectory!r}")
         if self.trajectory == "script" and not self.script_path:
             raise ValueError("a scripted trajectory needs a script file")
-        if self.trajectory != "script" and not 1 <= self.n_tags <= 254:
-            raise ValueError(f"n_tags must be 1..254, got {self.n_tags}")
+        if self.address_bits not in (8, 16):
+            raise ValueError(f"address_bits must be 8 or 16, got {self.address_bits}")
+        most = max_tags(self.address_bits)
+        if self.trajectory != "script" and not 1 <= self.n_tags <= most:
+            raise ValueError(f"n_tags must be 1..{most} with {self.address_bits}-bit tag addresses, got {self.n_tags}")
+
+
+def max_tags(address_bits: int) -> int:
+    """Most tags a room holds: 254 with 8-bit report addresses (1..254), 1000 with 16-bit ones (the
+    superframe's 1000 slots at 1 Hz)."""
+    return 254 if address_bits == 8 else 1000
 
 
 def _spread(setup: Setup, n: int) -> np.ndarray:
@@ -150,8 +162,8 @@ def tag_specs(sc: Scenario, rng: np.random.Generator) -> tuple[TagSpec, ...]:
                 size = (max(0.4, room_w - 2 * WALL_CLEARANCE_M) * (0.5 + 0.5 * rng.random()), 0.6)
                 path = tr.figure_eight(centre, size, float(rng.uniform(6.0, 12.0)), sc.duration_s)
             named.append((f"t{k + 1}", path))
-    if len(named) > 254:
-        raise ValueError("at most 254 tags (8-bit UWB addresses)")
+    if len(named) > max_tags(sc.address_bits):
+        raise ValueError(f"at most {max_tags(sc.address_bits)} tags with {sc.address_bits}-bit UWB addresses")
     return tuple(TagSpec(name, EUI_BASE + k + 1, path, sc.rate_hz) for k, (name, path) in enumerate(named))
 
 
@@ -164,5 +176,5 @@ def room_config(sc: Scenario, **overrides) -> RoomConfig:
                            multipath_plane_m=sc.multipath_plane_m)
     cfg = RoomConfig(sc.setup, tag_specs(sc, rng), bias=bias, channel=channel, mac=sc.mac,
                      capture_db=sc.capture_db, tag_ppm_max=sc.tag_ppm_max, rx_clock_start_s=sc.rx_clock_start_s,
-                     lora_loss_prob=sc.lora_loss_prob, full_reports=sc.full_reports)
+                     lora_loss_prob=sc.lora_loss_prob, full_reports=sc.full_reports, address_bits=sc.address_bits)
     return replace(cfg, **overrides) if overrides else cfg
