@@ -24,7 +24,7 @@ from typing import Callable
 
 from xrloc_core.errors import XrlocError
 from xrloc_core.sim.engine import BlinkTruth
-from xrloc_core.sim.scenario import Scenario
+from xrloc_core.sim.scenario import Scenario, max_tags
 
 from .calibration_demo import realistic_room, start_walkthrough
 from .config import TOKEN_ENV, load_config
@@ -58,11 +58,23 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--realistic", action="store_true",
                         help="biased receivers and no calibration; then a calibration walkthrough through "
                              "the REST API (docs/calibration.md)")
+    parser.add_argument("--reports", choices=("compact", "extended"), default="compact",
+                        help="the receivers' reports: compact (13 B, up to 254 tags) or extended (14 B, "
+                             "16-bit tag addresses, up to 1000 tags)")
+    parser.add_argument("--min-id", type=int, default=0, metavar="N",
+                        help="MIN application id of the receivers' reports, 0..63 (default 0)")
+    parser.add_argument("--framing", choices=("plain", "transport"), default="plain",
+                        help="the receivers' MIN framing: plain, or the T-MIN transport (ACKed)")
 
 
 def _check(args: argparse.Namespace) -> None:
-    if not 1 <= args.tags <= 254:
-        raise XrlocError(f"--tags must be 1..254 (one-byte tag addresses), got {args.tags}")
+    reports = getattr(args, "reports", "compact")
+    most = max_tags(16 if reports == "extended" else 8)
+    if not 1 <= args.tags <= most:
+        hint = " (--reports extended carries 16-bit addresses: up to 1000)" if most < 1000 else ""
+        raise XrlocError(f"--tags must be 1..{most} with {reports} reports{hint}, got {args.tags}")
+    if not 0 <= getattr(args, "min_id", 0) <= 63:
+        raise XrlocError(f"--min-id must be 0..63 (a MIN application id), got {args.min_id}")
     if not 0 < args.rate <= 1000 or args.tags * args.rate > 1000:
         raise XrlocError(f"--tags x --rate must fit the MAC's 1000 blinks/s (got {args.tags} x {args.rate:g} Hz)")
     if args.port is not None and not 0 <= args.port <= 65535:
@@ -122,11 +134,14 @@ async def demo(args: argparse.Namespace, on_ready=None, stop: asyncio.Event | No
     """Run the demo until SIGINT/SIGTERM (or ``stop``); ``on_ready(daemon, emulator)`` once serving."""
     run_dir = tempfile.mkdtemp(prefix="xrloc-demo-")
     state_dir = args.state_dir or os.path.join(run_dir, "state")
-    scenario = Scenario(n_tags=args.tags, rate_hz=args.rate, trajectory=args.trajectory, seed=args.seed)
+    reports = getattr(args, "reports", "compact")
+    scenario = Scenario(n_tags=args.tags, rate_hz=args.rate, trajectory=args.trajectory, seed=args.seed,
+                        address_bits=16 if reports == "extended" else 8)
     room = held = None
     if getattr(args, "realistic", False):
         room, held = realistic_room(scenario)
-    emu = Emulator(EmulatorOptions(scenario=scenario, run_dir=run_dir, truth_port=None,
+    emu = Emulator(EmulatorOptions(scenario=scenario, run_dir=run_dir, truth_port=None, reports=reports,
+                                   min_id=getattr(args, "min_id", 0), framing=getattr(args, "framing", "plain"),
                                    server_host=args.host, server_port=_port(args), state_dir=state_dir),
                    room=room)
     truth = TruthCache()

@@ -9,6 +9,10 @@ the pty to the client receiving the message (one monotonic clock, shared by the 
 Printed beside it, from the same run: the same pipeline with the other filter dispatch (``inline`` vs
 ``pool``), and the raw pty latency (write a report frame, wake a reader on the other side, no
 processing), the floor every serial-port design pays.
+
+Onboarding: ``all_streaming_s`` is the time from the API's first answer to the first fix of the
+last tag under its EUI-64 on the stream (the tags were switched on with the emulator, before the
+daemon started: they are localized under their report address meanwhile and join in a round).
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ WRAP_GUARD_NS = 1_000_000_000
 """A match older than 1 s is a previous lap of the 8-bit sequence, not this blink (fixes take ms)."""
 TARGET_P50_US = 1000.0
 TARGET_P99_US = 5000.0
+TARGET_ALL_STREAMING_S = 3.0
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
@@ -207,6 +212,27 @@ def _client_process(url: str, n_clients: int, seconds: float, conn: Any) -> None
     conn.close()
 
 
+async def _time_to_streaming(url: str, euis: set[str], t0: float, timeout_s: float) -> dict[str, Any]:
+    """Seconds from ``t0`` (monotonic) to each tag's first fix under its EUI-64 on the stream."""
+    import websockets
+
+    first: dict[str, float] = {}
+    try:
+        async with websockets.connect(url, max_size=None) as ws:
+            while len(first) < len(euis) and time.monotonic() - t0 < timeout_s:
+                try:
+                    doc = json.loads(await asyncio.wait_for(ws.recv(), 1.0))
+                except asyncio.TimeoutError:
+                    continue
+                for m in doc if isinstance(doc, list) else [doc]:
+                    if m.get("type") == "location" and m["tag"] in euis and m["tag"] not in first:
+                        first[m["tag"]] = time.monotonic() - t0
+    except OSError:
+        pass
+    return {"all_streaming_s": round(max(first.values()), 3) if len(first) == len(euis) else None,
+            "streaming_tags": len(first)}
+
+
 async def _one(dispatch: str, args: argparse.Namespace) -> dict[str, Any]:
     import httpx
 
@@ -242,8 +268,11 @@ async def _one(dispatch: str, args: argparse.Namespace) -> dict[str, Any]:
                         pass
                     if time.monotonic() - t0 > START_TIMEOUT_S:
                         raise XrlocError(f"daemon did not answer within {START_TIMEOUT_S:g} s (see {log_path})")
-                    await asyncio.sleep(0.2)
-                await asyncio.sleep(WARMUP_S)
+                    await asyncio.sleep(0.05)
+                t_api = time.monotonic()
+                onboarding = await _time_to_streaming(f"ws://127.0.0.1:{port}/v1/stream",
+                                                      {f"{t.eui:016x}" for t in emu.room.tags}, t_api, WARMUP_S)
+                await asyncio.sleep(max(0.0, WARMUP_S - (time.monotonic() - t_api)))
                 ctx = multiprocessing.get_context("spawn")
                 parent, child = ctx.Pipe(duplex=False)
                 clients = ctx.Process(target=_client_process, daemon=True,
@@ -305,6 +334,7 @@ async def _one(dispatch: str, args: argparse.Namespace) -> dict[str, Any]:
         "server_latency_us_p99": status["pipeline"]["read_to_publish_us_p99"],
         "loop_lag_ms_p99": status["event_loop_lag_ms"]["p99"],
         "tags_tracking": status["pipeline"]["filter_states"].get("tracking", 0),
+        **onboarding,
     }
 
 
@@ -313,13 +343,15 @@ async def _bench(args: argparse.Namespace) -> dict[str, Any]:
     main = await _one(args.dispatch, args)
     alt = await _one(other, args)
     raw50, raw99 = await _raw_pty_us()
-    out = {k: main[k] for k in ("e2e_latency_us_p50", "e2e_latency_us_p99", "cpu_pct", "rss_mb", "fixes_per_s")}
+    out = {k: main[k] for k in ("e2e_latency_us_p50", "e2e_latency_us_p99", "cpu_pct", "rss_mb", "fixes_per_s",
+                                "all_streaming_s")}
     out.update({
         "dispatch": args.dispatch, "tags": args.tags, "rate_hz": args.rate, "clients": args.clients,
         "duration_s": args.duration, "detail": main,
         "baseline": {f"{other}_dispatch": alt,
                      "raw_pty_latency_us_p50": round(raw50, 1), "raw_pty_latency_us_p99": round(raw99, 1)},
-        "target": {"e2e_latency_us_p50": TARGET_P50_US, "e2e_latency_us_p99": TARGET_P99_US},
+        "target": {"e2e_latency_us_p50": TARGET_P50_US, "e2e_latency_us_p99": TARGET_P99_US,
+                   "all_streaming_s": TARGET_ALL_STREAMING_S},
     })
     return out
 
@@ -342,7 +374,7 @@ def run(args: argparse.Namespace) -> int:
                       ("outside_daemon_us_p50", "us"), ("outside_daemon_us_p99", "us"),
                       ("first_report_pty_us_p50", "us"), ("first_report_pty_us_p99", "us"),
                       ("loop_lag_ms_p99", "ms"), ("cpu_pct", "%"), ("rss_mb", "MB"), ("fixes_per_s", "/s"),
-                      ("matched", ""), ("unmatched", "")):
+                      ("matched", ""), ("unmatched", ""), ("all_streaming_s", "s")):
         rows.append((f"{key} ({unit})" if unit else key, str(res["detail"][key]), str(alt[key])))
     print(f"xrloc bench e2e: {res['tags']} tags x {res['rate_hz']:g} Hz, {res['clients']} WebSocket clients, "
           f"{res['duration_s']:g} s per dispatch")
@@ -352,5 +384,6 @@ def run(args: argparse.Namespace) -> int:
     b = res["baseline"]
     print(f"  raw pty write->read, no processing: p50 {b['raw_pty_latency_us_p50']} us, "
           f"p99 {b['raw_pty_latency_us_p99']} us")
-    print(f"  target: p50 <= {TARGET_P50_US:g} us, p99 <= {TARGET_P99_US:g} us")
+    print(f"  target: p50 <= {TARGET_P50_US:g} us, p99 <= {TARGET_P99_US:g} us; all tags streaming (first fix "
+          f"under their EUI-64) within {TARGET_ALL_STREAMING_S:g} s of the API answering")
     return 0

@@ -270,8 +270,8 @@ class Emulator:
             "config": self.config_path, "truth_port": self.truth_port, "pid": os.getpid(),
             "mac": self.room.mac, "reports": self.options.reports, "min_id": self.options.min_id,
             "framing": self.options.framing,
-            "tags": [{"name": t.name, "eui": f"{t.eui:016x}", "address": t.address, "rate_hz": t.rate_hz}
-                     for t in self.room.tags],
+            "tags": [{"name": t.name, "eui": f"{t.eui:016x}", "address": t.eui & ((1 << self.room.address_bits) - 1),
+                      "rate_hz": t.rate_hz} for t in self.room.tags],
         }
 
     def status(self) -> dict:
