@@ -39,6 +39,13 @@ async def test_viewer_draws_live_tags(pty_receivers, tmp_path, browser):
         assert await browser.evaluate(f"{counter('stat-frames')} > 1")
         rows = await browser.evaluate("[...document.querySelectorAll('#tags tbody tr')].map(r => r.dataset.tag)")
         assert sorted(rows) == ["addr-4", "addr-6"]
+        # a waiting tag that joins: the viewer moves its track to the new name instead of adding a tag
+        moved = await browser.evaluate(
+            "(() => { const n = state.tags.get('addr-4').trail.length;"
+            " handle({type: 'renamed', tag: '70b3d59000000004', was: 'addr-4'});"
+            " const t = state.tags.get('70b3d59000000004');"
+            " return [state.tags.has('addr-4'), t.trail.length >= n, state.counts.renamed]; })()")
+        assert moved == [False, True, 1]
         # the server's status messages reach the panel
         await browser.wait_for("document.getElementById('srv-rx').textContent === '6 / 6'", timeout_s=5)
         assert await browser.evaluate("document.body.dataset.errors") == "0"
@@ -56,12 +63,19 @@ async def test_demo_viewer_shows_tags_and_truth(tmp_path, browser):
                               state_dir=str(tmp_path / "state"), dispatch=None, realistic=False)
     ready: asyncio.Future = asyncio.get_running_loop().create_future()
     stop = asyncio.Event()
-    run = asyncio.create_task(demo.demo(args, on_ready=lambda d, emu: ready.set_result(d), stop=stop))
+    emu_of = []
+    run = asyncio.create_task(demo.demo(args, on_ready=lambda d, emu: (emu_of.append(emu), ready.set_result(d)),
+                                        stop=stop))
     try:
         d = await asyncio.wait_for(asyncio.shield(ready), 60)
         await browser.open(d.url)
         await browser.wait_for(f"{counter('stat-truth')} > 50", timeout_s=40)  # tags join over LoRa first
         await browser.wait_for(f"{counter('stat-drawn')} === 3", timeout_s=30)
+        # tags localized before they joined go on under their EUI-64: one row each, no addr-<n> left
+        rows = await browser.wait_for(
+            "(() => { const r = [...document.querySelectorAll('#tags tbody tr')].map(r => r.dataset.tag);"
+            " return r.length === 3 && r.every(t => t.startsWith('70b3d5')) ? r : null; })()", timeout_s=20)
+        assert sorted(rows) == sorted(f"{t.eui:016x}" for t in emu_of[0].room.tags)
         errs = await browser.wait_for(
             "(() => { const e = [...document.querySelectorAll('#tags tbody tr td:last-child')]"
             ".map(td => td.textContent).filter(t => t.endsWith(' cm')); return e.length === 3 ? e : null; })()",
