@@ -1,7 +1,12 @@
-"""Onboarding in seconds, end to end: ``xrloc demo --tags 10 --rate 100`` (emulator, daemon and MAC in
-one process, real ptys, a real WebSocket). From the moment the API answers, every tag streams under
-its EUI-64 within seconds; before that it is localized under its report address, and its track goes
-on under its EUI-64 without a jump and without a second tag."""
+"""Onboarding in seconds, end to end: ``xrloc demo --tags 10`` (emulator, daemon and MAC in one process,
+real ptys, a real WebSocket). From the moment the API answers, every tag streams under its EUI-64
+within seconds; before that it is localized under its report address, and its track goes on under
+its EUI-64 without a jump and without a second tag.
+
+The tags blink at 25 Hz rather than the demo's 100: onboarding does not depend on the rate (one join
+round polls the ten addresses the receivers hear within a few blinks), but emulating and localizing
+1000 blinks/s in one process needs most of a core, which a shared test machine may not give; the
+figure at 100 Hz is ``xrloc bench e2e``'s (docs/mac.md)."""
 
 from __future__ import annotations
 
@@ -20,7 +25,7 @@ ALL_STREAMING_PASS_S = 5.0
 
 
 async def test_ten_tags_stream_under_their_eui_within_seconds_of_the_api_answering(tmp_path):
-    args = argparse.Namespace(tags=10, rate=100.0, host="127.0.0.1", port=0, seed=2, trajectory="walk",
+    args = argparse.Namespace(tags=10, rate=25.0, host="127.0.0.1", port=0, seed=2, trajectory="walk",
                               state_dir=str(tmp_path / "state"), dispatch=None, realistic=False,
                               reports="compact", min_id=0, framing="plain")
     ready: asyncio.Future = asyncio.get_running_loop().create_future()
@@ -56,8 +61,8 @@ async def test_ten_tags_stream_under_their_eui_within_seconds_of_the_api_answeri
         assert set(first) == euis, (sorted(first), d.mac.status()["onboarding"])
         assert max(first.values()) < ALL_STREAMING_PASS_S, first
         assert provisional == [] and set(d.pipeline.tags) == euis
-        # they were localized while they waited, and the same track went on (a 100 Hz walk moves
-        # millimetres between two blinks; a fresh filter would start anywhere in the room)
+        # they were localized while they waited, and the same track went on (a walk moves a few cm
+        # between two blinks at 25 Hz; a fresh filter would start anywhere in the room)
         assert len(renamed) >= 5 and set(renamed.values()) <= euis
         assert jumps and max(jumps) < 0.15, jumps
         st = d.mac.status()

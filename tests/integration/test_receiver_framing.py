@@ -70,12 +70,15 @@ async def test_any_id_plain_or_transport_with_bit_flips(tmp_path):
             taken = fw.counters.reports - fw.counters.dropped_by_reset
             assert rx["transport"]["delivered"] == rx["reports"]["compact"] == taken, (i, rx, fw.status())
             assert rx["decoder"]["crc_errors"] > 0.1 * taken * (MEASURE_S / (MEASURE_S + 3))
-            # and less than 1 % refused because the window was full, at 1000 reports/s
-            offered = after[i]["reports"] - before[i]["reports"] + after[i]["refused"] - before[i]["refused"]
-            refused = after[i]["refused"] - before[i]["refused"]
-            print("offered", offered, "refused", refused)
-            assert offered > 0.7 * 1000 * MEASURE_S
-            assert refused < 0.01 * offered, (i, refused, offered)
+            # and less than 1 % refused because the window was full, at 1000 reports/s. Reports the
+            # emulator produced late (its loop had stalled: it catches up in a burst the window cannot
+            # take, which the firmware it plays never has to) are left out; the on-time reports that
+            # find the window still full after such a burst are counted against the host all the same.
+            d = {k: after[i][k] - before[i][k] for k in after[i]}
+            offered = d["reports"] + d["refused"] - d["late"]
+            refused = d["refused"] - d["refused_late"]
+            assert offered > 0.3 * 1000 * MEASURE_S, ("the emulator fell behind for most of the run", d)
+            assert refused < 0.01 * offered, (i, d)
             # retransmissions show up as duplicates now and then: counted by reason, nothing else
             assert set(rx["ignored"]["by_reason"]) <= {"duplicate"}
         for i in plain_rx:
