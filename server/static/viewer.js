@@ -53,6 +53,7 @@ function connect() {
   const client = new XrlocClient(streamUrl(), { frame: "array" });
   state.client = client;
   window.xrloc = client;   // for the browser tests and the curious
+  window.xrlocViewer = { state, handle };
   client.addEventListener("open", () => setConn("open"));
   client.addEventListener("close", () => setConn("closed"));
   client.addEventListener("message", (e) => handle(e.detail));

@@ -44,7 +44,7 @@ async def test_ten_tags_stream_under_their_eui_within_seconds_of_the_api_answeri
             while len(first) < len(euis) and time.monotonic() - t0 < 15.0:
                 doc = json.loads(await asyncio.wait_for(ws.recv(), 5.0))
                 for m in doc if isinstance(doc, list) else [doc]:
-                    if m["type"] == "renamed":
+                    if m["type"] == "tag" and m["event"] == "identified":
                         assert m["was"] not in renamed and m["tag"] in euis, m
                         renamed[m["was"]] = m["tag"]
                     elif m["type"] == "location":

@@ -41,8 +41,9 @@ async def test_viewer_draws_live_tags(pty_receivers, tmp_path, browser):
         assert sorted(rows) == ["addr-4", "addr-6"]
         # a waiting tag that joins: the viewer moves its track to the new name instead of adding a tag
         moved = await browser.evaluate(
-            "(() => { const n = state.tags.get('addr-4').trail.length;"
-            " handle({type: 'renamed', tag: '70b3d59000000004', was: 'addr-4'});"
+            "(() => { const { state, handle } = window.xrlocViewer;"
+            " const n = state.tags.get('addr-4').trail.length;"
+            " handle({type: 'tag', event: 'identified', tag: '70b3d59000000004', was: 'addr-4', name: ''});"
             " const t = state.tags.get('70b3d59000000004');"
             " return [state.tags.has('addr-4'), t.trail.length >= n, state.counts.renamed]; })()")
         assert moved == [False, True, 1]

@@ -4,7 +4,6 @@ that fall silent are dropped."""
 
 from __future__ import annotations
 
-import json
 import time
 
 import numpy as np
@@ -12,7 +11,8 @@ import numpy as np
 from server.mac import MacConfig, MacController
 from server.metrics import Metrics
 from server.pipeline import Pipeline
-from server.stream import Client, StreamHub
+from server.stream import Client, StreamHub, Subscription
+from xrloc_core.frames import frame_maps
 from server.tags import TagService
 from xrloc_core.geometry import paper_setup
 from xrloc_core.measurement import Fix, Measurement
@@ -32,6 +32,19 @@ class StepFilter:
         return Fix(self.tag, m.seq, 0.0, 0.01 * self.n, 1.0, 0.0, 0.0, 0.0, ((1e-4, 0.0), (0.0, 1e-4)), "tracking")
 
 
+class FakeConn:
+    peer = "test"
+
+    async def send(self, data) -> None:
+        pass
+
+    def buffered(self) -> int:
+        return 0
+
+    def abort(self) -> None:
+        pass
+
+
 class FakeGateway:
     on_packet = None
     ready = False
@@ -45,11 +58,8 @@ class FakeGateway:
 
 def rig(join: str = "open"):
     hub = StreamHub()
-    sent: list[str] = []
-
-    async def send(text: str) -> None:
-        sent.append(text)
-    client = Client(send, truth=False, peer="test")
+    conn = FakeConn()
+    client = Client(1, conn, encoding="json", sub=Subscription(), fmap=frame_maps()["array"], hub=hub)
     hub.add(client)
     tags = TagService(join=join)
     mac = MacController(FakeGateway(), MacConfig(join=join))
@@ -76,10 +86,11 @@ def test_a_waiting_tag_is_localized_and_goes_on_under_its_eui_when_it_joins():
     assert live.fixes == 3 and live.filter.tag == eui and live.filter.n == 3  # the same filter
     pipe.measurement_received(blink(0x21, 3), time.perf_counter_ns())
     assert live.last_fix.tag == eui and live.last_fix.x == 0.04  # one step on, no restart
-    msgs = [m.render(0) for m in client._slots.values()]
-    renamed = [json.loads(t) for t in msgs if '"renamed"' in t]
-    assert renamed == [{"type": "renamed", "tag": eui, "was": "addr-33"}]
-    assert list(client._slots)[-2:] == [("renamed", "addr-33"), ("location", eui)]  # announced first
+    events = [m.doc(client.fmap) for m in client._events if m.doc(client.fmap)["event"] == "identified"]
+    assert [(e["tag"], e["was"]) for e in events] == [(eui, "addr-33")]
+    # events go out before the slots' fixes, so the rename is announced before the first fix under it
+    items = [(m.kind, m.tag, m.doc(client.fmap).get("event")) for m in client._take()]
+    assert items.index(("tag", eui, "identified")) < items.index(("location", eui, None))
     assert pipe.c_renamed.value == 1 and tags.provisional("addr-33") and not tags.provisional(eui)
 
 
