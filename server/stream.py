@@ -27,7 +27,7 @@ import math
 import re
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable, Mapping, Protocol
 
 from xrloc_core import __version__
@@ -453,6 +453,9 @@ class StreamHub:
             live = self._live.pop(was, None)
             if live is not None:
                 self._live[tag] = live
+            for c in self._clients:  # who asked for the tag by its old name keeps getting it
+                if c.tags is not None and was in c.tags and tag not in c.tags:
+                    c.apply(replace(c.sub, tags=c.tags | {tag}), c.fmap)
         msg = plain_message(doc, tag)
         for c in self._clients:
             if "tag" in c.types and (c.tags is None or tag in c.tags or (was is not None and was in c.tags)):

@@ -174,7 +174,9 @@ class LiveDemo:
                 raise RuntimeError(f"xrloc demo tags never tracked:\n{self.log()[-3000:]}")
             with urllib.request.urlopen(self.url + "v1/tags", timeout=5) as r:
                 tags = _json.loads(r.read())
-            tracking = [t["id"] for t in tags if t["live"] and t["live"]["state"] == "tracking"]
+            # joined tags (by EUI-64); one still waiting is localized under its address until then
+            tracking = [t["id"] for t in tags if t["live"] and t["live"]["state"] == "tracking"
+                        and not t["id"].startswith("addr-")]
             if len(tracking) == DEMO_TAGS:
                 self.tags = sorted(tracking)
                 return

@@ -67,9 +67,12 @@ async def test_typed_fixes_in_the_unity_frame_with_clock_sync_and_prediction(liv
         # a subscribe changes the frame for what follows (and for a reconnect's query)
         rep = await c.subscribe(frame="unreal")
         assert rep["frame"] == "unreal" and c.stream_url().count("frame=unreal") == 1
-        async for fix in c.locations():
-            if fix.pos[2] == pytest.approx(100 * tag_z) and abs(fix.pos[0]) > 10:  # centimetres, z up
-                break
+        async def in_unreal():
+            async for fix in c.locations():
+                if fix.pos[2] == pytest.approx(100 * tag_z) and abs(fix.pos[0]) > 10:  # centimetres, z up
+                    return
+
+        await asyncio.wait_for(in_unreal(), 30)
         with pytest.raises(StreamError, match="unknown_frame"):
             await c.subscribe(frame="blender")
 
@@ -78,10 +81,14 @@ async def test_msgpack_client_gets_the_same_fixes(live_demo):
     async with Client(live_demo.stream, encoding="msgpack", max_rate_hz=20) as c:
         assert c.hello["encoding"] == "msgpack"
         seen = set()
-        async for fix in c.locations():
-            seen.add(fix.tag)
-            if seen == set(live_demo.tags):
-                break
+
+        async def collect():
+            async for fix in c.locations():
+                seen.add(fix.tag)
+                if seen == set(live_demo.tags):
+                    return
+
+        await asyncio.wait_for(collect(), 30)
         assert c.clock_offset_us is not None or (await c.ping())["type"] == "pong"
 
 

@@ -151,3 +151,21 @@ async def test_event_fifo_is_bounded_and_a_stalled_send_is_found():
     finally:
         gate.set()
         await stop(tasks)
+
+
+async def test_a_subscription_by_a_waiting_tags_address_follows_it_when_it_is_identified():
+    hub = StreamHub()
+    sub = client(hub, "s", Subscription(tags=frozenset({"addr-3"}), types=frozenset({"location", "tag"})))
+    tasks = await running(hub, sub)
+    try:
+        hub.publish("location", "addr-3", location_message(fix("addr-3", 1), "addr-3", 1, 0))
+        await asyncio.sleep(0.01)
+        hub.tag_event("identified", "70b3d59000000003", was="addr-3")
+        hub.publish("location", "70b3d59000000003", location_message(fix("70b3d59000000003", 2), "70b3d59000000003", 2, 0))
+        await asyncio.sleep(0.01)
+    finally:
+        await stop(tasks)
+    got = [(m["type"], m.get("event"), m["tag"]) for m in sub.conn.got]
+    assert got == [("tag", "joined", "addr-3"), ("location", None, "addr-3"),
+                   ("tag", "identified", "70b3d59000000003"), ("location", None, "70b3d59000000003")]
+    assert sub.conn.got[2]["was"] == "addr-3" and sub.tags == {"addr-3", "70b3d59000000003"}
