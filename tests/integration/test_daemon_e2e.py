@@ -19,8 +19,10 @@ from server.store import Store
 from xrloc_core.sim.scenario import Scenario
 
 MEASURE_S = 10.0
-TRACK_TIMEOUT_S = 40.0
-"""Joining (a join request every ~2 s, LoRa air time both ways) and converging take well under this."""
+TRACK_TIMEOUT_S = 90.0
+"""Joining and converging take a few seconds; on a host so loaded that the emulator's gateway misses
+its 1 s answer deadline, the session is reopened and tags that were not answered back off (up to
+32 s between requests), so the wait allows two back-off rounds."""
 
 
 async def start_emulator(tmp_path, **scenario) -> Emulator:
