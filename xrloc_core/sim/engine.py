@@ -27,17 +27,18 @@ import heapq
 import itertools
 import math
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
 from ..geometry import Setup
-from ..model import HardwareBias, wrap_pi
+from ..model import HardwareBias
 from ..wire.airtime import BLINK_FRAME_B, lora_airtime_s, uwb_frame_s
-from .channel import RX_LEVEL_1M_DBM, ChannelModel, Observation, observe
+from .channel import ChannelModel
 from .clock import TAG_DRIFT_PPM_PER_SQRT_S, TAG_PPM_MAX, Crystal, tag_crystal
 from .messages import JoinAccept, JoinRequest, JoinSlots, Message, TimeSync, default_size
-from .receiver import RawReport, reports
+from .physics import BlinkObservation, BlinkPhysics, PathCursor, ReferencePhysics
+from .receiver import RawReport
 from .tag import JOIN_BACKOFF_MAX_S, JOIN_INTERVAL_S, SYNC_TIMEOUT_S, SimTag, TagSpec
 
 BLINK_AIRTIME_S = uwb_frame_s(BLINK_FRAME_B, data_rate_bps=6_800_000, preamble=128, prf_mhz=64)
@@ -114,8 +115,7 @@ class RoomConfig:
             raise ValueError("lora_loss_prob must be a probability")
 
 
-@dataclass(frozen=True, eq=False)
-class ReceiverOutput:
+class ReceiverOutput(NamedTuple):
     """Receiver ``report.receiver`` emits ``report`` at true time ``t``."""
 
     t: float
@@ -181,8 +181,8 @@ class _Blink:
     start: float
     end: float
     position: np.ndarray
-    obs: Observation | None
-    levels: np.ndarray
+    obs: BlinkObservation | None
+    levels: list
     slot: int | None
 
 
@@ -212,11 +212,23 @@ class Counters:
     downlinks_lost: int = 0
 
 
-class RoomSimulation:
-    """The event engine. ``seed`` makes every run reproducible; times are true seconds from 0."""
+PHYSICS = ("scalar", "reference")
 
-    def __init__(self, config: RoomConfig, seed: int | None = None) -> None:
+
+class RoomSimulation:
+    """The event engine. ``seed`` makes every run reproducible; times are true seconds from 0.
+
+    ``physics`` chooses the implementation of a blink's physics (:mod:`.physics`): ``"scalar"``
+    (the default, on Python floats) or ``"reference"`` (the numpy functions of :mod:`.channel` and
+    :mod:`.receiver`); both give the same outputs for the same seed.
+    """
+
+    def __init__(self, config: RoomConfig, seed: int | None = None, *, physics: str = "scalar") -> None:
+        if physics not in PHYSICS:
+            raise ValueError(f"physics must be one of {PHYSICS}, got {physics!r}")
         self.config = config
+        self._physics = (BlinkPhysics if physics == "scalar" else ReferencePhysics)(config)
+        self._rx_rate = 1.0 + config.rx_ppm * 1e-6
         self.now = 0.0
         ss = np.random.SeedSequence(seed)
         r_chan, r_rx, r_lora, r_gw = (np.random.default_rng(s) for s in ss.spawn(4))
@@ -236,6 +248,7 @@ class RoomSimulation:
                                     sync_timeout_s=config.sync_timeout_s, join_interval_s=config.join_interval_s,
                                     join_backoff_max_s=config.join_backoff_max_s,
                                     address_bits=config.address_bits))
+        self._cursors = [PathCursor(t.spec.path) for t in self.tags]
         self.lora_airtime = config.lora_airtime   # replaced when the host changes the LoRa settings
         self.counters = Counters()
         self._events: list[tuple[float, int, int, object]] = []
@@ -338,17 +351,15 @@ class RoomSimulation:
         if generation != tag.generation:
             return  # superseded by a new schedule
         t = self.now
-        pos2 = tag.position(t)
-        pos = np.array([pos2[0], pos2[1], self.config.setup.room.tag_z])
+        x, y = self._cursors[i].position(t)
+        ph = self._physics
         if self.config.reports:
-            obs = observe(self.config.setup, pos, self._rng_chan, self.config.channel, self.config.bias)
+            obs = ph.observe(x, y, self._rng_chan)
             levels = obs.rx_level_dbm
         else:
-            # Truth only: the collision rule needs nothing but the received levels.
-            obs = None
-            d = np.sqrt(np.sum((self.config.setup.array.antennas - pos) ** 2, axis=1))
-            levels = RX_LEVEL_1M_DBM - 20.0 * np.log10(np.maximum(d, 0.05))
-        b = _Blink(i, tag.blinked(), t, t + self.config.blink_airtime_s, pos, obs, levels, slot)
+            obs = None  # truth only: the collision rule needs nothing but the received levels
+            levels = ph.levels(x, y)
+        b = _Blink(i, tag.blinked(), t, t + self.config.blink_airtime_s, ph.position(x, y), obs, levels, slot)
         self._recent.append(b)
         self._push(b.end, _BLINK_END, b)
         self._schedule_blink(i, t)
@@ -364,40 +375,35 @@ class RoomSimulation:
         self._recent = [r for r in self._recent if r.end > horizon]
         others = [r for r in self._recent if r is not b and r.start < b.end and r.end > b.start]
         n = cfg.setup.array.n
-        received = np.ones(n, dtype=bool) if b.obs is None else ~b.obs.missed
+        received = [True] * n if b.obs is None else [not m for m in b.obs.missed]
         if others:
             if cfg.capture_db is None:
-                received = np.zeros_like(received)
+                received = [False] * n
             else:
-                strongest_other = np.max([r.levels for r in others], axis=0)
-                received = received & (b.levels >= strongest_other + cfg.capture_db)
+                cap = cfg.capture_db
+                received = [ok and b.levels[r] >= max(o.levels[r] for o in others) + cap
+                            for r, ok in enumerate(received)]
         tag = self.tags[b.tag]
         c = self.counters
         c.blinks += 1
         c.collided += bool(others)
-        c.received += bool(np.any(received))
+        heard = any(received)
+        c.received += heard
         if b.obs is None:
             rx0 = self.rx_clock.local(b.start)
-            self._emit(b.end, BlinkTruth(b.start, tag.spec.name, tag.spec.eui, b.seq, b.position, received,
-                                         bool(others), b.slot, rx0, tag.address))
+            self._emit(b.end, BlinkTruth(b.start, tag.spec.name, tag.spec.eui, b.seq, b.position,
+                                         np.array(received), bool(others), b.slot, rx0, tag.address))
             return
-        rx_true = b.start + b.obs.flight_s
         # One shared OCXO: its rate is constant over a blink, so one reading serves all six receivers.
-        rx_local = self.rx_clock.local(b.start) + (rx_true - b.start) * (1.0 + cfg.rx_ppm * 1e-6)
-        phase = wrap_pi(b.obs.phase_rad + self._rng_rx.uniform(0.0, 2 * math.pi))  # unknown transmit phase
         offset_ppm = tag.clock.ppm_at(b.start) - cfg.rx_ppm
-        lo, hi = cfg.usb_latency_s
-        got = np.flatnonzero(received)
-        if cfg.reports and len(got):
-            reps = reports(tag.address, b.seq, rx_local[got], phase[got], b.obs.rx_level_dbm[got],
-                           b.obs.fp_level_dbm[got], offset_ppm, self._rng_rx,
-                           carrier_hz=cfg.setup.array.frequency_hz, cir=cfg.full_reports, receivers=got)
-            t_out = rx_true[got] + RX_PROCESSING_S + self._rng_rx.uniform(lo, hi, len(got))
-            for rep, t in zip(reps, t_out):
-                self._emit(float(t), ReceiverOutput(float(t), rep))
-        truth = BlinkTruth(b.start, tag.spec.name, tag.spec.eui, b.seq, b.position, received, bool(others),
-                           b.slot, float(rx_local[0]), tag.address)
-        self._emit(b.end, truth)
+        got = [r for r, ok in enumerate(received) if ok]
+        outs, rx0 = self._physics.receive(b.obs, b.start, got, self.rx_clock.local(b.start), self._rx_rate,
+                                          offset_ppm, tag.address, b.seq, self._rng_rx, cfg.usb_latency_s,
+                                          RX_PROCESSING_S)
+        for t, rep in outs:
+            self._emit(t, ReceiverOutput(t, rep))
+        self._emit(b.end, BlinkTruth(b.start, tag.spec.name, tag.spec.eui, b.seq, b.position, np.array(received),
+                                     bool(others), b.slot, rx0, tag.address))
 
     def _join(self, i: int) -> None:
         tag = self.tags[i]

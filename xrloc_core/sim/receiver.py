@@ -15,7 +15,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -49,9 +49,8 @@ IQ_MAX = 32000
 """Keep the first-path sample inside int16 with some headroom, as the accumulator saturates."""
 
 
-@dataclass(frozen=True, eq=False)
-class RawReport:
-    """The register values one receiver reports for one blink.
+class RawReport(NamedTuple):
+    """The register values one receiver reports for one blink (an immutable record).
 
     ``address`` is the tag address byte, ``seq`` the blink sequence mod 256, ``rx_stamp`` the 40-bit tick
     count, ``rcphase`` 0..127, ``fp_i``/``fp_q`` the int16 first-path sample. The rest feeds the full
