@@ -19,18 +19,19 @@ import os
 import time
 import urllib.error
 import urllib.request
-from dataclasses import replace
-from typing import Any, Callable
+from typing import Any, Callable, Protocol
 
 import numpy as np
 
-from xrloc_core.sim.engine import BlinkTruth, RoomConfig
-from xrloc_core.sim.scenario import Scenario, room_config
-from xrloc_core.sim.trajectory import Path, scripted
+from xrloc_core.geometry import Room
 
 from .daemon import Daemon
 from .emulator import Emulator
+from .emulator.carry import CARRY_SPEED_M_S, HeldPath, realistic_room
 from .stream import plain_message
+
+__all__ = ["AccuracyProbe", "CARRY_SPEED_M_S", "HeldPath", "LocalRoom", "RoomControl", "Walkthrough",
+           "WalkthroughError", "points_for_room", "realistic_room", "start_walkthrough"]
 
 log = logging.getLogger(__name__)
 
@@ -39,8 +40,6 @@ CALIBRATION_POINTS_M: dict[str, tuple[float, float]] = {
 }
 """Surveyed points for the paper's 3 x 3 m room (docs/calibration.md): three distance levels from
 0.8 to 2.6 m, all well away from the receivers; scaled to other rooms by :func:`points_for_room`."""
-CARRY_SPEED_M_S = 0.8
-"""Walking pace of the operator carrying the tag to a point."""
 SETTLE_S = 0.5
 """The tag rests this long at a point before capture: blinks from the way there are flushed."""
 MEASURE_S = 6.0
@@ -60,75 +59,6 @@ REQUEST_TIMEOUT_S = 30.0
 """Solving takes a fraction of a second; a request hanging longer means the daemon is stuck."""
 
 
-class HeldPath:
-    """A tag trajectory an operator can take over: carry the tag to a point and hold it, then let
-    it go back to its own path. Duck-types :class:`~xrloc_core.sim.trajectory.Path` (times in s of
-    simulation time, positions (M, 2) in metres)."""
-
-    def __init__(self, base: Path, speed_m_s: float = CARRY_SPEED_M_S) -> None:
-        self.base = base
-        self.speed_m_s = speed_m_s
-        self._seg: Path | None = None          # the override: a carry leg, held at its end
-        self._resume_s: float | None = None    # the base path takes over again from here
-
-    @property
-    def duration_s(self) -> float:
-        return self.base.duration_s
-
-    def _mask(self, t: np.ndarray) -> np.ndarray:
-        seg = self._seg
-        if seg is None:
-            return np.zeros(t.shape, dtype=bool)
-        m = t >= seg.times[0]
-        if self._resume_s is not None:
-            m &= t < self._resume_s
-        return m
-
-    def position(self, t: np.ndarray | float) -> np.ndarray:
-        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
-        out = self.base.position(t)
-        m = self._mask(t)
-        if m.any():
-            out[m] = self._seg.position(t[m])
-        return out
-
-    def velocity(self, t: np.ndarray | float) -> np.ndarray:
-        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
-        out = self.base.velocity(t)
-        m = self._mask(t)
-        if m.any():
-            out[m] = self._seg.velocity(t[m])
-        return out
-
-    def _leg(self, now_s: float, target: np.ndarray) -> float:
-        here = self.position(now_s)[0]
-        arrive = now_s + max(float(np.linalg.norm(target - here)) / self.speed_m_s, 0.05)
-        self._seg = scripted([now_s, arrive], np.vstack([here, target]))
-        return arrive
-
-    def hold(self, point: tuple[float, float], now_s: float) -> float:
-        """Carry the tag from where it is at ``now_s`` to ``point`` and keep it there; returns the
-        simulation time of arrival."""
-        self._resume_s = None
-        return self._leg(now_s, np.asarray(point, dtype=np.float64))
-
-    def release(self, now_s: float) -> float:
-        """Walk the tag back onto its own path (where that path will be on arrival); returns that time."""
-        here = self.position(now_s)[0]
-        eta = now_s + 1.0
-        for _ in range(3):  # the meeting point moves on while the tag walks to it
-            target = self.base.position(eta)[0]
-            eta = now_s + max(float(np.linalg.norm(target - here)) / self.speed_m_s, 0.05)
-        self._seg = scripted([now_s, eta], np.vstack([here, self.base.position(eta)[0]]))
-        self._resume_s = eta
-        return eta
-
-    @property
-    def holding(self) -> bool:
-        """Whether the tag is carried or held rather than on its own path."""
-        return self._seg is not None and self._resume_s is None
-
-
 def points_for_room(room: Any) -> dict[str, tuple[float, float]]:
     """:data:`CALIBRATION_POINTS_M` scaled from the paper's 3 x 3 m room to ``room`` (metres)."""
     sx = (room.max[0] - room.min[0]) / 3.0
@@ -136,13 +66,44 @@ def points_for_room(room: Any) -> dict[str, tuple[float, float]]:
     return {k: (room.min[0] + x * sx, room.min[1] + y * sy) for k, (x, y) in CALIBRATION_POINTS_M.items()}
 
 
-def realistic_room(scenario: Scenario, *, carry_speed_m_s: float = CARRY_SPEED_M_S
-                   ) -> tuple[RoomConfig, HeldPath]:
-    """The scenario's room with hardware biases on and its first tag under the walkthrough's control."""
-    cfg = room_config(replace(scenario, bias=True))
-    first = cfg.tags[0]
-    held = HeldPath(first.path, carry_speed_m_s)
-    return replace(cfg, tags=(replace(first, path=held),) + tuple(cfg.tags[1:])), held
+class RoomControl(Protocol):
+    """What the walkthrough needs of the emulated room, in process (:class:`LocalRoom`) or in the
+    emulator's own process (:class:`server.emulator.process.EmulatorProcess`)."""
+
+    tags: list[int]
+    """The tags' EUI-64s in room order; the first is the one carried."""
+    room: Room
+    holding: bool
+
+    def now(self) -> float: ...
+    def add_truth_callback(self, fn: Callable[[Any], None]) -> None: ...
+    async def hold(self, point: tuple[float, float]) -> float: ...
+    async def release(self) -> float: ...
+
+
+class LocalRoom:
+    """:class:`RoomControl` over an :class:`~server.emulator.Emulator` of this process and the
+    :class:`HeldPath` of its first tag (from :func:`realistic_room`)."""
+
+    def __init__(self, emu: Emulator, held: HeldPath) -> None:
+        self.emu = emu
+        self.held = held
+        self.tags = [t.eui for t in emu.room.tags]
+        self.room = emu.room.setup.room
+        self.now = emu.now
+
+    @property
+    def holding(self) -> bool:
+        return self.held.holding
+
+    def add_truth_callback(self, fn: Callable[[Any], None]) -> None:
+        self.emu.truth.add_callback(fn)
+
+    async def hold(self, point: tuple[float, float]) -> float:
+        return self.held.hold(point, self.emu.now())
+
+    async def release(self) -> float:
+        return self.held.release(self.emu.now())
 
 
 class AccuracyProbe:
@@ -158,7 +119,8 @@ class AccuracyProbe:
         self._last: dict[str, int] = {}
         self.errors_m: list[float] = []
 
-    def truth_received(self, truth: BlinkTruth) -> None:
+    def truth_received(self, truth: Any) -> None:
+        """One blink's truth: ``eui``, ``seq``, ``t`` and ``position`` (a BlinkTruth or a TruthPoint)."""
         p = truth.position
         self._truth.setdefault(f"{truth.eui:016x}", {})[truth.seq & 0xFF] = (truth.t, float(p[0]), float(p[1]))
 
@@ -236,22 +198,21 @@ class WalkthroughError(Exception):
 class Walkthrough:
     """The three-point calibration an operator would do, run against a demo daemon and emulator."""
 
-    def __init__(self, daemon: Daemon, emu: Emulator, held: HeldPath, *,
+    def __init__(self, daemon: Daemon, world: RoomControl, *,
                  out: Callable[[str], None] = lambda s: print(s, flush=True),
                  measure_s: float = MEASURE_S, blinks: int | None = None, settle_s: float = SETTLE_S,
                  reconverge_s: float = RECONVERGE_S) -> None:
         self.daemon = daemon
-        self.emu = emu
-        self.held = held
+        self.world = world
         self.out = out
         self.measure_s = measure_s
         self.blinks = blinks
         self.settle_s = settle_s
         self.reconverge_s = reconverge_s
-        self.tag = f"{emu.room.tags[0].eui:016x}"
-        self.points = points_for_room(emu.room.setup.room)
-        self.probe = AccuracyProbe(emu.now)
-        emu.truth.add_callback(self.probe.truth_received)
+        self.tag = f"{world.tags[0]:016x}"
+        self.points = points_for_room(world.room)
+        self.probe = AccuracyProbe(world.now)
+        world.add_truth_callback(self.probe.truth_received)
         self.api = RestClient(daemon.url, os.environ.get("XRLOC_API_TOKEN"))
         self.before: dict[str, float] | None = None
         self.after: dict[str, float] | None = None
@@ -273,7 +234,7 @@ class Walkthrough:
         return self.daemon.pipeline.tags
 
     async def _wait_for_fixes(self) -> None:
-        n = len(self.emu.room.tags)
+        n = len(self.world.tags)
         t_end = time.monotonic() + JOIN_TIMEOUT_S
         while time.monotonic() < t_end:
             live = self._tags()
@@ -290,8 +251,8 @@ class Walkthrough:
         except WalkthroughError as exc:
             self.say(f"stopped: {exc}")
         finally:
-            if self.held.holding:
-                self.held.release(self.emu.now())
+            if self.world.holding:
+                await self.world.release()
         while True:  # keep the summary on the viewers that connect later
             await asyncio.sleep(BANNER_REPEAT_S)
             self._show()
@@ -310,9 +271,9 @@ class Walkthrough:
         session = await self.api.request("POST", "/v1/calibration/sessions", body)
         sid = session["id"]
         for name, point in self.points.items():
-            arrive = self.held.hold(point, self.emu.now())
+            arrive = await self.world.hold(point)
             self.say(f"carrying tag {self.tag} to {name} ({point[0]:.2f}, {point[1]:.2f}) m")
-            await asyncio.sleep(max(0.0, arrive - self.emu.now()) + self.settle_s)
+            await asyncio.sleep(max(0.0, arrive - self.world.now()) + self.settle_s)
             p = await self.api.request("POST", f"/v1/calibration/sessions/{sid}/points",
                                        {"name": name, "position": list(point), "tag": self.tag})
             while p["state"] == "capturing":
@@ -330,16 +291,16 @@ class Walkthrough:
             self.out(f"  warning: {w}")
         ov = await self.api.request("POST", f"/v1/calibration/sessions/{sid}/apply")
         self.version = ov["active"]
-        back = self.held.release(self.emu.now())
+        back = await self.world.release()
         self.say(f"calibration version {self.version} applied; the tag walks on")
-        await asyncio.sleep(max(self.reconverge_s, back - self.emu.now()))
+        await asyncio.sleep(max(self.reconverge_s, back - self.world.now()))
         self.after = await self.probe.measure(self._tags, self.measure_s)
         self.say(f"accuracy after calibration: {accuracy_text(self.after)} "
                  f"(before: {accuracy_text(self.before)})")
 
 
-def start_walkthrough(daemon: Daemon, emu: Emulator, held: HeldPath, **kw: Any) -> Walkthrough:
+def start_walkthrough(daemon: Daemon, world: RoomControl, **kw: Any) -> Walkthrough:
     """Run the walkthrough as a daemon task (stopped with the daemon)."""
-    w = Walkthrough(daemon, emu, held, **kw)
+    w = Walkthrough(daemon, world, **kw)
     daemon.tasks.spawn("calibration-demo", w.run())
     return w

@@ -1,11 +1,14 @@
-"""``xrloc demo``: the whole system on the hardware emulator, in one process, with the web viewer.
+"""``xrloc demo``: the whole system on the hardware emulator, with the web viewer.
 
-The emulator creates the six receivers and the gateway on pseudo-terminals and writes a daemon config
-for them; the daemon runs on that config exactly as ``xrloc serve`` would (MAC, ports, filters, REST,
-stream). The demo wiring lives here, beside the daemon rather than inside it: the emulator's ground
-truth on the stream (:func:`serve_truth`: the ``truth`` feature, ``?truth=1``, which the viewer asks
-for) and, with ``--realistic``, the calibration walkthrough (:mod:`server.calibration_demo`).
-State goes to a temporary directory unless ``--state-dir`` is given. Ctrl-C stops both cleanly.
+The emulator runs in a process of its own (:mod:`server.emulator.process`), so that the room
+simulation and the daemon never share an interpreter: it creates the six receivers and the gateway
+on pseudo-terminals and writes a daemon config for them; the daemon runs in this process on that
+config exactly as ``xrloc serve`` would (MAC, ports, filters, REST, stream). The demo wiring lives
+here, beside the daemon rather than inside it: the emulator's ground truth on the stream
+(:func:`serve_truth`: the ``truth`` feature, ``?truth=1``, which the viewer asks for) and, with
+``--realistic``, the calibration walkthrough (:mod:`server.calibration_demo`). State goes to a
+temporary directory unless ``--state-dir`` is given. Ctrl-C stops both cleanly; an emulator that
+ends on its own stops the demo with its last words and exit status 1.
 """
 
 from __future__ import annotations
@@ -20,16 +23,15 @@ import shutil
 import socket
 import sys
 import tempfile
-from typing import Callable
+from typing import Any, Callable
 
 from xrloc_core.errors import XrlocError
-from xrloc_core.sim.engine import BlinkTruth
-from xrloc_core.sim.scenario import Scenario, max_tags
+from xrloc_core.sim.scenario import max_tags
 
-from .calibration_demo import realistic_room, start_walkthrough
+from .calibration_demo import start_walkthrough
 from .config import TOKEN_ENV, load_config
 from .daemon import Daemon
-from .emulator import Emulator, EmulatorOptions
+from .emulator.process import EmulatorExited, EmulatorProcess, ProcessSpec
 from .serve import run_until_signalled
 from .stream import truth_message
 
@@ -101,12 +103,13 @@ TruthSource = Callable[[], list[tuple[str, tuple[float, float, float]]]]
 
 
 class TruthCache:
-    """Latest true position per tag (EUI-64 text), fed by the emulator's truth hub; a TruthSource."""
+    """Latest true position per tag (EUI-64 text), fed by the emulator's ground truth (a
+    ``BlinkTruth`` or a ``TruthPoint``: ``eui`` and ``position``); a TruthSource."""
 
     def __init__(self) -> None:
         self.latest: dict[str, tuple[float, float, float]] = {}
 
-    def record(self, truth: BlinkTruth) -> None:
+    def record(self, truth: Any) -> None:
         p = truth.position
         self.latest[f"{truth.eui:016x}"] = (float(p[0]), float(p[1]), float(p[2]))
 
@@ -131,23 +134,23 @@ def serve_truth(daemon: Daemon, source: TruthSource, period_s: float = TRUTH_PER
 
 
 async def demo(args: argparse.Namespace, on_ready=None, stop: asyncio.Event | None = None) -> None:
-    """Run the demo until SIGINT/SIGTERM (or ``stop``); ``on_ready(daemon, emulator)`` once serving."""
+    """Run the demo until SIGINT/SIGTERM (or ``stop``); ``on_ready(daemon, emulator)`` once serving.
+    Raises :class:`EmulatorExited` when the emulator process ends on its own."""
     run_dir = tempfile.mkdtemp(prefix="xrloc-demo-")
     state_dir = args.state_dir or os.path.join(run_dir, "state")
     reports = getattr(args, "reports", "compact")
-    scenario = Scenario(n_tags=args.tags, rate_hz=args.rate, trajectory=args.trajectory, seed=args.seed,
-                        address_bits=16 if reports == "extended" else 8)
-    room = held = None
-    if getattr(args, "realistic", False):
-        room, held = realistic_room(scenario)
-    emu = Emulator(EmulatorOptions(scenario=scenario, run_dir=run_dir, truth_port=None, reports=reports,
-                                   min_id=getattr(args, "min_id", 0), framing=getattr(args, "framing", "plain"),
-                                   server_host=args.host, server_port=_port(args), state_dir=state_dir),
-                   room=room)
+    spec = ProcessSpec(scenario={"n_tags": args.tags, "rate_hz": args.rate, "trajectory": args.trajectory,
+                                 "seed": args.seed, "address_bits": 16 if reports == "extended" else 8},
+                       realistic=bool(getattr(args, "realistic", False)), run_dir=run_dir, reports=reports,
+                       min_id=getattr(args, "min_id", 0), framing=getattr(args, "framing", "plain"),
+                       server_host=args.host, server_port=_port(args), state_dir=state_dir)
+    emu = EmulatorProcess(spec)
     truth = TruthCache()
-    emu.truth.add_callback(truth.record)
-    await emu.start()
+    emu.add_truth_callback(truth.record)
+    stop = asyncio.Event() if stop is None else stop
     try:
+        await emu.start()
+        emu.exited.add_done_callback(lambda _: stop.set())  # an emulator that ends stops the demo
         config = load_config(emu.config_path)  # XRLOC_API_TOKEN applies here as in serve
         if args.dispatch:
             config = dataclasses.replace(config, server=dataclasses.replace(config.server, dispatch=args.dispatch))
@@ -157,15 +160,17 @@ async def demo(args: argparse.Namespace, on_ready=None, stop: asyncio.Event | No
 
         def ready(d: Daemon) -> None:
             token = " (writes need the XRLOC_API_TOKEN bearer token)" if os.environ.get(TOKEN_ENV) else ""
-            print(f"xrloc demo: {args.tags} emulated tags at {args.rate:g} Hz\n"
+            print(f"xrloc demo: {args.tags} emulated tags at {args.rate:g} Hz (emulator: pid {emu.pid})\n"
                   f"  viewer   {d.url}\n  API docs {d.url}docs\n  stream   {d.url.replace('http', 'ws')}v1/stream"
                   f"{token}\nCtrl-C to stop.", flush=True)
-            if held is not None:
-                start_walkthrough(d, emu, held)
+            if spec.realistic:
+                start_walkthrough(d, emu)
             if on_ready is not None:
                 on_ready(d, emu)
 
         await run_until_signalled(daemon, ready, stop)
+        if emu.failure is not None:
+            raise EmulatorExited(emu.failure)
     finally:
         await emu.stop()
         shutil.rmtree(run_dir, ignore_errors=True)  # links and config; --state-dir lives elsewhere
@@ -175,7 +180,7 @@ def run(args: argparse.Namespace) -> int:
     _check(args)
     try:
         asyncio.run(demo(args))
-    except OSError as exc:
+    except (OSError, EmulatorExited) as exc:
         print(f"xrloc demo: {exc}", file=sys.stderr)
         return 1
     print("xrloc demo: stopped", flush=True)

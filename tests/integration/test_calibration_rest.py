@@ -412,7 +412,7 @@ async def test_realistic_demo_calibrates_itself_through_the_api(tmp_path):
 
     import websockets
 
-    from server.calibration_demo import Walkthrough, realistic_room
+    from server.calibration_demo import LocalRoom, Walkthrough, realistic_room
     from server.config import load_config
     from server.emulator import Emulator, EmulatorOptions
     from xrloc_core.sim.scenario import Scenario
@@ -437,7 +437,7 @@ async def test_realistic_demo_calibrates_itself_through_the_api(tmp_path):
         watch = d.tasks.spawn("test-viewer", viewer(d.url.replace("http", "ws") + "v1/stream"))
         try:
             lines: list[str] = []
-            w = Walkthrough(d, emu, held, out=lines.append, measure_s=1.5, blinks=60, settle_s=0.2,
+            w = Walkthrough(d, LocalRoom(emu, held), out=lines.append, measure_s=1.5, blinks=60, settle_s=0.2,
                             reconverge_s=1.5)
             await asyncio.wait_for(w.calibrate(), 60.0)
             await asyncio.sleep(0.1)
