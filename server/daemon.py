@@ -103,7 +103,7 @@ class Daemon:
             dispatch=cfg.server.dispatch, pool_workers=cfg.server.pool_workers,
             tag_name=self.tags.name_of, observe=self._observe)
         self.ports = [
-            PortSupervisor(f"rx{i}", rc.port, rc.baudrate, ReceiverChannel(f"rx{i}"),
+            PortSupervisor(f"rx{i}", rc.port, rc.baudrate, self.pipeline.timed_decoder(ReceiverChannel(f"rx{i}")),
                            lambda report, read_ns, i=i: self.pipeline.report_received(i, report, read_ns),
                            on_state=lambda name, state, i=i: self._port_state(i, state),
                            seed=None if seed is None else seed + i)

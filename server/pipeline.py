@@ -27,11 +27,13 @@ from xrloc_core.clockmap import ClockMap
 from xrloc_core.geometry import Setup
 from xrloc_core.measurement import Fix, Measurement
 
-from .metrics import Metrics
 from .logs import LogOnce
+from .metrics import ENCODE, FILTER, INGEST, STAGE_SAMPLE_EVERY, Metrics, StageClock, TimedDecoder
 from .stream import StreamHub, location_message
 
 log = logging.getLogger(__name__)
+
+_cpu_ns = time.thread_time_ns
 
 TAG_QUEUE_MAX = 8
 """Blinks one tag may have waiting for its filter; 80 ms at 100 Hz. Beyond that the filter cannot
@@ -115,7 +117,10 @@ class Pipeline:
         self._pool = ThreadPoolExecutor(pool_workers, thread_name_prefix="xrloc-filter") \
             if dispatch == "pool" else None
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._read_ns = 0  # read time of the report being assembled, 0 outside report_received
+        self._read_ns = 0  # read time of the report being assembled, 0 outside _ingest
+        self._timed = False  # the filter and encode stages of this ingest are sampled
+        self.stages = StageClock()
+        """Where the ingest path spends its CPU, by stage (``send`` is counted by the stream's clients)."""
         self._warn = LogOnce(log)
         # clock: perf_counter_ns for latencies, its offset to the Unix epoch for t_us
         self._epoch_offset_ns = time.time_ns() - time.perf_counter_ns()
@@ -162,32 +167,64 @@ class Pipeline:
 
     # -- ingest ------------------------------------------------------------------------------------
 
+    def timed_decoder(self, decoder: Any) -> TimedDecoder:
+        """``decoder`` (a port's channel) with its ``feed`` counted in the ``decode`` stage."""
+        return TimedDecoder(decoder, self.stages)
+
     def report_received(self, rx: int, report: Any, read_ns: int) -> None:
         """A decoded report (compact, extended or full) from receiver ``rx`` (0-based, array order),
         its bytes read at ``read_ns``. Frames that are no report never get here: the port's channel
         counts them by reason."""
-        self.c_reports[rx].inc()
+        self._ingest(rx, (report,), read_ns)
+
+    def reports_received(self, rx: int, reports: Any, read_ns: int) -> None:
+        """The reports of one read of receiver ``rx`` at ``read_ns``, in order."""
+        if reports:
+            self._ingest(rx, reports, read_ns)
+
+    def _ingest(self, rx: int, reports: Any, read_ns: int) -> None:
+        st = self.stages
+        st.events[INGEST] += 1
+        phase = st.events[INGEST] % STAGE_SAMPLE_EVERY
+        timed = phase == 0  # this batch timed whole; half a cycle later, its filters and encodings
+        self._timed = phase == STAGE_SAMPLE_EVERY // 2
+        c0 = _cpu_ns() if timed else 0
+        count = self.c_reports[rx]
+        asm = self.assembler
         # If the loop stalled past a blink's deadline, these bytes may well have been waiting in the
         # kernel since before it; they are assembled as of just before that deadline, so that data
         # never loses a race against its own late reading. Only the timer declares timeouts, after
         # letting the ports be read (the daemon's assembly timer).
         now_s = read_ns * 1e-9
-        deadline = self.assembler.next_deadline()
+        deadline = asm.next_deadline()
         if deadline is not None and deadline <= now_s:
             now_s = deadline - 1e-9
         self._read_ns = read_ns
         try:
-            for m in self.assembler.add(rx, report, now_s):
-                self._assembled(m)
+            for report in reports:
+                count.inc()
+                for m in asm.add(rx, report, now_s):
+                    self._assembled(m)
         finally:
             self._read_ns = 0
+            self._timed = False
+            if timed:
+                st.add(INGEST, _cpu_ns() - c0)
 
     def expire(self, now_ns: int | None = None) -> None:
         """Flush blinks whose assembly timed out (called by the daemon's timer task, which first lets
         the loop read whatever the ports have ready)."""
+        st = self.stages
+        st.events[INGEST] += 1
+        timed = st.events[INGEST] % STAGE_SAMPLE_EVERY == 0
+        c0 = _cpu_ns() if timed else 0
         now = time.perf_counter_ns() if now_ns is None else now_ns
-        for m in self.assembler.expire(now * 1e-9):
-            self._assembled(m)
+        try:
+            for m in self.assembler.expire(now * 1e-9):
+                self._assembled(m)
+        finally:
+            if timed:
+                st.add(INGEST, _cpu_ns() - c0)
 
     def next_deadline_ns(self) -> int | None:
         d = self.assembler.next_deadline()
@@ -229,12 +266,19 @@ class Pipeline:
         live.last_seen_s = time.time()
         t_us = self.server_time_us(read_ns) if t_us is None else t_us
         if self.dispatch == "inline":
+            st = self.stages
+            st.events[FILTER] += 1
+            timed = self._timed
+            c0 = _cpu_ns() if timed else 0
             t0 = time.perf_counter_ns()
             try:
                 fix = live.filter.update(m)
             except Exception as exc:
                 self._filter_failed(live, exc)
                 return
+            finally:
+                if timed:
+                    st.add(FILTER, _cpu_ns() - c0)
             self.s_filter.observe((time.perf_counter_ns() - t0) * 1e-9)
             self._fixed(live, fix, m, t_us, read_ns)
             return
@@ -255,9 +299,13 @@ class Pipeline:
         live.busy = True
         loop = self._loop
 
-        def run() -> tuple[Fix | None, int]:
+        self.stages.events[FILTER] += 1
+
+        def run() -> tuple[Fix | None, int, int]:
+            c0 = _cpu_ns()
             t0 = time.perf_counter_ns()
-            return live.filter.update(m), time.perf_counter_ns() - t0
+            fix = live.filter.update(m)
+            return fix, time.perf_counter_ns() - t0, _cpu_ns() - c0
 
         fut = self._pool.submit(run)
         fut.add_done_callback(lambda f: loop.call_soon_threadsafe(self._pool_done, live, f, m, t_us, read_ns))
@@ -266,12 +314,17 @@ class Pipeline:
         live.busy = False
         self._apply_bias(live)
         try:
-            fix, dt_ns = fut.result()
+            fix, dt_ns, cpu_ns = fut.result()
         except Exception as exc:  # includes cancellation at shutdown
             self._filter_failed(live, exc)
         else:
+            self.stages.add(FILTER, cpu_ns)  # a pool thread's CPU: the process's, not the loop's
             self.s_filter.observe(dt_ns * 1e-9)
-            self._fixed(live, fix, m, t_us, read_ns)
+            self._timed = self.stages.events[FILTER] % STAGE_SAMPLE_EVERY == 0
+            try:
+                self._fixed(live, fix, m, t_us, read_ns)
+            finally:
+                self._timed = False
         if live.queue and self._pool is not None and self.tags.get(live.tag) is live:
             self._submit(live, *live.queue.popleft())
 
@@ -289,8 +342,14 @@ class Pipeline:
         live.fixes += 1
         live.last_fix = fix
         self.c_fixes.inc()
+        st = self.stages
+        st.events[ENCODE] += 1
+        timed = self._timed
+        c0 = _cpu_ns() if timed else 0
         self.hub.publish("location", live.tag, location_message(fix, live.tag, t_us, read_ns, receivers=m.n_toa,
                                                                 nlos=_nlos(m)))
+        if timed:
+            st.add(ENCODE, _cpu_ns() - c0)
         self.s_pipeline.observe((time.perf_counter_ns() - read_ns) * 1e-9)
 
     # -- management --------------------------------------------------------------------------------
@@ -371,7 +430,16 @@ class Pipeline:
                             **live.filter_view()}
                      for name, live in self.tags.items()},
             "clock_map": self.clock.status(),
+            "stage_ms": self.stage_ms(),
         }
+
+    def stage_ms(self) -> dict[str, float]:
+        """Estimated CPU milliseconds spent in each stage since start (:data:`server.metrics.STAGES`),
+        the clients' sends included."""
+        sends, timed, ns = self.hub.send_clock()
+        est = self.stages.estimate_ns((sends, timed, max(0, ns - timed * self.stages.clock_cost_ns)),
+                                      nested=self.dispatch == "inline")
+        return {k: round(v * 1e-6, 3) for k, v in est.items()}
 
 
 def _nlos(m: Measurement) -> bool | None:

@@ -74,7 +74,9 @@ class StatusService:
             "gateway": None if self.gateway is None else _safe(self.gateway.status),
             "pipeline": self.pipeline.status(),
             "event_loop_lag_ms": {"last": _ms(self.lag.last_s), "p50": _ms(lag.quantile(0.5)),
-                                  "p99": _ms(lag.quantile(0.99)), "max": _ms(lag.max())},
+                                  "p99": _ms(lag.quantile(0.99)), "max": _ms(lag.max()),
+                                  "histogram": {"le": list(self.lag.histogram.bounds),
+                                                "cumulative": self.lag.histogram.cumulative()}},
             "mac": {"enabled": False} if self.mac is None else {"enabled": True, **_safe(self.mac.status)},
             "stream": self.hub.status(),
             "tags": {"known": self.tags.known, "assigned": self.tags.assigned},
@@ -159,6 +161,9 @@ class StatusService:
         scrape.gauge("xrloc_filters", "Per-tag filters running", len(self.pipeline.tags))
         for k, v in self.pipeline.assembler.stats.as_dict().items():
             scrape.counter(f"xrloc_assembly_{k}_total", f"Blink assembler: {k.replace('_', ' ')}", v)
+        for k, v in self.pipeline.stage_ms().items():
+            scrape.counter("xrloc_stage_seconds_total", "Time the ingest path spent in each stage (docs/daemon.md)",
+                           v * 1e-3, {"stage": k})
         lag = self.lag.summary
         scrape.gauge("xrloc_event_loop_lag_max_seconds", "Largest recent event-loop lateness",
                      0.0 if lag.count == 0 else lag.max())

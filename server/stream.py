@@ -35,6 +35,7 @@ from xrloc_core.frames import DEFAULT_FRAME, FRAMES, FrameMap, frame_maps
 
 from .stream_messages import (PROTOCOL, SUBPROTOCOL_JSON, SUBPROTOCOL_MSGPACK, FixMessage, Message, PlainMessage,
                               decode_client, location_message, plain_message, render, reply, truth_message)
+from .metrics import STAGE_SAMPLE_EVERY
 from .tasks import TaskSet
 
 __all__ = ["Client", "Connection", "StreamHub", "StreamService", "StreamSettings", "Subscription",
@@ -247,6 +248,10 @@ class Client:
         self._tokens = MAX_MESSAGES_PER_S
         self._tokens_t = time.monotonic()
         self._rate_error_t = -math.inf
+        self.sends = 0
+        self.send_sampled = 0
+        self.send_cpu_ns = 0
+        """The ``send`` stage (server.metrics.StageClock): sends, and the CPU of the sampled ones."""
 
     def apply(self, sub: Subscription, fmap: FrameMap) -> None:
         """Use ``sub`` from now on (what is pending is sent in its new frame)."""
@@ -299,6 +304,9 @@ class Client:
             items = self._take()
             if not items:
                 continue
+            self.sends += 1
+            timed = self.sends % STAGE_SAMPLE_EVERY == 0
+            c0 = time.thread_time_ns() if timed else 0
             fmap, encoding = self.fmap, self.encoding
             parts = []
             for m in items:
@@ -311,6 +319,9 @@ class Client:
             self.sending_since_ns = now
             await conn.send(data)
             self.sending_since_ns = 0
+            if timed:
+                self.send_sampled += 1
+                self.send_cpu_ns += time.thread_time_ns() - c0
             self.sent += len(items)
             self.frames += 1
             self.bytes += len(data)
@@ -388,6 +399,7 @@ class StreamHub:
         self.refused: dict[str, int] = {}
         self.client_errors: dict[str, int] = {}
         self._live: dict[str, _TagLive] = {}
+        self._sends_gone = (0, 0, 0)
 
     def __len__(self) -> int:
         return len(self._clients)
@@ -404,6 +416,15 @@ class StreamHub:
             self._clients.discard(client)
             for k in _TOTALS:
                 self.totals[k] += getattr(client, k)
+            g = self._sends_gone
+            self._sends_gone = (g[0] + client.sends, g[1] + client.send_sampled, g[2] + client.send_cpu_ns)
+
+    def send_clock(self) -> tuple[int, int, int]:
+        """Sends of all clients, connected and gone: (sends, sampled sends, their CPU ns)."""
+        n, k, ns = self._sends_gone
+        for c in self._clients:
+            n, k, ns = n + c.sends, k + c.send_sampled, ns + c.send_cpu_ns
+        return n, k, ns
 
     def publish(self, kind: str, tag: str, msg: Message) -> None:
         """Offer ``msg`` to every client that wants it (latest value per (kind, tag))."""

@@ -1,5 +1,7 @@
 """Counters' rates on a simulated clock, and the Prometheus text exposition."""
 
+import math
+
 import pytest
 
 from server.metrics import RATE_WINDOW_S, Metrics
@@ -119,3 +121,50 @@ def test_a_counter_must_be_named_total():
 
     with pytest.raises(ValueError, match="_total"):
         Scrape().counter("fixes", "Fixes", 1)
+
+
+def test_histogram_quantile_of_a_window_between_two_readings():
+    from server.metrics import Histogram, histogram_quantile
+
+    h = Histogram((1.0, 2.0, 5.0, 10.0))
+    for v in [0.5] * 50:
+        h.observe(v)
+    before = h.cumulative()
+    for v in [1.5] * 90 + [7.0] * 9 + [50.0]:  # the window: 100 samples
+        h.observe(v)
+    after = h.cumulative()
+    assert after[-1] - before[-1] == 100
+    assert histogram_quantile(h.bounds, before, after, 0.5) == pytest.approx(1.0 + 0.5 / 0.9)
+    assert 5.0 < histogram_quantile(h.bounds, before, after, 0.99) <= 10.0  # the 99th of 100: in (5, 10]
+    assert histogram_quantile(h.bounds, before, after, 1.0) == 10.0  # beyond the last bound
+    assert math.isnan(histogram_quantile(h.bounds, after, after, 0.5))
+
+
+def test_stage_clock_estimates_every_event_from_the_sampled_ones():
+    from server.metrics import FEED, FILTER, INGEST, STAGE_SAMPLE_EVERY, StageClock, TimedDecoder
+
+    ticks = iter(range(0, 10**12, 1000))  # a fake CPU clock: every reading 1 us later
+    clock = StageClock(clock=lambda: next(ticks))
+    assert clock.clock_cost_ns == 1000
+
+    class Dec:
+        stats = "the decoder's own"
+
+        def feed(self, data):
+            return [data]
+
+    dec = TimedDecoder(Dec(), clock)
+    assert dec.stats == "the decoder's own" and dec.feed(b"x") == [b"x"]
+    clock = StageClock()
+    dec = TimedDecoder(Dec(), clock)
+    for _ in range(10 * STAGE_SAMPLE_EVERY):
+        dec.feed(b"x")
+    assert clock.events[FEED] == 10 * STAGE_SAMPLE_EVERY and clock.sampled[FEED] == 10
+    # ingest 10 ms of which the filter took 6 and the encoding 0: assembly is the rest
+    clock.events[INGEST], clock.sampled[INGEST], clock.cpu_ns[INGEST] = 100, 10, 1_000_000
+    clock.events[FILTER], clock.sampled[FILTER], clock.cpu_ns[FILTER] = 20, 5, 1_500_000
+    est = clock.estimate_ns((40, 5, 500_000))
+    assert est["assembly"] == pytest.approx(10e6 - 6e6) and est["filter"] == pytest.approx(6e6)
+    assert est["send"] == pytest.approx(4e6) and est["encode"] == 0.0
+    assert est["decode"] < 80 * 50_000  # 80 feeds of a list: microseconds each at most
+    assert clock.estimate_ns(nested=False)["assembly"] == pytest.approx(10e6)
