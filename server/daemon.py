@@ -57,6 +57,8 @@ STATUS_PERIOD_S = 1.0
 PROVISIONAL_FORGET_S = 10.0
 """A tag localized under its report address (not joined) and unheard this long is dropped: it joined
 under another address, or left. Bounds what unknown blinks can hold."""
+STAGE_CLOCK_PERIOD_S = 1.0
+"""How often the CPU-by-stage clock re-measures its own cost (16 readings, some 30 us)."""
 ASSEMBLY_DEAD_AFTER = 3
 """Blinks of a tag a receiver may miss in a row before the assembler stops waiting for it: a receiver
 blocked for one tag then costs three assembly timeouts, not one per blink. One late report (a
@@ -147,6 +149,7 @@ class Daemon:
             self.mac.reports_seen = self._reports_seen
             self.every("provisional-tags", PROVISIONAL_FORGET_S / 2,
                        lambda: self.pipeline.forget_silent(self.tags.provisional, PROVISIONAL_FORGET_S))
+        self.every("stage-clock", STAGE_CLOCK_PERIOD_S, self.pipeline.stages.calibrate)
 
     @property
     def url(self) -> str:

@@ -145,10 +145,11 @@ FEED, REPORT, INGEST, FILTER, ENCODE = range(5)
 """Slots of :class:`StageClock`: ``FEED`` a port's channel on one read (MIN framing, the T-MIN
 transport and the report decoding), ``REPORT`` a frame's report decoding where a caller does it apart; ``INGEST`` a report batch's whole way from the assembler to
 the clients' slots (assembly, and the filter and the encoding of the fixes it completes)."""
-STAGE_SAMPLE_EVERY = 8
-"""One stage event in this many is timed with the thread's CPU clock (``time.thread_time_ns``, about
-1 us a reading on a VM, against 0.08 us for the wall clock): the estimate converges within seconds
-at 1000 fixes/s, costs about 1 us a fix, and a preempted process does not inflate it."""
+STAGE_SAMPLE_EVERY = 32
+"""One stage event in this many is timed with the thread's CPU clock (``time.thread_time_ns``: a
+system call, 1 to 3 us a reading on a loaded VM, against 0.08 us for the wall clock): some 200
+samples a second per stage at 1000 fixes/s, under 0.5 us a fix, and a preempted process does not
+inflate it."""
 
 
 def _clock_cost_ns(clock: Callable[[], int], n: int = 200) -> int:
@@ -176,13 +177,19 @@ class StageClock:
     (``xrloc bench e2e`` prints it as ``other``).
     """
 
-    __slots__ = ("events", "sampled", "cpu_ns", "clock_cost_ns")
+    __slots__ = ("events", "sampled", "cpu_ns", "clock_cost_ns", "_clock")
 
     def __init__(self, clock: Callable[[], int] = time.thread_time_ns) -> None:
         self.events = [0] * 5
         self.sampled = [0] * 5
         self.cpu_ns = [0] * 5
+        self._clock = clock
         self.clock_cost_ns = _clock_cost_ns(clock)
+
+    def calibrate(self) -> None:
+        """Measure the clock's cost again (it varies with the host's load); the daemon calls this
+        every second, so every sample is corrected with a recent figure."""
+        self.clock_cost_ns = (self.clock_cost_ns + _clock_cost_ns(self._clock, 16)) // 2
 
     def add(self, slot: int, ns: int) -> None:
         """One timed event of ``slot`` that took ``ns`` by the clock."""

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import sys
 from typing import IO, Iterator
 
@@ -27,7 +26,7 @@ from xrloc_core.calibration import load_calibration
 from xrloc_core.errors import XrlocError
 from xrloc_core.files import open_output
 from xrloc_core.geometry import load_setup
-from xrloc_core.measurement import MeasurementError, read_measurements
+from xrloc_core.measurement import COMPACT_JSON, MeasurementError, read_measurements
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -71,19 +70,18 @@ def run(args: argparse.Namespace) -> int:
 
     filters: dict[str, TagFilter] = {}
     bad: list[MeasurementError] = []
-    n_in = n_out = 0
+    encode = COMPACT_JSON.encode
     with _open(args.input, "r") as src, _open(args.output, "w") as dst:
         line_flush = dst is sys.stdout or not dst.seekable()  # a pipe's reader wants each fix as it comes
+        write = dst.write
         for m in read_measurements(src, setup.array.n, skip_bad=args.skip_bad, errors=bad):
-            n_in += 1
             f = filters.get(m.tag)
             if f is None:
                 f = filters[m.tag] = TagFilter(setup, bias=bias, seed=tag_seed(args.seed, len(filters)), tag=m.tag)
             fix = f.update(m)
             if fix is None:
                 continue
-            dst.write(json.dumps(fix.to_json(), separators=(",", ":")) + "\n")
-            n_out += 1
+            write(encode(fix.to_json()) + "\n")
             if line_flush:
                 dst.flush()
     if bad:

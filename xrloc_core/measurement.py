@@ -92,7 +92,8 @@ class Fix:
         }
 
 
-def _channel(doc: dict[str, Any], key: str, n: int | None, line: int | None) -> np.ndarray:
+def _channel(doc: dict[str, Any], key: str, n: int | None, line: int | None) -> tuple[np.ndarray, bool]:
+    """The channel ``key`` as float64 (NaN for null) and whether every receiver has a value."""
     if key not in doc:
         raise MeasurementError(f"missing field {key!r}", line)
     raw = doc[key]
@@ -100,6 +101,10 @@ def _channel(doc: dict[str, Any], key: str, n: int | None, line: int | None) -> 
         raise MeasurementError(f"{key!r} must be a list of numbers or null", line)
     if n is not None and len(raw) != n:
         raise MeasurementError(f"{key!r} has {len(raw)} entries, the array has {n} receivers", line)
+    # What every writer of this format emits, and the fast way in: finite floats only (JSON gives
+    # no NaN here, and an overflowing literal such as 1e999 is infinite, so the check stays).
+    if all(type(v) is float for v in raw) and all(map(math.isfinite, raw)):
+        return np.array(raw, dtype=np.float64), True
     out = np.empty(len(raw), dtype=np.float64)
     for i, v in enumerate(raw):
         if v is None:
@@ -108,7 +113,7 @@ def _channel(doc: dict[str, Any], key: str, n: int | None, line: int | None) -> 
             raise MeasurementError(f"{key}[{i}] must be a finite number or null, got {v!r}", line)
         else:
             out[i] = float(v)
-    return out
+    return out, False
 
 
 def measurement_from_json(doc: Any, n_receivers: int | None = None, line: int | None = None) -> Measurement:
@@ -126,12 +131,13 @@ def measurement_from_json(doc: Any, n_receivers: int | None = None, line: int | 
     t = doc["t"]
     if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t):
         raise MeasurementError(f"'t' must be a finite number of seconds, got {t!r}", line)
-    toa = _channel(doc, "toa", n_receivers, line)
-    phase = _channel(doc, "phase", len(toa), line)
-    finite = toa[np.isfinite(toa)]
-    if finite.size > 1 and float(finite.max() - finite.min()) > MAX_TOA_SPREAD_S:
+    toa, complete = _channel(doc, "toa", n_receivers, line)
+    phase, _ = _channel(doc, "phase", len(toa), line)
+    raw = doc["toa"] if complete else toa[np.isfinite(toa)].tolist()
+    spread = max(raw) - min(raw) if len(raw) > 1 else 0.0
+    if spread > MAX_TOA_SPREAD_S:
         raise MeasurementError(
-            f"'toa' values span {float(finite.max() - finite.min()):.3g} s across receivers, more than one "
+            f"'toa' values span {spread:.3g} s across receivers, more than one "
             f"blink can ({MAX_TOA_SPREAD_S:g} s): give TOAs in seconds", line)
     point = doc.get("point")
     if point is not None and not isinstance(point, str):
@@ -143,10 +149,14 @@ def _reject_constant(name: str) -> float:
     raise ValueError(f"{name} is not a number")
 
 
+_DECODER = json.JSONDecoder(parse_constant=_reject_constant)
+"""One decoder for every line (``json.loads`` with an option builds a new one each call)."""
+
+
 def parse_measurement(text: str, n_receivers: int | None = None, line: int | None = None) -> Measurement:
     """Parse one JSONL line (NaN and Infinity literals are rejected)."""
     try:
-        doc = json.loads(text, parse_constant=_reject_constant)
+        doc = _DECODER.decode(text)
     except json.JSONDecodeError as exc:
         raise MeasurementError(f"not valid JSON: {exc.msg} at column {exc.colno}", line) from None
     except (ValueError, RecursionError) as exc:
@@ -174,11 +184,15 @@ def read_measurements(stream: Iterable[str], n_receivers: int | None = None, *,
                 errors.append(exc)
 
 
+COMPACT_JSON = json.JSONEncoder(separators=(",", ":"))
+"""The encoder of every JSONL line written (``json.dumps`` with an option builds a new one each call)."""
+
+
 def write_jsonl(records: Iterable[Fix | Measurement], out: TextIO) -> int:
     """Write records as compact JSON lines; returns the count."""
     n = 0
+    encode = COMPACT_JSON.encode
     for r in records:
-        out.write(json.dumps(r.to_json(), separators=(",", ":")))
-        out.write("\n")
+        out.write(encode(r.to_json()) + "\n")
         n += 1
     return n

@@ -1,4 +1,4 @@
-"""``xrloc bench core|wire|e2e|mac|stream``: speed measurements that print figures (never assertions).
+"""``xrloc bench core|wire|e2e|soak|emulator|replay|mac|stream``: speed measurements that print figures (never assertions).
 
 Each benchmark is a module of this package with ``configure(parser)`` and ``run(args) -> int``;
 one that is not part of this build is left out of the choices. ``configure`` imports every bench
@@ -18,7 +18,10 @@ import importlib
 BENCHES: dict[str, tuple[str, str]] = {
     "core": ("server.bench.core", "particle filter: update latency, numpy reference, throughput, memory"),
     "wire": ("server.bench.wire", "MIN and report decoding, blink assembly throughput"),
-    "e2e": ("server.bench.e2e", "end to end on the emulator: blink to WebSocket latency"),
+    "e2e": ("server.bench.e2e", "end to end on the emulator: latency, CPU by stage, 4 and 16 clients"),
+    "soak": ("server.bench.soak", "the demo load for minutes: memory, latency and loop lag minute by minute"),
+    "emulator": ("server.bench.emulator", "the emulator's room: CPU per simulated second, beside the numpy physics"),
+    "replay": ("server.bench.replay", "xrloc replay: fixes per second, whole process and steady state, beside the filter"),
     "mac": ("server.bench.mac", "MAC simulation: blink success and onboarding, with and without the MAC"),
     "stream": ("server.bench.stream", "the stream: encode + send cost, 16-client fan-out, slow clients, clock sync"),
 }

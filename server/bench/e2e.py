@@ -34,6 +34,9 @@ TARGET_P99_US = 3000.0
 TARGET_CPU_PCT = 25.0
 TARGET_LAG_MS = 5.0
 TARGET_MANY_P99_RATIO = 1.2
+REPORT_EVERY_S = 1.0
+"""The clients hand their rows over every second: matched to the emulator's writes while the
+recorder still remembers them (a few seconds)."""
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -47,6 +50,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="measured seconds per window (default 10)")
     parser.add_argument("--dispatch", choices=("inline", "pool"), default="inline", help="filter dispatch")
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--daemon-cwd", metavar="DIR",
+                        help="run the daemon from the checkout in DIR (python -m server.cli there): "
+                             "the same emulator and clients against another version")
     parser.add_argument("--json", action="store_true", help="end with one JSON object on the last line")
 
 
@@ -91,22 +97,28 @@ async def raw_pty_us(n: int = 2000, rate_hz: float = 1000.0) -> tuple[float, flo
 async def measure_window(live: Any, n_clients: int, seconds: float) -> dict[str, Any]:
     """``n_clients`` stream clients for ``seconds`` (after :data:`~server.bench.live.SETTLE_S`)."""
     from .clients import Clients
-    from .live import SETTLE_S, reading, window
+    from .live import SETTLE_S, Matcher, collect_into, reading, window
 
-    clients = Clients(live.stream_url, n_clients, seconds + 2 * SETTLE_S)
+    clients = Clients(live.stream_url, n_clients, seconds + 2 * SETTLE_S, report_every_s=REPORT_EVERY_S)
     await clients.start()
-    await asyncio.sleep(SETTLE_S)
-    a = await reading(live)
-    await asyncio.sleep(seconds)
-    b = await reading(live)
-    rows = await clients.join(seconds + 30.0)
-    return window(live, a, b, rows)
+    matcher = Matcher(live.recorder, n_clients)
+    collector = asyncio.create_task(collect_into(clients, matcher), name="bench-collect")
+    try:
+        await asyncio.sleep(SETTLE_S)
+        a = await reading(live)
+        await asyncio.sleep(seconds)
+        b = await reading(live)
+        matcher.add(await clients.join(seconds + 30.0))
+    finally:
+        collector.cancel()
+    return window(live, a, b, matcher)
 
 
 async def _bench(args: argparse.Namespace) -> dict[str, Any]:
     from .live import LiveSystem
 
-    async with LiveSystem(tags=args.tags, rate_hz=args.rate, seed=args.seed, dispatch=args.dispatch) as live:
+    async with LiveSystem(tags=args.tags, rate_hz=args.rate, seed=args.seed, dispatch=args.dispatch,
+                          daemon_cwd=args.daemon_cwd) as live:
         warm = await live.wait_tracking()
         few = await measure_window(live, args.clients, args.duration)
         many = await measure_window(live, args.many, args.duration) if args.many > 0 else None
@@ -155,7 +167,8 @@ def print_table(res: dict[str, Any]) -> None:
     for label, key, unit in ROWS:
         lab = f"{label} ({unit})" if unit else label
         print(f"  {lab:<{label_w}}  " + "  ".join(f"{_fmt(c[key]):>12}" for c in cols))
-    print("  daemon CPU per 1000 fixes by stage (ms):")
+    print("  daemon CPU per 1000 fixes by stage (ms; 'other': the event loop, the kernel's reads and "
+          "writes, timers, HTTP):")
     for k in few["cpu_ms_per_1000_fixes"]:
         print(f"    {k:<{label_w - 2}}  " + "  ".join(f"{_fmt(c['cpu_ms_per_1000_fixes'][k]):>12}" for c in cols))
     b = res["baseline"]

@@ -141,7 +141,8 @@ class LiveSystem:
     """Emulator here, daemon in a process of its own. ``async with LiveSystem(...) as live:``."""
 
     def __init__(self, *, tags: int, rate_hz: float, seed: int = 1, dispatch: str = "inline",
-                 python: str = sys.executable) -> None:
+                 python: str = sys.executable, daemon_cwd: str | None = None) -> None:
+        self.daemon_cwd = daemon_cwd
         self.tags = tags
         self.rate_hz = rate_hz
         self.seed = seed
@@ -180,7 +181,7 @@ class LiveSystem:
         self._log = open(self.log_path, "w", encoding="utf-8")  # a file, not a pipe: it never fills up
         self.proc = subprocess.Popen(
             [self.python, "-m", "server.cli", "serve", "--config", self.emu.config_path, "--dispatch", self.dispatch],
-            stdout=subprocess.DEVNULL, stderr=self._log)
+            stdout=subprocess.DEVNULL, stderr=self._log, cwd=self.daemon_cwd)
         t0 = time.monotonic()
         while True:
             if self.proc.poll() is not None:
@@ -258,52 +259,77 @@ async def reading(live: LiveSystem) -> Reading:
     return Reading(st, live.daemon_cpu_s(), proc_cpu_s(os.getpid()))
 
 
-def window(live: LiveSystem, a: Reading, b: Reading, rows: list[list[tuple]]) -> dict[str, Any]:
-    """The figures of the stretch between readings ``a`` and ``b``, with the clients' ``rows``."""
-    rec = live.recorder
+class Matcher:
+    """The clients' rows matched to the emulator's writes as they arrive (the recorder remembers a
+    few seconds), kept as ``(receive ns, e2e us, outside the daemon us, first report hop us)``."""
+
+    def __init__(self, recorder: WriteRecorder, n_clients: int) -> None:
+        self.recorder = recorder
+        self.matched: list[list[tuple[int, float, float, float]]] = [[] for _ in range(n_clients)]
+        self.unmatched: list[list[int]] = [[] for _ in range(n_clients)]
+        self._epoch_ns = time.time_ns() - time.perf_counter_ns()
+
+    def add(self, rows: list[list[tuple]]) -> None:
+        rec = self.recorder
+        for k, client in enumerate(rows):
+            out = self.matched[k]
+            for recv_ns, tag, seq, server_us, t_us in client:
+                w = rec.last_write_before(tag, seq, recv_ns)
+                if w is None:
+                    self.unmatched[k].append(recv_ns)
+                    continue
+                e2e = (recv_ns - w) / 1e3
+                first = rec.first_write(tag, seq, w)
+                # t_us is the server clock of the blink's first report read, from the same
+                # monotonic clock: this is the pty hop of the first report
+                hop = float("nan") if first is None else t_us - (first + self._epoch_ns) / 1e3
+                out.append((recv_ns, e2e, e2e - server_us, hop))
+
+    def take(self, t0_ns: int, t1_ns: int) -> tuple[list[list[tuple]], list[int]]:
+        """The matched rows received in ``[t0_ns, t1_ns)`` per client and the unmatched count per
+        client; everything received before ``t1_ns`` is forgotten."""
+        got = [[r for r in rows if t0_ns <= r[0] < t1_ns] for rows in self.matched]
+        lost = [sum(1 for t in ts if t0_ns <= t < t1_ns) for ts in self.unmatched]
+        self.matched = [[r for r in rows if r[0] >= t1_ns] for rows in self.matched]
+        self.unmatched = [[t for t in ts if t >= t1_ns] for ts in self.unmatched]
+        return got, lost
+
+
+async def collect_into(clients: Any, matcher: Matcher, period_s: float = 0.5) -> None:
+    """Move the clients' rows into ``matcher`` until cancelled (a task beside the measurement)."""
+    while True:
+        matcher.add(clients.collect())
+        await asyncio.sleep(period_s)
+
+
+def window(live: LiveSystem, a: Reading, b: Reading, matcher: Matcher) -> dict[str, Any]:
+    """The figures of the stretch between readings ``a`` and ``b``, with the clients' matched rows."""
     wall = b.wall_s - a.wall_s
     pa, pb = a.status["pipeline"], b.status["pipeline"]
     fixes = pb["fixes_total"] - pa["fixes_total"]
-    lat: list[float] = []
-    outside: list[float] = []
-    first_hop: list[float] = []
-    epoch_ns = time.time_ns() - time.perf_counter_ns()
-    received: list[int] = []
-    unmatched = 0
-    for client in rows:
-        n = 0
-        for recv_ns, tag, seq, server_us, t_us in client:
-            if not a.perf_ns <= recv_ns < b.perf_ns:
-                continue
-            n += 1
-            w = rec.last_write_before(tag, seq, recv_ns)
-            if w is None:
-                unmatched += 1
-                continue
-            e2e = (recv_ns - w) / 1e3
-            lat.append(e2e)
-            outside.append(e2e - server_us)
-            first = rec.first_write(tag, seq, w)
-            if first is not None:
-                # t_us is the server clock of the blink's first report read, from the same
-                # monotonic clock: this is the pty hop of the first report
-                first_hop.append(t_us - (first + epoch_ns) / 1e3)
-        received.append(n)
+    got, lost = matcher.take(a.perf_ns, b.perf_ns)
+    lat = [r[1] for rows in got for r in rows]
+    outside = [r[2] for rows in got for r in rows]
+    first_hop = [r[3] for rows in got for r in rows if r[3] == r[3]]
+    received = [len(rows) + n for rows, n in zip(got, lost)]
     p50, p99 = quantiles(lat)
     o50, o99 = quantiles(outside)
     h50, h99 = quantiles(first_hop)
     from ..metrics import histogram_quantile
 
-    ha, hb = a.status["event_loop_lag_ms"]["histogram"], b.status["event_loop_lag_ms"]["histogram"]
-    lag99 = histogram_quantile(hb["le"], ha["cumulative"], hb["cumulative"], 0.99)
-    sa, sb = pa["stage_ms"], pb["stage_ms"]
+    nan = float("nan")
+    ha, hb = a.status["event_loop_lag_ms"].get("histogram"), b.status["event_loop_lag_ms"].get("histogram")
+    # (a daemon of an older version, compared with --daemon-cwd, has neither histogram nor stages)
+    lag99 = histogram_quantile(hb["le"], ha["cumulative"], hb["cumulative"], 0.99) if ha and hb \
+        else b.status["event_loop_lag_ms"]["p99"]
+    sa, sb = pa.get("stage_ms", {}), pb.get("stage_ms", {})
     cpu_ms = (b.daemon_cpu_s - a.daemon_cpu_s) * 1e3
-    per_k = {k: (sb[k] - sa[k]) / fixes * 1000.0 if fixes else float("nan") for k in sb}
-    per_k["other"] = cpu_ms / fixes * 1000.0 - sum(per_k.values()) if fixes else float("nan")
-    per_k["total"] = cpu_ms / fixes * 1000.0 if fixes else float("nan")
+    per_k = {k: (sb[k] - sa[k]) / fixes * 1000.0 if fixes else nan for k in sb}
+    per_k["other"] = cpu_ms / fixes * 1000.0 - sum(per_k.values()) if fixes and per_k else nan
+    per_k["total"] = cpu_ms / fixes * 1000.0 if fixes else nan
     hub_a, hub_b = a.status["stream"], b.status["stream"]
     return {
-        "seconds": round(wall, 2), "clients": len(rows),
+        "seconds": round(wall, 2), "clients": len(got),
         "e2e_latency_us_p50": round(p50, 1), "e2e_latency_us_p99": round(p99, 1),
         "server_latency_us_p50": pb["read_to_publish_us_p50"], "server_latency_us_p99": pb["read_to_publish_us_p99"],
         "outside_daemon_us_p50": round(o50, 1), "outside_daemon_us_p99": round(o99, 1),
@@ -317,6 +343,6 @@ def window(live: LiveSystem, a: Reading, b: Reading, rows: list[list[tuple]]) ->
         "delivered_pct_min": round(100.0 * min(received) / fixes, 2) if fixes and received else float("nan"),
         "skipped_for_slow_clients": hub_b["skipped_for_slow_clients"] - hub_a["skipped_for_slow_clients"],
         "dropped_busy": pb["dropped_busy"] - pa["dropped_busy"],
-        "matched": len(lat), "unmatched": unmatched,
+        "matched": len(lat), "unmatched": sum(lost),
         "cpu_ms_per_1000_fixes": {k: round(v, 1) for k, v in per_k.items()},
     }

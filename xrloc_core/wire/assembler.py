@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import heapq
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Callable, Protocol
 
 import numpy as np
@@ -47,6 +47,10 @@ MAX_PENDING = 4096
 """Open blinks kept at most (about 4 s of the full 1000 blinks/s): bounds memory on a junk stream."""
 
 _NAN = math.nan
+_new_object = object.__new__
+_MEASUREMENT_DIRECT = [f.name for f in fields(Measurement)] == ["tag", "seq", "t", "toa", "phase", "point", "extra"]
+"""A measurement is a frozen dataclass without checks: one is made per blink by filling its
+``__dict__`` (0.3 us) instead of through ``__init__`` (1.5 us, seven ``object.__setattr__``)."""
 
 
 class Report(Protocol):
@@ -301,7 +305,7 @@ class BlinkAssembler:
                         st.alive &= ~(1 << r)
             st.missed = True
             t = min(v for v in b.toa if v == v)  # NaN != NaN; at least one receiver reported
-        toa = np.array(b.toa)
+        rows = np.array((b.toa, b.phase))  # one array for both: (2, N), each row contiguous
         name = self._names.get(b.tag)
         if name is None:
             name = self._names[b.tag] = self.tag_name(b.tag)
@@ -309,7 +313,19 @@ class BlinkAssembler:
                  "reason": reason}
         if b.full:
             extra.update(_power_extra(b.full, self.n))
-        out.append(Measurement(name, b.useq, t, toa, np.array(b.phase), extra=extra))
+        if _MEASUREMENT_DIRECT:
+            m = _new_object(Measurement)
+            d = m.__dict__
+            d["tag"] = name
+            d["seq"] = b.useq
+            d["t"] = t
+            d["toa"] = rows[0]
+            d["phase"] = rows[1]
+            d["point"] = None
+            d["extra"] = extra
+        else:
+            m = Measurement(name, b.useq, t, rows[0], rows[1], extra=extra)
+        out.append(m)
 
 
 def _power_extra(full: dict[int, FullReport], n: int) -> dict[str, list]:
