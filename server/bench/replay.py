@@ -59,26 +59,26 @@ def write_recording(folder: str, tags: int, rate_hz: float, seconds: float, seed
 
 def _steady(array: str, meas: str, out: str) -> tuple[float, int]:
     """The replay loop in this process (what :func:`server.replay.run` does after start-up)."""
+    import orjson
+
     from xrloc_core.filter import TagFilter
     from xrloc_core.geometry import load_setup
-    from xrloc_core.measurement import COMPACT_JSON, read_measurements
 
-    from ..replay import tag_seed
+    from ..replay import read_lines, tag_seed
 
     setup = load_setup(array)
     filters: dict[str, Any] = {}
-    encode = COMPACT_JSON.encode
     n = 0
     c0 = time.process_time()
     with open(meas, encoding="utf-8") as src, open(out, "w", encoding="utf-8") as dst:
         write = dst.write
-        for m in read_measurements(src, setup.array.n):
+        for m in read_lines(src, setup.array.n):
             f = filters.get(m.tag)
             if f is None:
                 f = filters[m.tag] = TagFilter(setup, seed=tag_seed(0, len(filters)), tag=m.tag)
             fix = f.update(m)
             if fix is not None:
-                write(encode(fix.to_json()) + "\n")
+                write(orjson.dumps(fix.to_json(), option=orjson.OPT_APPEND_NEWLINE).decode())
                 n += 1
     return time.process_time() - c0, n
 
