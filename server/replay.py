@@ -13,7 +13,8 @@ the run with its line number and the reason (exit status 2) unless ``--skip-bad`
 case bad lines are counted, reported on stderr, and skipped.
 
 Lines are parsed and fixes written with orjson (about 4 and 1 us a line, against 14 and 12 us for
-the standard library); each parsed line is checked by :func:`xrloc_core.measurement.measurement_from_json`.
+the standard library); each parsed line is checked as :func:`xrloc_core.measurement.read_measurements`
+checks it.
 The filter (numba) is imported inside :func:`run`, so that ``--help`` and usage errors answer at once.
 """
 
@@ -22,7 +23,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import sys
-from typing import IO, Iterable, Iterator
+from typing import IO, Iterator
 
 import orjson
 
@@ -30,7 +31,7 @@ from xrloc_core.calibration import load_calibration
 from xrloc_core.errors import XrlocError
 from xrloc_core.files import open_output
 from xrloc_core.geometry import load_setup
-from xrloc_core.measurement import Measurement, MeasurementError, measurement_from_json
+from xrloc_core.measurement import MeasurementError, read_measurements
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -59,28 +60,6 @@ def _open(path: str, mode: str) -> Iterator[IO[str]]:
         yield fh
 
 
-def read_lines(stream: Iterable[str], n_receivers: int, *, skip_bad: bool = False,
-               errors: list[MeasurementError] | None = None) -> Iterator[Measurement]:
-    """Measurements from JSONL text lines, as :func:`xrloc_core.measurement.read_measurements`
-    gives them (blank lines ignored; the first bad line raises, or with ``skip_bad`` is appended to
-    ``errors`` and skipped), parsed with orjson."""
-    loads = orjson.loads
-    for lineno, text in enumerate(stream, start=1):
-        if not text.strip():
-            continue
-        try:
-            try:
-                doc = loads(text)
-            except orjson.JSONDecodeError as exc:
-                raise MeasurementError(f"not valid JSON: {exc}", lineno) from None
-            yield measurement_from_json(doc, n_receivers, lineno)
-        except MeasurementError as exc:
-            if not skip_bad:
-                raise
-            if errors is not None:
-                errors.append(exc)
-
-
 def tag_seed(base: int, order: int) -> int:
     """Seed of the ``order``-th tag's filter (0-based order of first appearance)."""
     return (base * 1_000_003 + order) % (1 << 63)
@@ -100,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     with _open(args.input, "r") as src, _open(args.output, "w") as dst:
         line_flush = dst is sys.stdout or not dst.seekable()  # a pipe's reader wants each fix as it comes
         write = dst.write
-        for m in read_lines(src, setup.array.n, skip_bad=args.skip_bad, errors=bad):
+        for m in read_measurements(src, setup.array.n, skip_bad=args.skip_bad, errors=bad, loads=orjson.loads):
             f = filters.get(m.tag)
             if f is None:
                 f = filters[m.tag] = TagFilter(setup, bias=bias, seed=tag_seed(args.seed, len(filters)), tag=m.tag)

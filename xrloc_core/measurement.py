@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Iterator, TextIO
+from typing import Any, Callable, Iterable, Iterator, TextIO
 
 import numpy as np
 
@@ -153,10 +153,12 @@ _DECODER = json.JSONDecoder(parse_constant=_reject_constant)
 """One decoder for every line (``json.loads`` with an option builds a new one each call)."""
 
 
-def parse_measurement(text: str, n_receivers: int | None = None, line: int | None = None) -> Measurement:
-    """Parse one JSONL line (NaN and Infinity literals are rejected)."""
+def parse_measurement(text: str, n_receivers: int | None = None, line: int | None = None, *,
+                      loads: Callable[[str], Any] | None = None) -> Measurement:
+    """Parse one JSONL line (NaN and Infinity literals are rejected). ``loads`` replaces the standard
+    library's decoder (``xrloc replay`` passes orjson's, whose errors are ``json.JSONDecodeError``s)."""
     try:
-        doc = _DECODER.decode(text)
+        doc = (loads or _DECODER.decode)(text)
     except json.JSONDecodeError as exc:
         raise MeasurementError(f"not valid JSON: {exc.msg} at column {exc.colno}", line) from None
     except (ValueError, RecursionError) as exc:
@@ -165,18 +167,19 @@ def parse_measurement(text: str, n_receivers: int | None = None, line: int | Non
 
 
 def read_measurements(stream: Iterable[str], n_receivers: int | None = None, *,
-                      skip_bad: bool = False, errors: list[MeasurementError] | None = None
-                      ) -> Iterator[Measurement]:
+                      skip_bad: bool = False, errors: list[MeasurementError] | None = None,
+                      loads: Callable[[str], Any] | None = None) -> Iterator[Measurement]:
     """Yield measurements from JSONL text lines; blank lines are ignored.
 
     Without ``skip_bad`` the first malformed line raises :class:`MeasurementError` (with its
     1-based line number); with it, bad lines are appended to ``errors`` (if given) and skipped.
+    ``loads``: as in :func:`parse_measurement`.
     """
     for lineno, text in enumerate(stream, start=1):
         if not text.strip():
             continue
         try:
-            yield parse_measurement(text, n_receivers, lineno)
+            yield parse_measurement(text, n_receivers, lineno, loads=loads)
         except MeasurementError as exc:
             if not skip_bad:
                 raise

@@ -64,7 +64,9 @@ def _steady(array: str, meas: str, out: str) -> tuple[float, int]:
     from xrloc_core.filter import TagFilter
     from xrloc_core.geometry import load_setup
 
-    from ..replay import read_lines, tag_seed
+    from xrloc_core.measurement import read_measurements
+
+    from ..replay import tag_seed
 
     setup = load_setup(array)
     filters: dict[str, Any] = {}
@@ -72,7 +74,7 @@ def _steady(array: str, meas: str, out: str) -> tuple[float, int]:
     c0 = time.process_time()
     with open(meas, encoding="utf-8") as src, open(out, "w", encoding="utf-8") as dst:
         write = dst.write
-        for m in read_lines(src, setup.array.n):
+        for m in read_measurements(src, setup.array.n, loads=orjson.loads):
             f = filters.get(m.tag)
             if f is None:
                 f = filters[m.tag] = TagFilter(setup, seed=tag_seed(0, len(filters)), tag=m.tag)

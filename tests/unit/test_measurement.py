@@ -145,3 +145,33 @@ def test_json_errors_give_one_line_number_and_a_column():
     del d["t"]
     with pytest.raises(MeasurementError, match="missing field 't'"):
         parse_measurement(json.dumps(d), 6)
+
+
+@pytest.mark.parametrize("text", [
+    '{"tag": "a", "seq": 1, "t": 0.5, "toa": [1e-9, 2e-9, 3e-9], "phase": [0.1, -0.2, 3.0]}',
+    '{"tag": "a", "seq": 1, "t": 0.5, "toa": [1e-9, null, 0], "phase": [0.1, null, 1]}',
+    '{"tag": "a", "seq": 1, "t": 0.5, "toa": [1e-9, 2e-9, 1e999], "phase": [0.1, 0.2, 0.3]}',
+    '{"tag": "a", "seq": 1, "t": 0.5, "toa": [1e-9, true, 3e-9], "phase": [0.1, 0.2, 0.3]}',
+    '{"tag": "a", "seq": 1, "t": 0.5, "toa": [1e-9, "2e-9", 3e-9], "phase": [0.1, 0.2, 0.3]}',
+    '{"tag": "a", "seq": 1, "t": 0.5, "toa": [0.0, 2.0, 3e-9], "phase": [0.1, 0.2, 0.3]}',
+    '{"tag": "a", "seq": 1, "t": NaN, "toa": [1e-9, 2e-9, 3e-9], "phase": [0.1, 0.2, 0.3]}',
+    '{"tag": "a", "seq": 1, "t": 0.5, "toa": [1e-9, 2e-9], "phase": [0.1, 0.2, 0.3]}',
+    '{"tag": "a", "seq": 1, "t": 0.5, "toa": [1e-9, 2e-9, 3e-9]',
+])
+def test_orjson_parsing_accepts_and_refuses_what_the_standard_parser_does(text):
+    import orjson
+
+    from xrloc_core.measurement import MeasurementError, parse_measurement
+
+    def parse(**kw):
+        try:
+            m = parse_measurement(text, 3, 7, **kw)
+        except MeasurementError as exc:
+            assert exc.line == 7
+            return None
+        return m.tag, m.seq, m.t, m.toa.tolist(), np.isnan(m.phase).tolist()
+
+    a, b = parse(), parse(loads=orjson.loads)
+    assert (a is None) == (b is None)
+    if a is not None:
+        assert a[:3] == b[:3] and np.allclose(a[3], b[3], equal_nan=True) and a[4] == b[4]
