@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import json
 import multiprocessing
+import sys
 import time
 from typing import Any
 
@@ -37,18 +38,30 @@ def client_process(url: str, n_clients: int, seconds: float, report_every_s: flo
     import websockets
 
     async def one(rows: list, connected: asyncio.Event, end: float) -> None:
-        async with websockets.connect(url, max_size=None, open_timeout=CONNECT_TIMEOUT_S) as ws:
-            await ws.recv()  # hello
-            connected.set()
-            while True:
-                left = end - time.monotonic()
-                if left <= 0:
-                    return
-                try:
-                    raw = await asyncio.wait_for(ws.recv(decode=False), min(left, 0.5))
-                except asyncio.TimeoutError:
-                    continue
-                _parse(time.perf_counter_ns(), raw, rows)
+        # No keep-alive pings: a daemon stalled for seconds is what a bench wants to see, not a
+        # closed connection. A connection that drops anyway is opened again (and counted).
+        while time.monotonic() < end:
+            try:
+                async with websockets.connect(url, max_size=None, open_timeout=CONNECT_TIMEOUT_S,
+                                              ping_interval=None) as ws:
+                    await ws.recv()  # hello
+                    connected.set()
+                    while True:
+                        left = end - time.monotonic()
+                        if left <= 0:
+                            return
+                        try:
+                            raw = await asyncio.wait_for(ws.recv(decode=False), min(left, 0.5))
+                        except asyncio.TimeoutError:
+                            continue
+                        _parse(time.perf_counter_ns(), raw, rows)
+            except (OSError, asyncio.TimeoutError, websockets.ConnectionClosed) as exc:
+                if not connected.is_set() and time.monotonic() >= end:
+                    raise
+                reconnects.append(repr(exc))
+                await asyncio.sleep(0.5)
+
+    reconnects: list[str] = []
 
     async def main() -> None:
         end = time.monotonic() + seconds
@@ -69,6 +82,9 @@ def client_process(url: str, n_clients: int, seconds: float, report_every_s: flo
     try:
         asyncio.run(main())
     finally:
+        if reconnects:
+            print(f"stream clients: {len(reconnects)} connection(s) lost and opened again; first: {reconnects[0]}",
+                  file=sys.stderr, flush=True)
         conn.send(None)
         conn.close()
 
