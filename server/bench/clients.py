@@ -1,17 +1,17 @@
 """The benches' WebSocket clients, in processes of their own: a bench measures the daemon, not its
 own clients' parsing, and the clients' receive times are not delayed by the emulator's work.
 
-This is the one place the benches speak the stream protocol. A client process
-(:func:`client_process`) runs up to :data:`CLIENTS_PER_PROCESS` clients with ``websockets``; each
-stamps every frame with ``time.perf_counter_ns()`` as it arrives (the monotonic clock every process
-on the host shares), before it parses it. Reports go back over a pipe as :data:`Row` tuples of every
+This is the one place the benches meet the stream: a client process (:func:`client_process`) runs
+up to :data:`CLIENTS_PER_PROCESS` clients with ``websockets``, and the stream client package
+(``xrloc_client``, clients/python) reads their frames; each client stamps every frame with
+``time.perf_counter_ns()`` as it arrives (the monotonic clock every process on the host shares),
+before it parses it. Reports go back over a pipe as :data:`Row` tuples of every
 ``location`` message: ``(receive ns, tag, seq, server latency us, t_us)``.
 """
 
 from __future__ import annotations
 
 import asyncio
-import json
 import multiprocessing
 import sys
 import time
@@ -25,10 +25,11 @@ CONNECT_TIMEOUT_S = 10.0
 Row = tuple[int, str, int, int, int]
 
 
-def _parse(now: int, raw: bytes, rows: list[Row]) -> None:
-    doc = json.loads(raw)
-    for m in doc if isinstance(doc, list) else (doc,):
-        if m.get("type") == "location":
+def _parse(now: int, frame: str | bytes, rows: list[Row]) -> None:
+    from xrloc_client import decode_frame
+
+    for m in decode_frame(frame):
+        if m["type"] == "location":
             rows.append((now, m["tag"], m["seq"], m["latency_us"], m["t_us"]))
 
 
@@ -51,7 +52,7 @@ def client_process(url: str, n_clients: int, seconds: float, report_every_s: flo
                         if left <= 0:
                             return
                         try:
-                            raw = await asyncio.wait_for(ws.recv(decode=False), min(left, 0.5))
+                            raw = await asyncio.wait_for(ws.recv(), min(left, 0.5))
                         except asyncio.TimeoutError:
                             continue
                         _parse(time.perf_counter_ns(), raw, rows)

@@ -18,6 +18,9 @@ import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 PACKAGES = ("server", "xrloc_core")
+OWN_DISTRIBUTIONS = ("xrloc_client",)
+"""This repository's other distributions: the stream client (clients/python), which the benches use
+and ``make venv`` installs beside xrloc; a user of the daemon needs neither."""
 
 CHECK = r"""
 import ast, importlib, importlib.util, json, pathlib, pkgutil, sys
@@ -40,7 +43,7 @@ for pkg in %(packages)r:
                 [node.module] if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module else []
             for name in names:
                 top = name.split(".")[0]
-                if top in sys.stdlib_module_names or top in %(packages)r:
+                if top in sys.stdlib_module_names or top in %(packages)r or top in %(own)r:
                     continue
                 if importlib.util.find_spec(top) is None:
                     out["missing"].setdefault(top, []).append(str(path.relative_to(path.parents[1])))
@@ -58,7 +61,7 @@ def test_every_module_imports_from_a_plain_pip_install(tmp_path):
                         "--disable-pip-version-check", "--no-input", "--no-compile", str(ROOT)],
                        capture_output=True, text=True, timeout=900, env=env, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
-    r = subprocess.run([str(py), "-c", CHECK % {"packages": PACKAGES}], capture_output=True, text=True,
+    r = subprocess.run([str(py), "-c", CHECK % {"packages": PACKAGES, "own": OWN_DISTRIBUTIONS}], capture_output=True, text=True,
                        timeout=300, cwd=tmp_path, env=env | {"NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")})
     assert r.returncode == 0, r.stderr[-3000:]
     out = json.loads(r.stdout.strip().splitlines()[-1])
