@@ -9,7 +9,8 @@ report to the client receiving it (one monotonic clock, shared by the processes)
 Two windows of ``--duration`` seconds on the same daemon: ``--clients`` clients (default 4), then
 ``--many`` (default 16). Each gives the latency quantiles, the daemon's CPU (and the emulator's),
 event-loop lag, delivery, and the daemon's CPU per 1000 fixes by stage (docs/daemon.md, "Where the
-time goes"). Printed beside them, from the same run: a raw pty (write a report frame, wake a reader
+time goes"). Before them, onboarding: ``all_streaming_s``, from the API's first answer to the first
+fix of the last tag under its EUI-64 on the stream. Printed beside them, from the same run: a raw pty (write a report frame, wake a reader
 on the other side, no processing), the floor every serial-port design pays.
 """
 
@@ -34,6 +35,7 @@ TARGET_P99_US = 3000.0
 TARGET_CPU_PCT = 25.0
 TARGET_LAG_MS = 5.0
 TARGET_MANY_P99_RATIO = 1.2
+TARGET_ALL_STREAMING_S = 3.0
 REPORT_EVERY_S = 1.0
 """The clients hand their rows over every second: matched to the emulator's writes while the
 recorder still remembers them (a few seconds)."""
@@ -119,6 +121,7 @@ async def _bench(args: argparse.Namespace) -> dict[str, Any]:
 
     async with LiveSystem(tags=args.tags, rate_hz=args.rate, seed=args.seed, dispatch=args.dispatch,
                           daemon_cwd=args.daemon_cwd) as live:
+        onboarding = await live.time_to_streaming()
         warm = await live.wait_tracking()
         few = await measure_window(live, args.clients, args.duration)
         many = await measure_window(live, args.many, args.duration) if args.many > 0 else None
@@ -128,11 +131,11 @@ async def _bench(args: argparse.Namespace) -> dict[str, Any]:
         "warmup_s": round(warm, 1), "clients": args.clients, "many": args.many,
         "e2e_latency_us_p50": few["e2e_latency_us_p50"], "e2e_latency_us_p99": few["e2e_latency_us_p99"],
         "daemon_cpu_pct": few["daemon_cpu_pct"], "loop_lag_ms_p99": few["loop_lag_ms_p99"],
-        "window": few, "window_many": many,
+        **onboarding, "window": few, "window_many": many,
         "baseline": {"raw_pty_latency_us_p50": round(raw50, 1), "raw_pty_latency_us_p99": round(raw99, 1)},
         "target": {"e2e_latency_us_p50": TARGET_P50_US, "e2e_latency_us_p99": TARGET_P99_US,
                    "daemon_cpu_pct": TARGET_CPU_PCT, "loop_lag_ms_p99": TARGET_LAG_MS,
-                   "many_p99_ratio": TARGET_MANY_P99_RATIO},
+                   "many_p99_ratio": TARGET_MANY_P99_RATIO, "all_streaming_s": TARGET_ALL_STREAMING_S},
     }
     if many is not None and few["e2e_latency_us_p99"] > 0:
         out["many_p99_ratio"] = round(many["e2e_latency_us_p99"] / few["e2e_latency_us_p99"], 2)
@@ -171,6 +174,8 @@ def print_table(res: dict[str, Any]) -> None:
           "writes, timers, HTTP):")
     for k in few["cpu_ms_per_1000_fixes"]:
         print(f"    {k:<{label_w - 2}}  " + "  ".join(f"{_fmt(c['cpu_ms_per_1000_fixes'][k]):>12}" for c in cols))
+    print(f"  onboarding: all {res['tags']} tags streaming under their EUI-64 "
+          f"{_fmt(res['all_streaming_s'])} s after the API answered ({res['streaming_tags']} streaming)")
     b = res["baseline"]
     print(f"  raw pty write->read in this run, no processing: p50 {b['raw_pty_latency_us_p50']} us, "
           f"p99 {b['raw_pty_latency_us_p99']} us")
@@ -179,7 +184,8 @@ def print_table(res: dict[str, Any]) -> None:
         if "many_p99_ratio" in res else ""
     print(f"  targets: e2e p50 <= {t['e2e_latency_us_p50']:g} us, p99 <= {t['e2e_latency_us_p99']:g} us, "
           f"daemon <= {t['daemon_cpu_pct']:g} % of a core, loop lag p99 <= {t['loop_lag_ms_p99']:g} ms, "
-          f"p99 with {res['many']} clients <= {t['many_p99_ratio']:g}x{ratio}")
+          f"p99 with {res['many']} clients <= {t['many_p99_ratio']:g}x{ratio}, all tags streaming within "
+          f"{t['all_streaming_s']:g} s")
 
 
 def run(args: argparse.Namespace) -> int:

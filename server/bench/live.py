@@ -157,6 +157,8 @@ class LiveSystem:
         self.recorder: WriteRecorder | None = None
         self._log = None
         self._opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+        self.t_api = 0.0
+        """``time.monotonic()`` when the daemon's API first answered."""
 
     async def __aenter__(self) -> "LiveSystem":
         await self.start()
@@ -188,6 +190,7 @@ class LiveSystem:
                 raise XrlocError(f"daemon exited: {self._log_tail()}")
             try:
                 await self.status()
+                self.t_api = time.monotonic()
                 break
             except OSError:
                 pass
@@ -224,6 +227,30 @@ class LiveSystem:
 
     async def status(self) -> dict[str, Any]:
         return await asyncio.to_thread(self._get, "/v1/status")
+
+    async def time_to_streaming(self, timeout_s: float = WARMUP_MAX_S) -> dict[str, Any]:
+        """Onboarding as a client sees it: seconds from the API's first answer to each tag's first fix
+        under its EUI-64 on the stream (the tags were switched on with the emulator, before the
+        daemon started; they are localized under their report address meanwhile and join in a
+        round). ``all_streaming_s`` is None when some tag did not stream within ``timeout_s``."""
+        import websockets
+
+        euis = {f"{t.eui:016x}" for t in self.emu.room.tags}
+        first: dict[str, float] = {}
+        try:
+            async with websockets.connect(self.stream_url, max_size=None) as ws:
+                while len(first) < len(euis) and time.monotonic() - self.t_api < timeout_s:
+                    try:
+                        doc = json.loads(await asyncio.wait_for(ws.recv(), 1.0))
+                    except asyncio.TimeoutError:
+                        continue
+                    for m in doc if isinstance(doc, list) else [doc]:
+                        if m.get("type") == "location" and m["tag"] in euis and m["tag"] not in first:
+                            first[m["tag"]] = time.monotonic() - self.t_api
+        except OSError:
+            pass
+        return {"all_streaming_s": round(max(first.values()), 3) if len(first) == len(euis) else None,
+                "streaming_tags": len(first)}
 
     async def wait_tracking(self, timeout_s: float = WARMUP_MAX_S) -> float:
         """Until every tag's filter tracks (or ``timeout_s``); returns the seconds waited."""
