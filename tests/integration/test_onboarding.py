@@ -34,7 +34,7 @@ async def test_ten_tags_stream_under_their_eui_within_seconds_of_the_api_answeri
     try:
         d, emu = await asyncio.wait_for(asyncio.shield(ready), 90)
         t0 = time.monotonic()  # the API answers from now on
-        euis = {f"{t.eui:016x}" for t in emu.room.tags}
+        euis = {f"{eui:016x}" for eui in emu.tags}
         first: dict[str, float] = {}
         last_fix: dict[str, list[float]] = {}
         renamed: dict[str, str] = {}

@@ -76,7 +76,7 @@ async def test_demo_viewer_shows_tags_and_truth(tmp_path, browser):
         rows = await browser.wait_for(
             "(() => { const r = [...document.querySelectorAll('#tags tbody tr')].map(r => r.dataset.tag);"
             " return r.length === 3 && r.every(t => t.startsWith('70b3d5')) ? r : null; })()", timeout_s=20)
-        assert sorted(rows) == sorted(f"{t.eui:016x}" for t in emu_of[0].room.tags)
+        assert sorted(rows) == sorted(f"{eui:016x}" for eui in emu_of[0].tags)
         errs = await browser.wait_for(
             "(() => { const e = [...document.querySelectorAll('#tags tbody tr td:last-child')]"
             ".map(td => td.textContent).filter(t => t.endsWith(' cm')); return e.length === 3 ? e : null; })()",
