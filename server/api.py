@@ -5,7 +5,9 @@
 is served at ``/client/xrloc.js`` (``clients/web/xrloc.js``, an ES module the viewer imports).
 
 All routes live under ``/v1`` except ``/metrics`` (Prometheus) and the viewer at ``/``. Reads are
-open; writes need ``Authorization: Bearer <token>`` when a token is configured. Every error is a
+open and change nothing; writes need ``Authorization: Bearer <token>`` when a token is configured.
+Before any route, :class:`server.guard.RequestGuard` refuses writes and stream handshakes from
+foreign browser origins, writes that are not JSON, and bodies over the size limit. Every error is a
 JSON object ``{"error": <code>, "message": <what is wrong, what to do>}`` (validation errors add
 ``detail``, FastAPI's list of offending fields). See docs/api.md.
 
@@ -16,7 +18,6 @@ status codes (:data:`ERROR_STATUS`).
 
 from __future__ import annotations
 
-import hmac
 import logging
 import os
 import re
@@ -25,6 +26,7 @@ from typing import Annotated, Any
 import fastapi_offline
 from fastapi import Depends, FastAPI, HTTPException, Path, Request, WebSocket
 from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
@@ -35,6 +37,7 @@ from xrloc_core import __version__
 
 from .calibration_api import calibration_router
 from .errors import CalibrationError, Conflict, Invalid, NotFound, ServiceError, XrlocError
+from .guard import TOKEN_HINT, WRITE_METHODS, OriginPolicy, RequestGuard, bearer_ok
 from .services import TRANSPORT_EXTENSION, Services
 
 log = logging.getLogger(__name__)
@@ -171,8 +174,8 @@ def create_app(services: Services) -> FastAPI:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(_: Request, exc: StarletteHTTPException) -> JSONResponse:
-        code = {401: "unauthorized", 403: "forbidden", 404: "not_found", 405: "method_not_allowed"}.get(
-            exc.status_code, "http_error")
+        code = {401: "unauthorized", 403: "forbidden", 404: "not_found", 405: "method_not_allowed",
+                413: "payload_too_large", 415: "unsupported_media_type"}.get(exc.status_code, "http_error")
         resp = _error(exc.status_code, code, str(exc.detail))
         resp.headers.update(exc.headers or {})  # e.g. the Allow of a 405, WWW-Authenticate
         return resp
@@ -184,14 +187,11 @@ def create_app(services: Services) -> FastAPI:
         return _error(422, "invalid_request", _validation_message(errors), detail=detail)
 
     def require_token(request: Request) -> None:
+        # RequestGuard checked it before the body was read; this states it in the OpenAPI document
+        # and holds for a route mounted without the guard
         token = services.server.api_token
-        if not token:
-            return
-        auth = request.headers.get("authorization", "")
-        scheme, _, given = auth.partition(" ")
-        if scheme.lower() != "bearer" or not hmac.compare_digest(given.strip().encode(), token.encode()):
-            raise HTTPException(401, "this server needs 'Authorization: Bearer <token>' for changes "
-                                     "(the token is XRLOC_API_TOKEN or server.api_token)")
+        if token and not bearer_ok(request.headers.get("authorization"), token):
+            raise HTTPException(401, TOKEN_HINT, headers={"WWW-Authenticate": "Bearer"})
 
     Auth = Depends(require_token)
 
@@ -261,6 +261,14 @@ def create_app(services: Services) -> FastAPI:
     @app.get("/client/xrloc.js", include_in_schema=False)
     async def client_js() -> FileResponse:
         return FileResponse(CLIENT_JS, media_type="text/javascript")
+
+    srv = services.server
+    app.add_middleware(RequestGuard, token=srv.api_token, origins=OriginPolicy(srv.allowed_origins, srv.host),
+                       max_body_bytes=srv.max_body_bytes)
+    if srv.allowed_origins:  # pages of those origins may call the API: answer their preflights (outermost)
+        app.add_middleware(CORSMiddleware, allow_origins=list(srv.allowed_origins),
+                           allow_methods=["GET", *sorted(WRITE_METHODS)],
+                           allow_headers=["Authorization", "Content-Type"])
 
     if os.path.isdir(STATIC_DIR):
         app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")

@@ -166,8 +166,8 @@ class RestClient:
     def _call(self, method: str, path: str, body: Any) -> tuple[int, Any]:
         headers = {"Accept": "application/json"}
         data = None
-        if body is not None:
-            data = json.dumps(body).encode("utf-8")
+        if body is not None or method in ("POST", "PUT", "PATCH"):  # the API takes only JSON writes
+            data = json.dumps({} if body is None else body).encode("utf-8")
             headers["Content-Type"] = "application/json"
         if self.token:
             headers["Authorization"] = f"Bearer {self.token}"

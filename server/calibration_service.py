@@ -24,6 +24,7 @@ import asyncio
 import functools
 import logging
 import math
+import os
 import re
 import time
 import tomllib
@@ -38,7 +39,7 @@ from xrloc_core.calibration import (ROOM_MARGIN_M, SURVEY_SIGMA_M, Calibration, 
                                     solve_calibration)
 from xrloc_core.measurement import Measurement
 
-from .calibration_store import SessionStore
+from .calibration_store import DB_NAME, SessionStore
 from .config import DaemonConfig
 from .errors import CalibrationError, Conflict, Invalid, NotFound, StoreError
 from .pipeline import Pipeline
@@ -126,8 +127,10 @@ class CalibrationService:
     pipeline (its measurement taps and its bias), the stream hub (the viewer's banner), the daemon's
     task set and the state store (given by :meth:`start`, where calibration versions live).
 
-    Opened lazily by the first request (:meth:`ready`): that opens the sessions database, registers
-    the pipeline tap and starts the flush task (a daemon task, stopped with the daemon).
+    Reads change nothing: an existing sessions database is opened at :meth:`start`, and reads of a
+    daemon that never stored a session answer from nothing. The first write (:meth:`ready`) creates
+    the database if needed, registers the pipeline tap and starts the flush task (a daemon task,
+    stopped with the daemon).
     """
 
     def __init__(self, config: DaemonConfig, pipeline: Pipeline, hub: StreamHub, tasks: TaskSet) -> None:
@@ -144,6 +147,8 @@ class CalibrationService:
         # one change at a time: two clients applying at once must not store two versions
         self._changing = asyncio.Lock()
         self._captures: dict[str, _Capture] = {}   # by tag: one place per tag at a time
+        self._capturing = False
+        self._db_error: Exception | None = None
         self._wake = asyncio.Event()
         self.running_version: int | None = None
         self.running_source: str | None = None
@@ -151,35 +156,73 @@ class CalibrationService:
 
     # -- lifecycle ---------------------------------------------------------------------------------
 
-    def start(self, store: Store) -> None:
-        """The daemon's state store is open: calibration versions are read and written there."""
+    async def start(self, store: Store) -> None:
+        """The daemon's state store is open (calibration versions live there) and the pipeline has its
+        bias: note where the running calibration came from, and open the sessions database if one
+        exists (one that cannot be opened is reported by the requests that need it)."""
         self.store = store
+        self.running_source = self.running_version = None
+        if self._calibration_file is not None:
+            self.running_source = "file"
+        elif self.pipeline.bias is not None:
+            rec = await store.call(store.active_calibration, self.fingerprint)
+            if rec is not None:
+                self.running_source, self.running_version = "store", rec.id
+        if os.path.exists(os.path.join(self._state_dir, DB_NAME)):
+            try:
+                await self._open_db()
+            except Exception as exc:
+                self._db_error = exc
+                log.warning("calibration sessions unavailable: %s", exc)
+
+    def close(self) -> None:
+        """Close the sessions database (the daemon stops; the flush task has ended)."""
+        self._captures.clear()
+        self._capturing = False
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
+        if self.db is not None:
+            self.db.close()
+            self.db = None
+        taps = self.pipeline.taps
+        if self.measurement_received in taps:
+            taps.remove(self.measurement_received)
 
     @property
     def fingerprint(self) -> str:
         return self.setup.array.fingerprint()
 
+    async def _open_db(self) -> None:
+        """Open (creating if needed) the sessions database on its own thread."""
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="xrloc-calsessions")
+        loop = asyncio.get_running_loop()
+        try:
+            self.db = await loop.run_in_executor(self._executor, SessionStore.open, self._state_dir)
+        except BaseException:
+            self._executor.shutdown(wait=False)
+            self._executor = None
+            raise
+        self._db_error = None
+
     async def ready(self) -> None:
-        """Open the database and start capturing (once)."""
+        """Before a write: open (or create) the database and start capturing (once)."""
         async with self._ready:
-            if self.db is not None:
-                return
-            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="xrloc-calsessions")
-            loop = asyncio.get_running_loop()
-            try:
-                self.db = await loop.run_in_executor(self._executor, SessionStore.open, self._state_dir)
-            except BaseException:
-                self._executor.shutdown(wait=False)
-                self._executor = None
-                raise
-            if self._calibration_file is not None:
-                self.running_source = "file"
-            elif self.pipeline.bias is not None:
-                rec = await self._state.call(self._state.active_calibration, self.fingerprint)
-                if rec is not None:
-                    self.running_source, self.running_version = "store", rec.id
-            self.pipeline.taps.append(self.measurement_received)
-            self.tasks.spawn("calibration-capture", self._flush_loop())
+            if self.db is None:
+                await self._open_db()
+            if not self._capturing:
+                self._capturing = True
+                self.pipeline.taps.append(self.measurement_received)
+                self.tasks.spawn("calibration-capture", self._flush_loop())
+
+    def _reading(self) -> bool:
+        """Before a read: ``True`` when there is a database to read, ``False`` when none was ever
+        made; the error of one that could not be opened."""
+        if self.db is not None:
+            return True
+        if self._db_error is not None:
+            raise self._db_error
+        return False
 
     async def _db(self, fn: Callable[..., Any], *args: Any, **kw: Any) -> Any:
         loop = asyncio.get_running_loop()
@@ -222,16 +265,7 @@ class CalibrationService:
                 await self._flush()
             except Exception as exc:
                 log.error("calibration blinks not saved at shutdown: %s", exc)
-            self._captures.clear()
-            if self._executor is not None:
-                self._executor.shutdown(wait=True)
-                self._executor = None
-            if self.db is not None:
-                self.db.close()
-                self.db = None
-            taps = self.pipeline.taps
-            if self.measurement_received in taps:
-                taps.remove(self.measurement_received)
+            self.close()
 
     async def _flush(self) -> None:
         for c in list(self._captures.values()):
@@ -307,11 +341,13 @@ class CalibrationService:
         return self._session_view(s)
 
     async def list_sessions(self) -> list[dict[str, Any]]:
-        await self.ready()
+        if not self._reading():
+            return []
         return [self._session_view(s, with_result=False) for s in await self._db(self.db.sessions)]
 
     async def get_session(self, sid: int) -> dict[str, Any]:
-        await self.ready()
+        if not self._reading():
+            raise NotFound(f"no calibration session {sid}; POST /v1/calibration/sessions creates one")
         return self._session_view(await self._session(sid))
 
     async def delete_session(self, sid: int) -> None:
@@ -498,7 +534,6 @@ class CalibrationService:
 
     async def overview(self) -> dict[str, Any]:
         """The running calibration and every stored version (newest last)."""
-        await self.ready()
         recs = await self._state.call(self._state.calibrations)
         versions = [_version_view(r, self.fingerprint) for r in recs]
         cfg_file = self._calibration_file
@@ -528,7 +563,6 @@ class CalibrationService:
             return {**_version_view(rec, self.fingerprint), "toml": rec.toml}
 
     async def version(self, version: int) -> dict[str, Any]:
-        await self.ready()
         rec = await self._state.call(self._state.calibration, version)
         if rec is None:
             raise NotFound(f"no calibration version {version}; GET /v1/calibration lists them")

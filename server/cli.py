@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import signal
 import sys
 
 from xrloc_core import __version__
@@ -22,6 +23,15 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("server.demo", "run the whole system on the emulator, with a web viewer"),
     "bench": ("server.bench", "measure speed and capacity: core, wire, e2e, mac"),
 }
+
+
+SERVICES = frozenset({"serve", "demo"})
+"""Commands that run as a service: a SIGTERM before their main loop handles signals (while the web
+stack and numba load) is a clean stop, exit status 0, as it is later."""
+
+
+def _stopped_early(signum: int, frame: object) -> None:
+    raise SystemExit(0)
 
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
@@ -42,6 +52,9 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    chosen = next((a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("-")), None)
+    if chosen in SERVICES:
+        signal.signal(signal.SIGTERM, _stopped_early)
     parser = build_parser(argv)
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)

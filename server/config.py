@@ -15,7 +15,9 @@ The ``[array]``, ``[room]`` and ``[noise]`` tables are those of ``xrloc replay``
     host = "127.0.0.1"
     port = 8000
     state_dir = "/var/lib/xrloc"
-    api_token = ""                 # prefer the XRLOC_API_TOKEN environment variable
+    api_token = ""                 # prefer the credential file or XRLOC_API_TOKEN (below)
+    allowed_origins = []           # browser origins besides the daemon's own that may write and stream
+    max_body_bytes = 2097152       # larger request bodies are refused (413) before they are parsed
     dispatch = "inline"            # "inline" or "pool": where the particle filters run
     pool_workers = 2
     max_stream_clients = 64        # WebSocket stream clients at once
@@ -38,7 +40,9 @@ The ``[array]``, ``[room]`` and ``[noise]`` tables are those of ``xrloc replay``
     file = "/etc/xrloc/calibration.toml"   # optional
 
 Every error is a :class:`~xrloc_core.errors.ConfigError` naming the file and the dotted key.
-Environment: ``XRLOC_API_TOKEN`` overrides ``server.api_token``.
+The API token, first found first: ``XRLOC_API_TOKEN`` in the environment, the systemd credential
+``api-token`` (``$CREDENTIALS_DIRECTORY/api-token``, which the unit loads from the root-only
+``/etc/xrloc/api-token``), ``server.api_token``.
 """
 
 from __future__ import annotations
@@ -53,10 +57,16 @@ from xrloc_core.errors import ConfigError
 from xrloc_core.geometry import Setup, load_toml, setup_from_mapping
 from xrloc_core.tables import reject_unknown, table
 
+from .guard import DEFAULT_MAX_BODY_BYTES, normalise_origin
 from .mac import config_from_options
 
 DEFAULT_CONFIG_PATH = "/etc/xrloc/xrloc.toml"
 TOKEN_ENV = "XRLOC_API_TOKEN"
+TOKEN_CREDENTIAL = "api-token"
+"""The token's name among the service's credentials (``LoadCredential=api-token:...`` in the unit)."""
+MIN_BODY_BYTES = 4096
+"""Below this even a tag or a calibration point would not fit."""
+MAX_BODY_BYTES = 64 << 20
 DEFAULT_RECEIVER_BAUD = 921600
 """The EVB1000 firmware's USB CDC port; the rate is nominal on USB but a real UART bridge needs it."""
 DEFAULT_GATEWAY_BAUD = 115200
@@ -95,6 +105,8 @@ class ServerConfig:
     pool_workers: int = 2
     max_stream_clients: int = DEFAULT_MAX_STREAM_CLIENTS
     stream_token: bool = False
+    allowed_origins: tuple[str, ...] = ()
+    max_body_bytes: int = DEFAULT_MAX_BODY_BYTES
 
 
 @dataclass(frozen=True)
@@ -244,11 +256,22 @@ def config_from_mapping(doc: Mapping[str, Any], path: str | None = None,
 
     srv = table(doc, "server", path)
     reject_unknown(srv, {"host", "port", "state_dir", "api_token", "dispatch", "pool_workers", "max_stream_clients",
-                         "stream_token"}, "server", path)
+                         "stream_token", "allowed_origins", "max_body_bytes"}, "server", path)
     d = ServerConfig()
     token = _str(srv.get("api_token", d.api_token), path, "server.api_token", empty=True)
+    credential = _credential(env, TOKEN_CREDENTIAL)
+    if credential is not None:
+        token = credential
     if env.get(TOKEN_ENV):
         token = env[TOKEN_ENV]
+    origins = srv.get("allowed_origins", [])
+    if not isinstance(origins, list):
+        raise ConfigError(path, "server.allowed_origins", f"expected a list of origins, got {origins!r}")
+    for i, o in enumerate(origins):
+        if not isinstance(o, str) or (o != "*" and normalise_origin(o) is None):
+            raise ConfigError(path, f"server.allowed_origins[{i}]",
+                              f"expected an origin like \"https://xr.example\" or \"http://tv.local:8000\" "
+                              f"(or \"*\" for any), got {o!r}")
     server = ServerConfig(
         host=_str(srv.get("host", d.host), path, "server.host"),
         port=_int(srv.get("port", d.port), path, "server.port", 0, 65535),
@@ -260,6 +283,9 @@ def config_from_mapping(doc: Mapping[str, Any], path: str | None = None,
         max_stream_clients=_int(srv.get("max_stream_clients", d.max_stream_clients), path,
                                 "server.max_stream_clients", 1, MAX_STREAM_CLIENTS),
         stream_token=_bool(srv.get("stream_token", d.stream_token), path, "server.stream_token"),
+        allowed_origins=tuple(origins),
+        max_body_bytes=_int(srv.get("max_body_bytes", d.max_body_bytes), path, "server.max_body_bytes",
+                            MIN_BODY_BYTES, MAX_BODY_BYTES),
     )
     if server.stream_token and not server.api_token:
         raise ConfigError(path, "server.stream_token",
@@ -297,6 +323,26 @@ def config_from_mapping(doc: Mapping[str, Any], path: str | None = None,
 
     return DaemonConfig(setup, receivers, gateway, server, MacSettings(join, options), timeout, cal_file, path,
                         stream)
+
+
+def _credential(env: Mapping[str, str], name: str) -> str | None:
+    """A systemd credential's text (``$CREDENTIALS_DIRECTORY/name``, stripped), ``None`` without one;
+    an empty or unreadable one is an error rather than a silently open API."""
+    folder = env.get("CREDENTIALS_DIRECTORY")
+    if not folder:
+        return None
+    file = os.path.join(folder, name)
+    if not os.path.exists(file):
+        return None
+    try:
+        with open(file, encoding="utf-8") as f:
+            text = f.read().strip()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(file, "api_token", f"cannot read the credential: {exc}") from None
+    if not text:
+        raise ConfigError(file, "api_token", "the credential is empty (deploy/install.sh writes one; remove "
+                          "LoadCredential= from the unit to run without a token)")
+    return text
 
 
 def load_config(path: str = DEFAULT_CONFIG_PATH, env: Mapping[str, str] | None = None) -> DaemonConfig:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import gc
 import logging
+import threading
 import time
 import zlib
 from typing import Any, Callable
@@ -91,7 +92,14 @@ class Daemon:
         self.metrics = Metrics()
         self.hub = StreamHub(lambda perf_ns=None: self.pipeline.server_time_us(perf_ns),
                              tag_z_sigma_m=cfg.stream.tag_z_sigma_m)
-        self.tasks = TaskSet("xrloc")
+        self.tasks = TaskSet("xrloc", on_essential_end=self._essential_ended)
+        self.failed = asyncio.Event()
+        """Set when an essential task ended while running (:attr:`failure` says which): the main
+        loop then stops the daemon with a failure status."""
+        self.failure: str | None = None
+        self.ticks = 0
+        """Rounds of the assembly timer: the pipeline's heartbeat, read by :meth:`health`."""
+        self._health_marks = (-1, -1)
         self.lag = LoopLagMonitor(self.metrics)
         self.loop_errors = LoopErrors(self.metrics)
         self.store: Store | None = None
@@ -165,6 +173,25 @@ class Daemon:
         """The hardware bias in use (``None``: uncalibrated); the calibration service changes it."""
         return self.pipeline.bias
 
+    def health(self, lag_limit_s: float) -> str | None:
+        """What is wrong, or ``None``: the watchdog's check, called every few seconds. Healthy means
+        no essential task ended, the event loop was never later than ``lag_limit_s`` since the last
+        call, and both the assembly timer (the pipeline's clock) and the lag probe ran since then."""
+        if self.failure is not None:
+            return self.failure
+        if not self._running:
+            return "not running"
+        peak = self.lag.take_peak()
+        marks = (self.ticks, self.lag.probes)
+        last, self._health_marks = self._health_marks, marks
+        if peak > lag_limit_s:
+            return f"event loop lag {peak:.1f} s"
+        if marks[0] == last[0]:
+            return "the assembly timer has not run since the last check"
+        if marks[1] == last[1]:
+            return "the loop-lag probe has not run since the last check"
+        return None
+
     def every(self, name: str, period_s: float, step: Callable[[], Any]) -> None:
         """Run ``step()`` every ``period_s`` as the task ``name`` while the daemon runs (from
         :meth:`start`, or now if it runs). A step that raises is counted (``loop_errors``) and
@@ -188,19 +215,21 @@ class Daemon:
         cfg = self.config
         store = self.store = await asyncio.to_thread(Store.open, cfg.server.state_dir)
         restored = await self.tags.load(store)
-        self.calibration.start(store)
         self.pipeline.set_bias(await self._load_bias(store))
+        await self.calibration.start(store)
         self.pipeline.start()
-        await asyncio.to_thread(self._warm_up)
+        await _in_daemon_thread(self._warm_up, "xrloc-warm-up")
+        self.failure = None
+        self.failed.clear()
         self._running = True
-        self.tasks.spawn("loop-lag", self.lag.run())
+        self.tasks.spawn("loop-lag", self.lag.run(), essential=True)
         if self.mac is not None:
             self.mac.restore(restored)
             await self.mac.start()  # starts the gateway client too
         for i, sup in enumerate(self.ports):
-            self.tasks.spawn(f"port:rx{i}", sup.run())
+            self.tasks.spawn(f"port:rx{i}", sup.run(), essential=True)
         await self._first_opens(FIRST_OPEN_WAIT_S)
-        self.tasks.spawn("assembly-timer", self._assembly_timer())
+        self.tasks.spawn("assembly-timer", self._assembly_timer(), essential=True)
         for name, period_s, step in self._periodic:
             self._spawn_periodic(name, period_s, step)
         await self.web.start(self.tasks)
@@ -227,6 +256,7 @@ class Daemon:
             except Exception as exc:
                 log.error("MAC did not stop cleanly: %s", exc, exc_info=exc)
         await self.pipeline.close()
+        self.calibration.close()  # its flush task has ended: an idle thread and the database
         if self.store is not None:
             self.calibration.store = None
             await asyncio.to_thread(self.store.close)
@@ -292,11 +322,21 @@ class Daemon:
     # -- background loops --------------------------------------------------------------------------
 
     def _spawn_periodic(self, name: str, period_s: float, step: Callable[[], Any]) -> None:
-        self.tasks.spawn(name, every(period_s, step, lambda exc: self.loop_errors(name, exc)))
+        self.tasks.spawn(name, every(period_s, step, lambda exc: self.loop_errors(name, exc)), essential=True)
+
+    def _essential_ended(self, name: str, exc: BaseException | None) -> None:
+        if not self._running or self.failure is not None:
+            return  # stopping: every task ends now
+        how = "was cancelled" if isinstance(exc, asyncio.CancelledError) else \
+            "returned" if exc is None else f"crashed: {type(exc).__name__}: {exc}"
+        self.failure = f"task {name} {how}"
+        log.error("%s; stopping with a failure status", self.failure)
+        self.failed.set()
 
     async def _assembly_timer(self) -> None:
         timeout = self.config.assembly_timeout_s
         while True:
+            self.ticks += 1
             try:
                 deadline = self.pipeline.next_deadline_ns()
                 now = time.perf_counter_ns()
@@ -317,3 +357,28 @@ class Daemon:
     def _publish_status(self) -> None:
         if len(self.hub):
             self.hub.publish("status", "", plain_message({"type": "status", **self.status.brief()}))
+
+
+async def _in_daemon_thread(fn: Callable[[], Any], name: str) -> Any:
+    """``fn()`` in a daemon thread of its own, awaited. Unlike ``asyncio.to_thread`` a stop that
+    cancels the wait (SIGTERM during a first, minute-long kernel compilation) does not have to wait
+    for ``fn``: the interpreter's exit leaves a daemon thread behind, not the default executor."""
+    loop = asyncio.get_running_loop()
+    fut: asyncio.Future[Any] = loop.create_future()
+
+    def settle(ok: bool, value: Any) -> None:
+        if not fut.done():
+            fut.set_result(value) if ok else fut.set_exception(value)
+
+    def target() -> None:
+        try:
+            result, ok = fn(), True
+        except BaseException as exc:
+            result, ok = exc, False
+        try:
+            loop.call_soon_threadsafe(settle, ok, result)
+        except RuntimeError:  # the loop is closed: nobody waits any more
+            pass
+
+    threading.Thread(target=target, name=name, daemon=True).start()
+    return await fut

@@ -133,9 +133,10 @@ def serve_truth(daemon: Daemon, source: TruthSource, period_s: float = TRUTH_PER
     daemon.every("truth-stream", period_s, publish)
 
 
-async def demo(args: argparse.Namespace, on_ready=None, stop: asyncio.Event | None = None) -> None:
+async def demo(args: argparse.Namespace, on_ready=None, stop: asyncio.Event | None = None) -> int:
     """Run the demo until SIGINT/SIGTERM (or ``stop``); ``on_ready(daemon, emulator)`` once serving.
-    Raises :class:`EmulatorExited` when the emulator process ends on its own."""
+    Returns the exit status (as ``xrloc serve``: 1 when an essential task of the daemon ended);
+    raises :class:`EmulatorExited` when the emulator process ends on its own."""
     run_dir = tempfile.mkdtemp(prefix="xrloc-demo-")
     state_dir = args.state_dir or os.path.join(run_dir, "state")
     reports = getattr(args, "reports", "compact")
@@ -168,9 +169,10 @@ async def demo(args: argparse.Namespace, on_ready=None, stop: asyncio.Event | No
             if on_ready is not None:
                 on_ready(d, emu)
 
-        await run_until_signalled(daemon, ready, stop)
+        code = await run_until_signalled(daemon, ready, stop)
         if emu.failure is not None:
             raise EmulatorExited(emu.failure)
+        return code
     finally:
         await emu.stop()
         shutil.rmtree(run_dir, ignore_errors=True)  # links and config; --state-dir lives elsewhere
@@ -179,9 +181,9 @@ async def demo(args: argparse.Namespace, on_ready=None, stop: asyncio.Event | No
 def run(args: argparse.Namespace) -> int:
     _check(args)
     try:
-        asyncio.run(demo(args))
+        code = asyncio.run(demo(args))
     except (OSError, EmulatorExited) as exc:
         print(f"xrloc demo: {exc}", file=sys.stderr)
         return 1
-    print("xrloc demo: stopped", flush=True)
-    return 0
+    print("xrloc demo: stopped" if code == 0 else "xrloc demo: failed (see the log above)", flush=True)
+    return code

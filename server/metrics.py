@@ -292,6 +292,8 @@ class LoopLagMonitor:
         metrics.describe("xrloc_event_loop_lag_seconds", "Lateness of event-loop wake-ups")
         self.histogram = Histogram(LAG_BUCKETS_MS)
         self.last_s = 0.0
+        self.probes = 0
+        self._peak_s = 0.0
 
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
@@ -300,5 +302,12 @@ class LoopLagMonitor:
             await asyncio.sleep(LOOP_LAG_PERIOD_S)
             lag = max(0.0, loop.time() - t0 - LOOP_LAG_PERIOD_S)
             self.last_s = lag
+            self._peak_s = max(self._peak_s, lag)
+            self.probes += 1
             self.summary.observe(lag)
             self.histogram.observe(lag * 1e3)
+
+    def take_peak(self) -> float:
+        """The largest lag since the previous call (s); the watchdog's health check reads it."""
+        peak, self._peak_s = self._peak_s, 0.0
+        return peak

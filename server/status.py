@@ -96,6 +96,15 @@ class StatusService:
             "receivers": len(self.ports), "tags": len(self.pipeline.tags),
         }
 
+    def summary(self) -> str:
+        """One line for the service manager's ``STATUS=``: ``6/6 receivers, 10 tags, 998 fixes/s``
+        (and the gateway, when the MAC has one that is not answering)."""
+        line = (f"{self.receivers_open}/{len(self.ports)} receivers, {len(self.pipeline.tags)} tags, "
+                f"{self.pipeline.c_fixes.rate():.0f} fixes/s")
+        if self.gateway is not None and not self.gateway.ready:
+            line += ", gateway not ready"
+        return line
+
     def array(self) -> dict[str, Any]:
         """``/v1/array``: the receiver array and room the daemon localizes in (metres, Hz)."""
         s = self._config.setup

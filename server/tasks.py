@@ -26,16 +26,26 @@ CANCEL_TIMEOUT_S = 5.0
 
 
 class TaskSet:
-    """Owner of a group of long-lived tasks (port supervisors, senders, monitors)."""
+    """Owner of a group of long-lived tasks (port supervisors, senders, monitors).
 
-    def __init__(self, prefix: str = "xrloc") -> None:
+    An *essential* task is one the service cannot do without (a port supervisor, the assembly
+    timer, the web server): its end for any reason but :meth:`close` calls ``on_essential_end(name,
+    exc)`` (``exc`` ``None`` for a return), and the daemon stops with a failure status.
+    """
+
+    def __init__(self, prefix: str = "xrloc", *,
+                 on_essential_end: Callable[[str, BaseException | None], None] | None = None) -> None:
         self._prefix = prefix
         self._tasks: dict[str, asyncio.Task[Any]] = {}
         self._order: list[str] = []
+        self._essential: set[asyncio.Task[Any]] = set()
+        self._closing = False
+        self.on_essential_end = on_essential_end
         self.crashes = 0
 
-    def spawn(self, name: str, coro: Coroutine[Any, Any, Any]) -> asyncio.Task[Any]:
+    def spawn(self, name: str, coro: Coroutine[Any, Any, Any], *, essential: bool = False) -> asyncio.Task[Any]:
         """Start ``coro`` as the task ``<prefix>:<name>``; names are unique within the set."""
+        self._closing = False
         full = f"{self._prefix}:{name}"
         old = self._tasks.get(full)
         if old is not None and not old.done():
@@ -44,6 +54,8 @@ class TaskSet:
         task = asyncio.get_running_loop().create_task(coro, name=full)
         self._tasks[full] = task
         self._order.append(full)
+        if essential:
+            self._essential.add(task)
         task.add_done_callback(self._finished)
         return task
 
@@ -52,12 +64,14 @@ class TaskSet:
         if self._tasks.get(name) is task:
             del self._tasks[name]
             self._order.remove(name)
-        if task.cancelled():
-            return
-        exc = task.exception()
+        essential = task in self._essential
+        self._essential.discard(task)
+        exc = None if task.cancelled() else task.exception()
         if exc is not None:
             self.crashes += 1
             log.error("task %s crashed", name, exc_info=exc)
+        if essential and not self._closing and self.on_essential_end is not None:
+            self.on_essential_end(name, asyncio.CancelledError() if task.cancelled() else exc)
 
     def names(self) -> list[str]:
         return list(self._order)
@@ -74,6 +88,7 @@ class TaskSet:
 
     async def close(self) -> None:
         """Cancel every task, newest first, and wait for them to finish."""
+        self._closing = True
         for name in reversed(list(self._order)):
             task = self._tasks.get(name)
             if task is None:

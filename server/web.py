@@ -70,7 +70,8 @@ class _Server(uvicorn.Server):
 
 
 class WebServer:
-    """Serves ``app`` on ``host:port`` (port 0: any free one) as a task of ``tasks``."""
+    """Serves ``app`` on ``host:port`` (port 0: any free one) as an essential task of ``tasks``: if
+    uvicorn stops on its own (it failed), the daemon stops with a failure status."""
 
     def __init__(self, app: Any, host: str, port: int) -> None:
         self.app = app
@@ -87,7 +88,7 @@ class WebServer:
                               lifespan="off", ws=StreamProtocol, ws_per_message_deflate=False,
                               ws_max_size=WS_MAX_MESSAGE_BYTES, access_log=False)
         server = self._server = _Server(ucfg)
-        task = self._task = tasks.spawn("web", server.serve(sockets=[sock]))
+        task = self._task = tasks.spawn("web", server.serve(sockets=[sock]), essential=True)
         t0 = time.monotonic()
         while not server.started:
             if task.done():
@@ -104,11 +105,6 @@ class WebServer:
         if ":" in shown:
             shown = f"[{shown}]"
         self.url = f"http://{shown}:{port}/"
-
-    @property
-    def exited(self) -> bool:
-        """uvicorn decided to stop on its own (it failed); the daemon then stops too."""
-        return self._server is not None and self._server.should_exit
 
     async def stop(self) -> None:
         """Let uvicorn close its listener and connections itself (before anything is cancelled)."""

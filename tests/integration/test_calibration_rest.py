@@ -151,7 +151,7 @@ async def test_capture_solve_apply_rollback_and_restart(daemon, feeder, bias, pt
         assert [(p["name"], p["captured"], p["position"]) for p in s["points"]] == \
                [(n, BLINKS, p) for n, p in POINTS.items()]
 
-        r = await c.post(f"/v1/calibration/sessions/{sid}/solve")
+        r = await c.post(f"/v1/calibration/sessions/{sid}/solve", json={})
         assert r.status_code == 200, r.text
         res = r.json()["result"]
         assert r.json()["state"] == "solved"
@@ -162,7 +162,7 @@ async def test_capture_solve_apply_rollback_and_restart(daemon, feeder, bias, pt
         assert any("cannot reveal a bad" in w for w in res["warnings"])
 
         assert (await c.get("/v1/calibration")).json()["active"] is None
-        r = await c.post(f"/v1/calibration/sessions/{sid}/apply")
+        r = await c.post(f"/v1/calibration/sessions/{sid}/apply", json={})
         assert r.status_code == 200, r.text
         ov = r.json()
         new_version = ov["active"]
@@ -175,7 +175,7 @@ async def test_capture_solve_apply_rollback_and_restart(daemon, feeder, bias, pt
         assert uncalibrated_error > 0.10, "the uncalibrated fix was already good: the test proves nothing"
 
         # closed once applied
-        r = await c.post(f"/v1/calibration/sessions/{sid}/apply")
+        r = await c.post(f"/v1/calibration/sessions/{sid}/apply", json={})
         assert r.status_code == 409
         r = await c.post(f"/v1/calibration/sessions/{sid}/points", json={"name": "p4", "position": [1, 1],
                                                                          "tag": "addr-7"})
@@ -219,7 +219,7 @@ async def test_a_restart_keeps_acknowledged_blinks_and_the_capture_resumes(daemo
                                                                             tmp_path):
     d = daemon
     async with client(d) as c:
-        sid = (await c.post("/v1/calibration/sessions")).json()["id"]
+        sid = (await c.post("/v1/calibration/sessions", json={})).json()["id"]
         feeder.positions[HELD] = tuple(POINTS["p1"][:2])
         r = await c.post(f"/v1/calibration/sessions/{sid}/points",
                          json={"name": "p1", "position": POINTS["p1"][:2], "tag": f"addr-{HELD}", "blinks": 5000})
@@ -265,16 +265,16 @@ async def test_a_refused_solve_is_422_and_is_never_applied(daemon, feeder):
         sid = (await c.post("/v1/calibration/sessions", json={"blinks": 20})).json()["id"]
         for name in ("p1", "p2"):
             await capture(c, feeder, sid, name, blinks=20)
-        r = await c.post(f"/v1/calibration/sessions/{sid}/solve")
+        r = await c.post(f"/v1/calibration/sessions/{sid}/solve", json={})
         assert r.status_code == 422 and r.json()["error"] == "calibration_refused"
         assert "at least 3" in r.json()["message"]
         s = (await c.get(f"/v1/calibration/sessions/{sid}")).json()
         assert s["state"] == "open" and "at least 3" in s["error"] and s["result"] is None
-        r = await c.post(f"/v1/calibration/sessions/{sid}/apply")
+        r = await c.post(f"/v1/calibration/sessions/{sid}/apply", json={})
         assert r.status_code == 409 and "solve" in r.json()["message"]
         # a third point 10 cm from another one: the solver's geometry check refuses it
         await capture(c, feeder, sid, "p3", blinks=20, position=[0.8, 1.0, 0.0])
-        r = await c.post(f"/v1/calibration/sessions/{sid}/solve")
+        r = await c.post(f"/v1/calibration/sessions/{sid}/solve", json={})
         assert r.status_code == 422 and "apart" in r.json()["message"]
         r = await c.post(f"/v1/calibration/sessions/{sid}/solve", json={"reference": 9})
         assert r.status_code == 422 and "reference receiver 9" in r.json()["message"]
@@ -297,7 +297,7 @@ async def test_calibrations_of_another_array_are_refused(pty_receivers, tmp_path
             assert cal.fingerprint in r.json()["message"]
             ov = (await c.get("/v1/calibration")).json()
             assert ov["active"] is None and ov["versions"][0]["array_matches"] is False
-            sid = (await c.post("/v1/calibration/sessions")).json()["id"]
+            sid = (await c.post("/v1/calibration/sessions", json={})).json()["id"]
             # a calibration file of the other array is refused on upload too; one of this array is taken
             r = await c.post("/v1/calibration/versions", json={"toml": calibration_to_toml(cal), "activate": True})
             assert r.status_code == 422 and "made for array" in r.json()["message"]
@@ -322,7 +322,7 @@ async def test_calibrations_of_another_array_are_refused(pty_receivers, tmp_path
             r = await c.post(f"/v1/calibration/sessions/{sid}/points",
                              json={"name": "p1", "position": POINTS["p1"], "tag": "addr-7"})
             assert r.status_code == 422 and r.json()["error"] == "wrong_array"
-            r = await c.post(f"/v1/calibration/sessions/{sid}/solve")
+            r = await c.post(f"/v1/calibration/sessions/{sid}/solve", json={})
             assert r.status_code == 422 and r.json()["error"] == "wrong_array"
             # the version made for this array is accepted here
             r = await c.put("/v1/calibration/active", json={"version": rec.id})
@@ -389,14 +389,14 @@ MALFORMED = [
 
 async def test_malformed_requests_get_4xx_that_say_why(daemon):
     async with client(daemon) as c:
-        sid = (await c.post("/v1/calibration/sessions")).json()["id"]
+        sid = (await c.post("/v1/calibration/sessions", json={})).json()["id"]
         for method, path, body, status, words in MALFORMED:
             url = path if path.startswith("/v1") else f"/v1/calibration/sessions/{sid}{path}"
             kw = {}
             if isinstance(body, bytes):
                 kw = {"content": body, "headers": {**AUTH, "content-type": "application/json"}}
-            elif body is not None:
-                kw = {"json": body}
+            elif body is not None or method in ("POST", "PUT", "PATCH"):
+                kw = {"json": {} if body is None else body}  # writes are JSON, even without fields
             r = await c.request(method, url, **kw)
             case = f"{method} {url} {body!r}: {r.text}"
             assert r.status_code == status, case
@@ -491,7 +491,7 @@ async def test_the_viewer_shows_the_workflow(daemon, tmp_path):
         await b.wait_for("document.body.dataset.ws === 'open'")
         assert await b.evaluate("document.getElementById('banner').hidden")  # nothing to show yet
         async with client(daemon) as c:
-            sid = (await c.post("/v1/calibration/sessions")).json()["id"]
+            sid = (await c.post("/v1/calibration/sessions", json={})).json()["id"]
         text = await b.wait_for("!document.getElementById('banner').hidden && "
                                 "document.getElementById('banner').textContent", timeout_s=5)
         assert text == f"calibration session {sid} started"
@@ -507,7 +507,7 @@ async def test_an_unusable_sessions_database_is_a_503_and_the_daemon_keeps_servi
     await d.start()
     try:
         async with client(d) as c:
-            r = await c.post("/v1/calibration/sessions")
+            r = await c.post("/v1/calibration/sessions", json={})
             assert r.status_code == 503 and "move it aside" in r.json()["message"]
             assert (await c.get("/v1/status")).status_code == 200
     finally:
