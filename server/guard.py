@@ -14,7 +14,9 @@
   (forms, ``text/plain``, no body at all) are refused.
 * **Body limit**: a ``Content-Length`` over ``[server] max_body_bytes`` is refused at once (413); a
   body without one (chunked) is counted as it arrives and refused at the first chunk over the limit.
-  Nothing is parsed before the whole body is known to be within it.
+  Nothing is parsed before the whole body is known to be within it, and nothing over the limit is
+  kept: the rest of a refused body is read and dropped (up to :data:`DRAIN_MAX_BYTES`) so that the
+  client, still sending, reads the 413.
 
 The daemon's own origin is ``http://<the address the request came in on>:<port>``; on loopback also
 ``localhost``, ``127.0.0.1`` and ``[::1]``, and the host's own name (``tv``, ``tv.local``) and
@@ -39,6 +41,9 @@ WRITE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 BODY_METHODS = frozenset({"POST", "PUT", "PATCH"})
 DEFAULT_MAX_BODY_BYTES = 2 << 20
 """The largest request is a calibration file upload (a few kB; at most 1 MiB of text, JSON-escaped)."""
+DRAIN_MAX_BYTES = 16 << 20
+"""A refused body is read and dropped up to this much before the 413 goes out, so that a client
+still sending sees the answer instead of a reset connection; a larger one is simply cut off."""
 WILDCARD_HOSTS = frozenset({"", "0.0.0.0", "::"})
 DEFAULT_PORTS = {"http": 80, "https": 443}
 
@@ -145,10 +150,12 @@ class RequestGuard:
         elif scope["type"] == "http" and scope["method"] in WRITE_METHODS:
             refusal = self._refusal(scope)
             if refusal is not None:
+                await _drain(receive)
                 await self._refuse(send, *refusal)
                 return
             body = await self._read_body(receive)
             if body is None:
+                await _drain(receive)
                 await self._refuse(send, 413, "payload_too_large", self._too_large())
                 return
             receive = _replay(body, receive)
@@ -203,6 +210,16 @@ class RequestGuard:
             headers.append((b"connection", b"close"))  # the rest of the body is not read
         await send({"type": "http.response.start", "status": status, "headers": headers})
         await send({"type": "http.response.body", "body": body})
+
+
+async def _drain(receive: Receive) -> None:
+    """Read and drop what is left of a request body, up to :data:`DRAIN_MAX_BYTES`."""
+    dropped = 0
+    while dropped <= DRAIN_MAX_BYTES:
+        msg = await receive()
+        if msg["type"] != "http.request" or not msg.get("more_body", False):
+            return
+        dropped += len(msg.get("body", b""))
 
 
 def _replay(messages: list[dict[str, Any]], receive: Receive) -> Receive:
