@@ -138,6 +138,24 @@ class TagService:
         return name not in self._tags and name.startswith("addr-")
 
     def tag_removed(self, eui: str) -> None:
+        """The MAC let a tag go (it left, or timed out). A tag that only ever joined on its own
+        (``registered: false``: no name, nothing set through the API) is forgotten with its slot, in
+        memory and in the store: any LoRa sender may join, and the tags that came and went must not
+        pile up. A registered tag keeps its record and loses its slot."""
+        rec = self._tags.get(eui)
+        if rec is None or rec.registered:
+            self._slot_freed(eui)
+            return
+        del self._tags[eui]
+        left = self._assign.pop(eui, None) is not None
+        if self.pipeline is not None:
+            self.pipeline.forget(eui)
+        if self.store is not None:
+            self._persist(self.store.delete_tag, eui)  # its assignment goes with it (ON DELETE CASCADE)
+        if left:
+            self._event("left", eui)
+
+    def _slot_freed(self, eui: str) -> None:
         left = self._assign.pop(eui, None) is not None
         if self.pipeline is not None:
             self.pipeline.forget(eui)
@@ -226,7 +244,7 @@ class TagService:
         if self.mac is not None:
             if rec.enabled and not enabled:
                 self.mac.remove_tag(eui)
-                self.tag_removed(eui)
+                self._slot_freed(eui)
             elif enabled and (not rec.enabled or rate != rec.rate_hz):
                 # add_tag re-rates a tag the MAC knows and reserves afresh one it timed out
                 self.assignment_changed(_mac_call(self.mac.add_tag, eui, rate))
