@@ -31,6 +31,11 @@ WEB_STOP_TIMEOUT_S = 3.0
 """uvicorn closes idle connections at once and tells WebSocket clients to go; this bounds a stuck one."""
 LISTEN_BACKLOG = 128
 """Pending connections: a few viewers and engine clients reconnecting at once after a restart."""
+SEND_BUFFER_BYTES = 32 * 1024
+"""Kernel send buffer of every connection (the kernel doubles it). Autotuned, it grows to 4 MB in
+front of a stream client that reads slowly or not at all: seconds of stale fixes queued where the
+stream's latest-value slots cannot skip them, and kernel memory per stuck client. 64 KiB is a quarter
+second of the full stream (1000 fixes/s) and still some hundred round trips of a LAN client."""
 STARTUP_TIMEOUT_S = 10.0
 """The web server binds in milliseconds; a port already in use fails fast rather than hanging."""
 WS_HIGH_WATER_BYTES = 16 * 1024
@@ -126,6 +131,7 @@ def listen(host: str, port: int) -> socket.socket:
     sock = socket.socket(family, stype, proto)
     try:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)  # accepted sockets inherit it
         sock.bind(addr)
         sock.listen(LISTEN_BACKLOG)
     except OSError as exc:

@@ -193,13 +193,16 @@ async def test_stream_hello_then_locations_with_latency(daemon, feeding):
 
 async def test_receiver_lost_and_back(daemon, feeding, pty_receivers):
     pipe = daemon.pipeline
+    stats = pipe.assembler.stats
     await wait_for(lambda: pipe.c_fixes.value > 50)
     pty_receivers.unplug(2)
     await wait_for(lambda: daemon.ports[2].stats.state != "open")
-    fixes = pipe.c_fixes.value
+    fixes, partial, complete = pipe.c_fixes.value, stats.partial, stats.complete
     await asyncio.sleep(0.5)
     assert pipe.c_fixes.value > fixes + 40, "localization stopped with one receiver gone"
-    assert pipe.assembler.stats.timeouts < 20, "every blink waited for the lost receiver"
+    assert stats.partial > partial + 40 and stats.complete <= complete + 2  # fixes from the five left
+    assert stats.timeouts < 20, "every blink waited for the lost receiver"
+    assert all(t.last_fix is not None and t.last_fix.state == "tracking" for t in pipe.tags.values())
     async with client(daemon) as c:
         st = (await c.get("/v1/status")).json()
     assert st["receivers"][2]["losses"] == 1 and st["receivers"][2]["state"] in ("backoff", "opening")
@@ -209,6 +212,9 @@ async def test_receiver_lost_and_back(daemon, feeding, pty_receivers):
     await wait_for(lambda: daemon.ports[2].stats.state == "open")
     await wait_for(lambda: pipe.c_reports[2].value > reports + 20)
     assert daemon.ports[2].stats.opens == 2
+    complete = stats.complete
+    await wait_for(lambda: stats.complete > complete + 40)  # six receivers to every blink again
+    assert daemon.status.receivers_open == 6
 
 
 async def test_garbage_and_bad_crc_are_counted_and_skipped(daemon, feeding, pty_receivers):
