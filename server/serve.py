@@ -165,5 +165,8 @@ def run(args: argparse.Namespace) -> int:
                         len(d.ports) - len(shut), len(d.ports), ", ".join(shut))
         if d.bias is None:
             log.warning("no calibration for this array: PDoA carries the raw hardware bias (run xrloc calibrate)")
+        if not config.token_required:
+            log.warning("no API token: any program that can reach %s may change tags and calibrations "
+                        "(deploy/install.sh sets one up; see docs/daemon.md, \"The API token\")", d.url)
 
     return asyncio.run(run_until_signalled(Daemon(config), ready))
