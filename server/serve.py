@@ -60,15 +60,16 @@ def serving_line(d: Daemon) -> str:
 
 async def run_until_signalled(daemon: Daemon, on_ready: Callable[[Daemon], None] | None = None,
                               stop: asyncio.Event | None = None, notifier: Notifier | None = None, *,
-                              watchdog_s: float | None = -1.0, lag_limit_s: float = WATCHDOG_LAG_LIMIT_S) -> int:
+                              watchdog_s: float | None = None, lag_limit_s: float = WATCHDOG_LAG_LIMIT_S) -> int:
     """Start ``daemon``, serve until SIGINT/SIGTERM or ``stop`` (exit status 0) or until an essential
     task ends (:data:`EXIT_FAILURE`), then stop it. ``notifier`` (default: from ``NOTIFY_SOCKET``)
     hears READY, STATUS, WATCHDOG and STOPPING; ``watchdog_s`` is the watchdog timeout (default:
-    from ``WATCHDOG_USEC``; ``None``: no watchdog). Errors of the start itself are raised."""
+    ``WATCHDOG_USEC`` when it is meant for this process, else none). Errors of the start itself are
+    raised."""
     loop = asyncio.get_running_loop()
     stop = asyncio.Event() if stop is None else stop
     notifier = Notifier.from_env() if notifier is None else notifier
-    if watchdog_s is not None and watchdog_s < 0:
+    if watchdog_s is None:
         watchdog_s = watchdog_interval_s()
     for sig in SIGNALS:
         loop.add_signal_handler(sig, stop.set)

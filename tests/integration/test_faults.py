@@ -24,6 +24,7 @@ from server.daemon import Daemon
 from tests.conftest import daemon_config
 from tests.integration.test_calibration_rest import offline_calibration
 from tests.integration.test_daemon_api import Feeder
+from tests.integration.notify_listener import NotifyListener
 from tests.integration.test_daemon_e2e import TRACK_TIMEOUT_S, start_emulator, tracking, wait_for
 from xrloc_core.calibration import calibration_to_toml
 from xrloc_core.geometry import paper_setup
@@ -164,9 +165,10 @@ async def test_a_stuck_stream_client_costs_the_others_nothing_and_holds_bounded_
 class DemoProcess:
     """``xrloc demo`` (emulator with MAC + daemon) in its own process, on a state dir that outlives it."""
 
-    def __init__(self, state_dir, log_path) -> None:
+    def __init__(self, state_dir, log_path, env: dict | None = None) -> None:
         self.state_dir = str(state_dir)
         self.log_path = log_path
+        self.env = env or {}
         self.proc = None
         self.url = ""
 
@@ -175,7 +177,7 @@ class DemoProcess:
         self.proc = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "server.cli", "demo", "--tags", "2", "--rate", "20", "--trajectory", "static",
             "--port", "0", "--seed", "3", "--state-dir", self.state_dir,
-            stdout=asyncio.subprocess.PIPE, stderr=self._log, env={**os.environ, "XRLOC_API_TOKEN": ""})
+            stdout=asyncio.subprocess.PIPE, stderr=self._log, env={**os.environ, "XRLOC_API_TOKEN": "", **self.env})
         while not self.url:
             line = (await asyncio.wait_for(self.proc.stdout.readline(), 60)).decode()
             assert line, f"the demo exited: {open(self.log_path, encoding='utf-8', errors='replace').read()[-2000:]}"
@@ -250,15 +252,18 @@ async def test_kill_9_during_writes_loses_nothing_acknowledged(tmp_path):
         shutil.copy(f, check / f.name)
     assert integrity(check / "xrloc.sqlite3") == "ok" and integrity(check / "calibration.sqlite3") == "ok"
 
-    demo = DemoProcess(state, tmp_path / "demo2.log")
-    await demo.start()
-    try:
-        async with httpx.AsyncClient(base_url=demo.url, timeout=5.0) as c:
-            tags = {t["id"]: t for t in (await c.get("/v1/tags")).json()}
-            versions = {v["version"]: v for v in (await c.get("/v1/calibration")).json()["versions"]}
-            session = (await c.get(f"/v1/calibration/sessions/{sid}")).json()
-    finally:
-        assert await demo.stop() == 0
+    with NotifyListener(str(tmp_path / "notify")) as n:  # the demo speaks to a service manager as serve does
+        demo = DemoProcess(state, tmp_path / "demo2.log", env={"NOTIFY_SOCKET": n.address})
+        await demo.start()
+        try:
+            async with httpx.AsyncClient(base_url=demo.url, timeout=5.0) as c:
+                tags = {t["id"]: t for t in (await c.get("/v1/tags")).json()}
+                versions = {v["version"]: v for v in (await c.get("/v1/calibration")).json()["versions"]}
+                session = (await c.get(f"/v1/calibration/sessions/{sid}")).json()
+            await n.wait(lambda: n.times("READY", "1"), 10)
+        finally:
+            assert await demo.stop() == 0
+        await n.wait(lambda: n.times("STOPPING", "1"), 5)
     for eui, acked in acked_tags.items():
         assert eui in tags and tags[eui]["slot"] == acked["slot"] and tags[eui]["name"] == acked["name"], eui
     for eui, slot in joined.items():  # the slots of the tags that joined on their own, restored exactly
