@@ -53,8 +53,16 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     chosen = next((a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("-")), None)
-    if chosen in SERVICES:
-        signal.signal(signal.SIGTERM, _stopped_early)
+    if chosen not in SERVICES:
+        return _main(argv)
+    previous = signal.signal(signal.SIGTERM, _stopped_early)
+    try:
+        return _main(argv)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _main(argv: list[str] | None) -> int:
     parser = build_parser(argv)
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)

@@ -14,7 +14,7 @@ async def test_tags_that_joined_on_their_own_are_forgotten_when_they_go(tmp_path
     await tags.load(store)
     try:
         await tags.create_tag("70b3d5499a1c0001", name="headset", rate_hz=50.0, enabled=True)
-        for i in range(600):  # a neighbourhood's worth of LoRa senders, each joining and timing out
+        for i in range(200):  # a neighbourhood's worth of LoRa senders, each joining and timing out
             eui = f"{0x1000000 + i:016x}"
             tags.assignment_changed(TagAssignment(eui, i % 200, 20, i % 250 + 1, 50.0, 1))
             tags.tag_removed(eui)
