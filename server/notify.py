@@ -34,6 +34,10 @@ WATCHDOG_LAG_LIMIT_S = 1.0
 WatchdogSec= spans two, so only a loop that stays that slow is restarted."""
 STATUS_PERIOD_S = 5.0
 """How often ``STATUS=`` is refreshed without a watchdog (with one: at every ping)."""
+RECHECK_FRACTION = 0.2
+"""After a withheld ping the health is checked again after this fraction of the ping period, and the
+ping sent as soon as it passes: a stall of a second then costs no restart (the next ping still comes
+within WATCHDOG_USEC), while a loop that stays stuck or slow for WATCHDOG_USEC is restarted."""
 
 
 def notify_address(value: str | None) -> str | bytes | None:
@@ -116,9 +120,11 @@ def _one_line(text: str) -> str:
 class Watchdog:
     """Pings ``WATCHDOG=1`` every ``interval_s / 2`` while healthy, and refreshes ``STATUS=``.
 
-    ``check() -> str | None`` says what is wrong (``None``: healthy); ``status() -> str`` is the
-    one-line summary. A wake-up later than ``lag_limit_s`` is itself a failed check. Without a
-    watchdog (``interval_s`` ``None``) only the status is refreshed, every :data:`STATUS_PERIOD_S`.
+    ``check() -> str | None`` says what is wrong (``None``: healthy) since the previous call;
+    ``status() -> str`` is the one-line summary. A wake-up later than ``lag_limit_s`` is itself a
+    failed check. While unhealthy it checks again every :data:`RECHECK_FRACTION` of the period.
+    Without a watchdog (``interval_s`` ``None``) only the status is refreshed, every
+    :data:`STATUS_PERIOD_S`.
     """
 
     def __init__(self, notifier: Notifier, interval_s: float | None, check: Callable[[], str | None],
@@ -138,8 +144,8 @@ class Watchdog:
 
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
-        period = self.period_s
         while True:
+            period = self.period_s if self.problem is None else self.period_s * RECHECK_FRACTION
             t0 = loop.time()
             await asyncio.sleep(period)
             late = loop.time() - t0 - period
@@ -148,7 +154,8 @@ class Watchdog:
     def tick(self, late_s: float = 0.0) -> None:
         """One wake-up, ``late_s`` after it was due: check, then ping (or not) and report."""
         try:
-            problem = (f"event loop {late_s:.1f} s late" if late_s > self.lag_limit_s else self.check())
+            checked = self.check()  # also when late: the check's window then starts after this stall
+            problem = f"event loop {late_s:.1f} s late" if late_s > self.lag_limit_s else checked
             text = self.status() if problem is None else f"unhealthy: {problem}"
         except Exception as exc:  # a failing check is a failed check, never a dead watchdog
             problem = text = f"unhealthy: health check failed: {exc}"

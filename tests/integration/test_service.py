@@ -118,6 +118,27 @@ async def test_watchdog_pings_stop_while_the_loop_is_blocked_and_come_back(pty_r
             assert await asyncio.wait_for(main, 15) == 0
 
 
+async def test_a_short_stall_withholds_a_ping_but_the_next_comes_within_the_watchdog_timeout(pty_receivers, tmp_path):
+    path = str(tmp_path / "notify")
+    with NotifyListener(path) as n:
+        d = Daemon(daemon_config(pty_receivers.paths, tmp_path / "state"))
+        stop = asyncio.Event()
+        main = asyncio.create_task(run_until_signalled(d, stop=stop, notifier=Notifier(path), watchdog_s=2.0,
+                                                       lag_limit_s=0.25))
+        try:
+            ready = await _served(n, main, pings=1)
+            await asyncio.sleep(0.3)
+            time.sleep(0.5)  # a stall twice the lag limit (swapping, say), then all is well
+            await asyncio.sleep(1.5)
+            pings = [t for t in n.times("WATCHDOG") if t > ready]
+            assert any(s.startswith("unhealthy: event loop") for s in n.values("STATUS"))  # it was seen
+            gaps = [b - a for a, b in zip(pings, pings[1:])]
+            assert len(pings) >= 2 and max(gaps) < 2.0, gaps  # and cost no restart
+        finally:
+            stop.set()
+            assert await asyncio.wait_for(main, 15) == 0
+
+
 async def test_watchdog_pings_stop_when_the_pipeline_stops_ticking(pty_receivers, tmp_path):
     path = str(tmp_path / "notify")
     with NotifyListener(path) as n:
