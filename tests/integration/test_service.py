@@ -2,6 +2,7 @@
 exit statuses, SIGTERM during start-up, and the unit file as systemd-analyze reads it."""
 
 import asyncio
+import contextlib
 import os
 import pathlib
 import re
@@ -87,77 +88,60 @@ async def test_serve_is_ready_once_it_listens_pings_and_stops_on_sigterm(pty_rec
     assert not [t for t in n.times("WATCHDOG") if t > stopping[0]]
 
 
-async def _served(n: NotifyListener, main: asyncio.Task, pings: int = 3) -> float:
-    await n.wait(lambda: n.times("READY", "1") or main.done(), 30)
-    if main.done():
-        main.result()
-    ready = n.times("READY", "1")[0]
-    await n.wait(lambda: len([t for t in n.times("WATCHDOG") if t > ready]) >= pings, 5)
-    return ready
+@contextlib.asynccontextmanager
+async def served(pty_receivers, tmp_path, *, watchdog_s: float, lag_limit_s: float = 0.25, pings: int = 3):
+    """A daemon on ptys in this process's main loop, notifying a listener bound here; yields
+    ``(daemon, listener, time of READY)`` once it has pinged ``pings`` times, and stops it after."""
+    path = str(tmp_path / "notify")
+    with NotifyListener(path) as n:
+        d = Daemon(daemon_config(pty_receivers.paths, tmp_path / "state"))
+        stop = asyncio.Event()
+        main = asyncio.create_task(run_until_signalled(d, stop=stop, notifier=Notifier(path), watchdog_s=watchdog_s,
+                                                       lag_limit_s=lag_limit_s))
+        try:
+            await n.wait(lambda: n.times("READY", "1") or main.done(), 30)
+            if main.done():
+                main.result()
+            ready = n.times("READY", "1")[0]
+            await n.wait(lambda: len([t for t in n.times("WATCHDOG") if t > ready]) >= pings, 5)
+            yield d, n, ready
+        finally:
+            stop.set()
+            assert await asyncio.wait_for(main, 15) == 0
 
 
 async def test_watchdog_pings_stop_while_the_loop_is_blocked_and_come_back(pty_receivers, tmp_path):
-    path = str(tmp_path / "notify")
-    with NotifyListener(path) as n:
-        d = Daemon(daemon_config(pty_receivers.paths, tmp_path / "state"))
-        stop = asyncio.Event()
-        main = asyncio.create_task(run_until_signalled(d, stop=stop, notifier=Notifier(path), watchdog_s=0.4,
-                                                       lag_limit_s=0.25))
-        try:
-            await _served(n, main)
-            t0 = time.monotonic()
-            time.sleep(1.2)  # the event loop is stuck (a blocking call in a handler, say)
-            t1 = time.monotonic()
-            await n.wait(lambda: [t for t in n.times("WATCHDOG") if t > t1], 5)  # and healthy again
-            pings = n.times("WATCHDOG")
-            assert not [t for t in pings if t0 + 0.05 < t <= t1], "pinged while the loop was stuck"
-            after = [f.get("STATUS", "") for t, f in n.messages if t > t1]
-            assert any(s.startswith("unhealthy: event loop") for s in after), after
-        finally:
-            stop.set()
-            assert await asyncio.wait_for(main, 15) == 0
+    async with served(pty_receivers, tmp_path, watchdog_s=0.4) as (d, n, ready):
+        t0 = time.monotonic()
+        time.sleep(1.2)  # the event loop is stuck (a blocking call in a handler, say)
+        t1 = time.monotonic()
+        await n.wait(lambda: [t for t in n.times("WATCHDOG") if t > t1], 5)  # and healthy again
+        pings = n.times("WATCHDOG")
+        assert not [t for t in pings if t0 + 0.05 < t <= t1], "pinged while the loop was stuck"
+        after = [f.get("STATUS", "") for t, f in n.messages if t > t1]
+        assert any(s.startswith("unhealthy: event loop") for s in after), after
 
 
 async def test_a_short_stall_withholds_a_ping_but_the_next_comes_within_the_watchdog_timeout(pty_receivers, tmp_path):
-    path = str(tmp_path / "notify")
-    with NotifyListener(path) as n:
-        d = Daemon(daemon_config(pty_receivers.paths, tmp_path / "state"))
-        stop = asyncio.Event()
-        main = asyncio.create_task(run_until_signalled(d, stop=stop, notifier=Notifier(path), watchdog_s=2.0,
-                                                       lag_limit_s=0.25))
-        try:
-            ready = await _served(n, main, pings=1)
-            await asyncio.sleep(0.3)
-            time.sleep(0.5)  # a stall twice the lag limit (swapping, say), then all is well
-            await asyncio.sleep(1.5)
-            pings = [t for t in n.times("WATCHDOG") if t > ready]
-            assert any(s.startswith("unhealthy: event loop") for s in n.values("STATUS"))  # it was seen
-            gaps = [b - a for a, b in zip(pings, pings[1:])]
-            assert len(pings) >= 2 and max(gaps) < 2.0, gaps  # and cost no restart
-        finally:
-            stop.set()
-            assert await asyncio.wait_for(main, 15) == 0
+    async with served(pty_receivers, tmp_path, watchdog_s=2.0, pings=1) as (d, n, ready):
+        await asyncio.sleep(0.3)
+        time.sleep(0.5)  # a stall twice the lag limit (swapping, say), then all is well
+        await asyncio.sleep(1.5)
+        pings = [t for t in n.times("WATCHDOG") if t > ready]
+        assert any(s.startswith("unhealthy: event loop") for s in n.values("STATUS"))  # it was seen
+        gaps = [b - a for a, b in zip(pings, pings[1:])]
+        assert len(pings) >= 2 and max(gaps) < 2.0, gaps  # and cost no restart
 
 
 async def test_watchdog_pings_stop_when_the_pipeline_stops_ticking(pty_receivers, tmp_path):
-    path = str(tmp_path / "notify")
-    with NotifyListener(path) as n:
-        d = Daemon(daemon_config(pty_receivers.paths, tmp_path / "state"))
-        stop = asyncio.Event()
-        main = asyncio.create_task(run_until_signalled(d, stop=stop, notifier=Notifier(path), watchdog_s=0.4,
-                                                       lag_limit_s=0.25))
-        try:
-            await _served(n, main)
-            # a wedged assembly timer: it sleeps for a minute instead of every 20 ms
-            d.pipeline.next_deadline_ns = lambda: time.perf_counter_ns() + 60 * 10**9
-            await n.wait(lambda: any("assembly timer has not run" in s for s in n.values("STATUS")), 5)
-            t = time.monotonic()
-            await asyncio.sleep(0.8)  # four ping periods
-            assert not [p for p in n.times("WATCHDOG") if p > t]
-            assert d.status.report()["receivers_open"] == 6  # all else is up: only the watchdog saw it
-        finally:
-            stop.set()
-            assert await asyncio.wait_for(main, 15) == 0
+    async with served(pty_receivers, tmp_path, watchdog_s=0.4) as (d, n, ready):
+        # a wedged assembly timer: it sleeps for a minute instead of every 20 ms
+        d.pipeline.next_deadline_ns = lambda: time.perf_counter_ns() + 60 * 10**9
+        await n.wait(lambda: any("assembly timer has not run" in s for s in n.values("STATUS")), 5)
+        t = time.monotonic()
+        await asyncio.sleep(0.8)  # four ping periods
+        assert not [p for p in n.times("WATCHDOG") if p > t]
+        assert d.status.report()["receivers_open"] == 6  # all else is up: only the watchdog saw it
 
 
 async def test_a_web_server_that_ends_by_itself_is_an_exit_with_failure(pty_receivers, tmp_path):
@@ -166,7 +150,7 @@ async def test_a_web_server_that_ends_by_itself_is_an_exit_with_failure(pty_rece
         d = Daemon(daemon_config(pty_receivers.paths, tmp_path / "state"))
         main = asyncio.create_task(run_until_signalled(d, notifier=Notifier(path), watchdog_s=0.4))
         try:
-            await _served(n, main, pings=1)
+            await n.wait(lambda: n.times("WATCHDOG", "1"), 30)
             d.web._server.should_exit = True  # what uvicorn does on a fatal error of its own
             assert await asyncio.wait_for(main, 15) == 1
         finally:
