@@ -123,14 +123,14 @@ async def test_watchdog_pings_stop_while_the_loop_is_blocked_and_come_back(pty_r
 
 
 async def test_a_short_stall_withholds_a_ping_but_the_next_comes_within_the_watchdog_timeout(pty_receivers, tmp_path):
-    async with served(pty_receivers, tmp_path, watchdog_s=2.0, pings=1) as (d, n, ready):
+    async with served(pty_receivers, tmp_path, watchdog_s=3.0, lag_limit_s=0.4, pings=1) as (d, n, ready):
         await asyncio.sleep(0.3)
-        time.sleep(0.5)  # a stall twice the lag limit (swapping, say), then all is well
-        await asyncio.sleep(1.5)
+        time.sleep(0.8)  # a stall twice the lag limit (swapping, say), then all is well
+        await asyncio.sleep(2.2)
         pings = [t for t in n.times("WATCHDOG") if t > ready]
         assert any(s.startswith("unhealthy: event loop") for s in n.values("STATUS"))  # it was seen
         gaps = [b - a for a, b in zip(pings, pings[1:])]
-        assert len(pings) >= 2 and max(gaps) < 2.0, gaps  # and cost no restart
+        assert len(pings) >= 2 and max(gaps) < 3.0, gaps  # and cost no restart
 
 
 async def test_watchdog_pings_stop_when_the_pipeline_stops_ticking(pty_receivers, tmp_path):
