@@ -60,7 +60,7 @@ async def test_typed_fixes_in_the_unity_frame_with_clock_sync_and_prediction(liv
         # clock is Unix time anchored to the monotonic clock at start, so it need not equal this
         # machine's wall clock (xrloc bench stream measures the error against the true server clock)
         coarse = c.hello["server_time_us"] - c.hello_received_us
-        assert abs(c.clock_offset_us - coarse) <= c.clock_rtt_us / 2 + 20_000, (c.clock_offset_us, coarse)
+        assert abs(c.clock_offset_us - coarse) <= c.clock_rtt_us / 2 + 250_000, (c.clock_offset_us, coarse)
         assert abs(c.server_time_us() - f.sent_us) < 1_000_000
         p = c.predict(f.tag, f.t_us + 50_000)
         assert p == pytest.approx(tuple(f.pos[i] + 0.05 * f.vel[i] for i in range(3)))

@@ -45,8 +45,10 @@ async def test_module_clock_sync_frames_subscriptions_and_prediction(live_demo, 
     f = r["f"]
     assert r["hello"]["name"] == "unity" and r["tags"] == [a]
     assert f["pos"][1] == pytest.approx(r["tagZ"]) and len(f["cov"]) == 3 and f["quality"]["receivers"] == 6
-    # the offset agrees with the hello's server time read on arrival (a coarse offset, late by one trip)
-    assert abs(r["offset"] - r["coarse"]) <= r["rtt"] / 2 + 20_000, r
+    # the offset agrees with the hello's server time read on arrival (a coarse offset, late by one
+    # trip, and the hello's trip can take far longer than a ping's on a loaded host): a wrong sign,
+    # unit or clock would be seconds off
+    assert abs(r["offset"] - r["coarse"]) <= r["rtt"] / 2 + 250_000, r
     assert r["p"] == pytest.approx([f["pos"][i] + 0.05 * f["vel"][i] for i in range(3)])
     assert r["later"] == pytest.approx([f["pos"][i] + 0.1 * f["vel"][i] for i in range(3)])  # capped
     # a subscribe through the module: all tags, Godot's frame

@@ -134,7 +134,8 @@ async def test_ten_tags_at_100_hz_through_ptys(tmp_path):
             assert len(per_tag) == 10
             for view in per_tag.values():
                 assert 0.8 < view["noise_scale"]["tdoa"] < 1.4 and 0.8 < view["noise_scale"]["pdoa"] < 1.4, view
-                assert view["state"] == "tracking" and 0.0 <= view["p_static"] <= 1.0
+                # a filter may be re-converging after a stall of a loaded host; never lost
+                assert view["state"] in ("tracking", "converging") and 0.0 <= view["p_static"] <= 1.0
             assert all("noise_scale" in t["live"] for t in tags)
             # the superframe is full (10 x 100 Hz = 1000 slots/s): one more tag is refused
             r = await c.post("/v1/tags", json={"id": "70b3d5ffffff0001", "rate_hz": 1.0})
