@@ -1,8 +1,8 @@
 """An evaluation room written apart from the filter: its own motion physics and its own blinks.
 
 The filter's accuracy is judged here, on motion and noise it was not built around. Nothing in this
-module uses the filter's motion model, :mod:`xrloc_core.model` or :mod:`xrloc_core.sim.blinks`:
-trajectories are integrated from their own equations of motion and blinks are computed from the
+module uses the filter's motion model, the measurement functions of :mod:`xrloc_core.model` (only
+its bias record) or :mod:`xrloc_core.sim.blinks`: trajectories are integrated from their own equations of motion and blinks are computed from the
 time of flight, the carrier frequency and the tag's clock.
 
 Trajectories (:class:`Track`, sampled every :data:`TRACK_STEP_S` and interpolated):
@@ -22,7 +22,8 @@ each receiver stamps the arrival time ``t_tx + d / c`` quantised to the DW1000 t
 carrier phase ``phi_tx + 2 pi f_c d / c``, both with Gaussian noise ``noise_scale`` times the
 declared per-receiver sigma. A receiver misses a blink with ``miss_prob``; with ``nlos_prob`` it
 sees an indirect path instead, late by 0.3-3 ns (its phase follows the longer path plus a random
-reflection phase).
+reflection phase). With a ``bias`` the receivers carry hardware biases of the paper's form
+(section 4.2): the phase gains ``alpha_i + beta_i d_i**gamma_i`` and the arrival time ``delta_i``.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ import numpy as np
 from ..constants import C_M_S, DW_TICK_S
 from ..geometry import Setup
 from ..measurement import Measurement
+from ..model import HardwareBias
 
 TRACK_STEP_S = 1e-3
 """Integration and sampling step of every trajectory: 1 ms keeps interpolation errors below 1 um."""
@@ -235,11 +237,12 @@ class Blinks:
 
 def blinks(setup: Setup, track: Track, rng: np.random.Generator, rate_hz: float, *,
            noise_scale: float = 1.0, miss_prob: float = 0.02, nlos_prob: float = 0.01,
-           tag: str = "t1") -> Blinks:
+           tag: str = "t1", bias: HardwareBias | None = None) -> Blinks:
     """Blinks of a tag following ``track`` at ``rate_hz`` on its own clock (see module docstring).
 
     Per-receiver noise is ``noise_scale`` times the declared pair sigmas of ``setup.noise`` over
-    sqrt(2); ``miss_prob`` and ``nlos_prob`` are per receiver and blink.
+    sqrt(2); ``miss_prob`` and ``nlos_prob`` are per receiver and blink; ``bias`` (N receivers)
+    adds the receivers' hardware biases.
     """
     ants = setup.array.antennas
     n = len(ants)
@@ -258,9 +261,14 @@ def blinks(setup: Setup, track: Track, rng: np.random.Generator, rate_hz: float,
     s_ph = setup.noise.sigma_pdoa_rad / math.sqrt(2.0) * noise_scale
     t_tx = 1e-3 + rng.uniform(0.0, 1e-3, (m, 1))               # transmit time on the receivers' clock
     arrival = t_tx + flight + extra + rng.normal(0.0, s_toa, (m, n))
-    stamp = np.round(arrival / DW_TICK_S) * DW_TICK_S          # receivers stamp in DW1000 ticks
     phi_tx = rng.uniform(-math.pi, math.pi, (m, 1))
     phase = phi_tx + 2 * math.pi * f_c * (flight + extra) + reflect + rng.normal(0.0, s_ph, (m, n))
+    if bias is not None:
+        if bias.n != n:
+            raise ValueError(f"bias has {bias.n} receivers, the array has {n}")
+        arrival = arrival + bias.delta
+        phase = phase + bias.alpha + bias.beta * (flight * C_M_S) ** bias.gamma
+    stamp = np.round(arrival / DW_TICK_S) * DW_TICK_S          # receivers stamp in DW1000 ticks
     phase = np.angle(np.exp(1j * phase))
     missed = rng.random((m, n)) < miss_prob
     stamp[missed] = np.nan
