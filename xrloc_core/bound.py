@@ -187,8 +187,9 @@ def fisher_information(setup: Setup, points: np.ndarray, *, noise: NoiseModel | 
     return j
 
 
-def _pooled(mean: np.ndarray, cov: np.ndarray) -> tuple[float, float, float]:
-    """Median, p90 and share above 20 cm of |e| pooled over points, e ~ N(mean, cov) per point."""
+def pooled_error_samples(mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Seeded draws of the error length |e| pooled over points (flat), e ~ N(mean, cov) per point:
+    means (M, 2) m, covariances (M, 2, 2) m^2; the same draws for every call."""
     per = min(max(SAMPLES_PER_POINT, -(-SAMPLES_TOTAL // max(len(mean), 1))), SAMPLES_TOTAL)
     z = np.random.default_rng(0).standard_normal((per, 2))
     c = cov + np.eye(2) * 1e-18
@@ -197,7 +198,12 @@ def _pooled(mean: np.ndarray, cov: np.ndarray) -> tuple[float, float, float]:
     l22 = np.sqrt(np.maximum(c[:, 1, 1] - l21 ** 2, 0.0))
     ex = mean[:, None, 0] + l11[:, None] * z[None, :, 0]
     ey = mean[:, None, 1] + l21[:, None] * z[None, :, 0] + l22[:, None] * z[None, :, 1]
-    e = np.hypot(ex, ey).ravel()
+    return np.hypot(ex, ey).ravel()
+
+
+def _pooled(mean: np.ndarray, cov: np.ndarray) -> tuple[float, float, float]:
+    """Median, p90 and share above 20 cm of |e| pooled over points, e ~ N(mean, cov) per point."""
+    e = pooled_error_samples(mean, cov)
     return float(np.median(e)), float(np.percentile(e, 90)), float(np.mean(e > GROSS_ERROR_M))
 
 
@@ -212,11 +218,13 @@ def _steps(motion: Motion, dt: np.ndarray, still: np.ndarray) -> tuple[np.ndarra
 def track_bound(setup: Setup, times: np.ndarray, pos: np.ndarray, vel: np.ndarray, motion: Motion, *,
                 still: np.ndarray | None = None, noise: NoiseModel | None = None,
                 bias: HardwareBias | None = None, available: np.ndarray | None = None,
-                miss_prob: float = 0.0, skip: int = 0) -> TrackBound:
+                miss_prob: float = 0.0, skip: int = 0, information: np.ndarray | None = None) -> TrackBound:
     """The ideal tracker along a trajectory: blink times (M,) s, true positions (M, 2) m and
     velocities (M, 2) m/s, the tracker's ``motion`` model, ``still`` (M,) bools where the tag is
     known to stand still; noise and receivers as :func:`fisher_information`. The pooled figures
-    leave out the first ``skip`` blinks (the filter's convergence, counted separately)."""
+    leave out the first ``skip`` blinks (the filter's convergence, counted separately).
+    ``information`` (M, 2, 2) 1/m^2 replaces the TDoA + PDoA information of each blink: the same
+    tracker for another measurement system (the baselines of ``xrloc eval``)."""
     t = np.asarray(times, dtype=np.float64)
     pos = np.asarray(pos, dtype=np.float64)
     vel = np.asarray(vel, dtype=np.float64)
@@ -224,8 +232,17 @@ def track_bound(setup: Setup, times: np.ndarray, pos: np.ndarray, vel: np.ndarra
     if m < 1 or pos.shape != (m, 2) or vel.shape != (m, 2) or np.any(np.diff(t) < 0):
         raise ValueError("times (M,) increasing, pos and vel (M, 2) are needed")
     still = np.zeros(m, dtype=bool) if still is None else np.asarray(still, dtype=bool)
-    j = fisher_information(setup, pos, noise=noise, bias=bias, available=available, miss_prob=miss_prob)
+    j = _information(setup, pos, noise, bias, available, miss_prob, information)
     return _bound_with_info(t, pos, vel, motion, still, j, skip)
+
+
+def _information(setup, pos, noise, bias, available, miss_prob, information) -> np.ndarray:
+    if information is None:
+        return fisher_information(setup, pos, noise=noise, bias=bias, available=available, miss_prob=miss_prob)
+    j = np.ascontiguousarray(information, dtype=np.float64)
+    if j.shape != (len(pos), 2, 2) or not np.all(np.isfinite(j)):
+        raise ValueError(f"information must be finite with shape ({len(pos)}, 2, 2), got {j.shape}")
+    return j
 
 
 def _bound_with_info(t, pos, vel, motion, still, j, skip) -> TrackBound:
@@ -257,15 +274,16 @@ def tuned_track_bound(setup: Setup, times: np.ndarray, pos: np.ndarray, vel: np.
                       still: np.ndarray | None = None, noise: NoiseModel | None = None,
                       bias: HardwareBias | None = None, available: np.ndarray | None = None,
                       miss_prob: float = 0.0, skip: int = 0,
-                      q_grid: tuple[float, ...] = Q_GRID_M2_S3) -> TrackBound:
+                      q_grid: tuple[float, ...] = Q_GRID_M2_S3, information: np.ndarray | None = None) -> TrackBound:
     """:func:`track_bound` of the best :class:`WhiteAcceleration` tracker for this trajectory:
     the q of ``q_grid`` with the smallest mean squared error over the counted blinks (the
-    criterion a Kalman filter is optimal for); every figure is that tracker's."""
+    criterion a Kalman filter is optimal for); every figure is that tracker's. ``information``
+    as in :func:`track_bound`."""
     t = np.asarray(times, dtype=np.float64)
     pos = np.asarray(pos, dtype=np.float64)
     vel = np.asarray(vel, dtype=np.float64)
     still = np.zeros(len(t), dtype=bool) if still is None else np.asarray(still, dtype=bool)
-    j = fisher_information(setup, pos, noise=noise, bias=bias, available=available, miss_prob=miss_prob)
+    j = _information(setup, pos, noise, bias, available, miss_prob, information)
     runs = [_bound_with_info(t, pos, vel, WhiteAcceleration(q), still, j, skip) for q in q_grid]
     sel = slice(min(skip, len(t) - 1), None)
     return min(runs, key=lambda r: float(np.mean(r.rms_m[sel] ** 2)))
