@@ -137,8 +137,10 @@ class MacStudy:
     ``success_pct`` counts blinks sent from ``steady_from_s`` on (with the MAC: once every tag had
     joined, unless a warm-up was given); ``success_all_pct`` counts every blink from the start.
     ``per_tag`` is each tag's success from ``steady_from_s``; ``over_time`` the success of all tags per
-    ``bin_s`` bin, ``(bin start s, fraction, blinks)``. ``join_s`` maps tag name to the true time of
-    its first blink in its slot (MAC only); ``joined`` counts them.
+    ``bin_s`` bin, ``(bin start s, fraction, blinks)``, and ``per_tag_over_time`` each tag's
+    fraction per bin (NaN where it sent nothing; the paper's figure of the best and the worst tag).
+    ``join_s`` maps tag name to the true time of its first blink in its slot (MAC only); ``joined``
+    counts them.
     """
 
     tags: int
@@ -155,6 +157,7 @@ class MacStudy:
     join_s: dict[str, float] = field(default_factory=dict)
     onboarding: dict[str, object] = field(default_factory=dict)
     lora: dict[str, float] = field(default_factory=dict)
+    per_tag_over_time: dict[str, list[float]] = field(default_factory=dict)
 
     @property
     def join_s_p95(self) -> float | None:
@@ -256,13 +259,21 @@ def mac_study(n_tags: int = 10, rate_hz: float = 100.0, duration_s: float = 300.
             per_tag[name] = float(mine[:, 2].mean())
     over = [(k * bin_s, float(bins_heard[k] / bins_sent[k]) if bins_sent[k] else math.nan, int(bins_sent[k]))
             for k in range(n_bins)]
+    tag_bin = np.minimum((arr[:, 0] // bin_s).astype(np.int64), n_bins - 1)
+    per_tag_over_time = {}
+    for i, name in enumerate(names):
+        mine = arr[:, 1] == i
+        sent = np.bincount(tag_bin[mine], minlength=n_bins)
+        heard = np.bincount(tag_bin[mine], weights=arr[mine, 2], minlength=n_bins)
+        per_tag_over_time[name] = [float(v) for v in np.where(sent > 0, heard / np.maximum(sent, 1), math.nan)]
     c = sim.counters
     return MacStudy(n_tags, rate_hz, duration_s, mac, seed, steady, success,
                     float(100 * arr[:, 2].mean()) if len(arr) else math.nan, per_tag, over,
                     joined=len(join_s), join_s=join_s,
                     onboarding=ctl.onboarding.status() if ctl is not None else {},
                     lora={"uplinks_sent": c.uplinks_sent, "uplinks_received": c.uplinks_received,
-                          "downlinks_sent": c.downlinks_sent})
+                          "downlinks_sent": c.downlinks_sent},
+                    per_tag_over_time=per_tag_over_time)
 
 
 def success_study(n_tags: int = 10, rate_hz: float = 100.0, duration_s: float = 1800.0, *, mac: bool,
