@@ -26,17 +26,21 @@ from typing import IO, Iterator
 
 @contextlib.contextmanager
 def open_output(path: str | os.PathLike[str], *, encoding: str = "utf-8",
-                newline: str | None = None) -> Iterator[IO[str]]:
-    """A text file to write ``path`` through (see the module docstring for what happens where).
+                newline: str | None = None, binary: bool = False) -> Iterator[IO]:
+    """A text file (``binary``: a byte file) to write ``path`` through (see the module docstring for
+    what happens where).
 
     The new content becomes visible when the block ends without an exception; an exception leaves
     a regular target untouched (a special file has had whatever was written so far). Raises
     :class:`OSError` (``IsADirectoryError``, ``PermissionError``, ...) as :func:`open` would.
     """
     if os.fspath(path) == "-":
-        yield sys.stdout
-        sys.stdout.flush()
+        out = sys.stdout.buffer if binary else sys.stdout
+        yield out
+        out.flush()
         return
+    kw = {} if binary else {"encoding": encoding, "newline": newline}
+    mode = "wb" if binary else "w"
     target = os.path.realpath(path)  # a symlink's target is what gets written (or replaced)
     try:
         st: os.stat_result | None = os.stat(target)
@@ -44,14 +48,14 @@ def open_output(path: str | os.PathLike[str], *, encoding: str = "utf-8",
         st = None
     if st is not None and not stat.S_ISREG(st.st_mode):
         # a device, FIFO, terminal or socket: never renamed over, written as it is
-        with open(target, "w", encoding=encoding, newline=newline) as fh:
+        with open(target, mode, **kw) as fh:
             yield fh
         return
     folder = os.path.dirname(target)
     fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(target)}.", suffix=".tmp", dir=folder)
     try:
         _take_mode(fd, st)
-        with os.fdopen(fd, "w", encoding=encoding, newline=newline) as fh:
+        with os.fdopen(fd, mode, **kw) as fh:
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
@@ -68,6 +72,12 @@ def write_text(path: str | os.PathLike[str], text: str, *, encoding: str = "utf-
     """Write ``text`` to ``path`` through :func:`open_output`."""
     with open_output(path, encoding=encoding, newline=newline) as fh:
         fh.write(text)
+
+
+def write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
+    """Write ``data`` to ``path`` through :func:`open_output` (an image, an archive)."""
+    with open_output(path, binary=True) as fh:
+        fh.write(data)
 
 
 def _take_mode(fd: int, old: os.stat_result | None) -> None:
