@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("server.serve", "run the localization daemon"),
     "demo": ("server.demo", "run the whole system on the emulator, with a web viewer"),
     "bench": ("server.bench", "measure speed and capacity: core, wire, e2e, mac"),
+    "eval": ("server.eval", "the paper's evaluation in simulation, beside its figures and the bound"),
 }
 
 
