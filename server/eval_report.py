@@ -117,15 +117,17 @@ def render(figs: dict[str, Any], plots: Sequence[str] = ()) -> str:
         rows.append(_acc_row("the project's walk and figure eight pooled", figs.get("walk")))
         out.append(table(ACC_HEADER, rows))
         out.append("\nBaselines on the same draws (the same positions; each system with its own noise, section 2's "
-                   "Gaussian figures), localized per blink by maximum likelihood over the room:\n")
+                   "Gaussian figures), localized per blink by maximum likelihood over the room; their own bound "
+                   "is the single-blink CRLB, the filter's the ideal tracker. The ideal tracker column says what a "
+                   "filter on each system could reach.\n")
         hdr = ("system", "static median / p90", "paper static", "moving median / p90", "paper moving",
-               "moving: CRLB median", "moving: ideal tracker median", "median / CRLB")
+               "moving: CRLB median", "moving: ideal tracker median", "moving median / own bound")
         rows = []
         xr_s, xr_m = figs.get("static", {}), figs.get("dynamic", {})
         rows.append(["XRLoc filter", _pair(xr_s.get("median_cm"), xr_s.get("p90_cm")), _pair(1.5, 5.5, 1),
                      _pair(xr_m.get("median_cm"), xr_m.get("p90_cm")), _pair(2.4, 5.3, 1),
                      _f(xr_m.get("crlb_median_cm")), _f(xr_m.get("tracker_bound_median_cm")),
-                     _ratio(xr_m.get("median_cm"), xr_m.get("crlb_median_cm"))])
+                     _ratio(xr_m.get("median_cm"), xr_m.get("bound_median_cm"))])
         for key, label in (("oracle", "XRLoc single blink: brute-force grid search (oracle)"),
                            ("aoa_linear", "AoA-L: three half-wavelength pairs over 1 m"),
                            ("aoa_diverse", "AoA-D: three pairs at three walls"),
@@ -137,7 +139,7 @@ def render(figs: dict[str, Any], plots: Sequence[str] = ()) -> str:
                          _pair(mv.get("median_cm"), mv.get("p90_cm")),
                          _pair(mv.get("paper_median_cm"), mv.get("paper_p90_cm"), 1),
                          _f(mv.get("crlb_median_cm")), _f(mv.get("tracker_bound_median_cm")),
-                         _ratio(mv.get("median_cm"), mv.get("crlb_median_cm"))])
+                         _ratio(mv.get("median_cm"), mv.get("bound_median_cm"))])
         out.append(table(hdr, rows))
         out.append(_img(plots, "accuracy_cdf.png", "CDFs of the errors, with the bounds dashed"))
     if "fused" in figs or "tdoa_only" in figs:
@@ -169,7 +171,8 @@ def render(figs: dict[str, Any], plots: Sequence[str] = ()) -> str:
         if group in figs:
             out.append(title + "\n")
             if group == "aperture":
-                out.append("The same OU walks as section 2. The paper's 1.0 m entry is its moving figure.\n")
+                out.append("The OU walks of the TDoA / PDoA table (section 2 of this report), paired run by run. "
+                           "The paper's 1.0 m entry is its moving figure.\n")
             if group == "layout":
                 out.append("Co-prime arrays (Vaidyanathan and Pal): (3, 4) puts six antennas at 0, 3, 4, 6, 8, 9 "
                            "ninths of the aperture, (2, 3) four at 0, 2, 3, 4 quarters. The paper reports a slight "

@@ -35,7 +35,8 @@ asyncio.run(main())
 print(json.dumps(sorted(sys.modules)))
 """
 
-NOT_SERVED = ("server.emulator", "server.bench", "server.demo", "server.calibration_demo", "xrloc_core.sim")
+NOT_SERVED = ("server.emulator", "server.bench", "server.demo", "server.calibration_demo", "xrloc_core.sim",
+              "server.eval", "xrloc_core.evaluation", "matplotlib", "tqdm")
 
 
 def test_serve_imports_no_emulator_bench_or_demo_module(tmp_path):

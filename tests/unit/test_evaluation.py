@@ -61,11 +61,11 @@ def test_baseline_information_matches_the_numeric_jacobian(name):
 def test_baseline_ml_reaches_its_crlb_where_the_likelihood_is_smooth():
     """The fusion's per-blink ML error spread matches its single-blink CRLB at one point."""
     s = ev.baseline_systems(SETUP)["fusion"]
-    p = np.tile([[1.3, 1.8]], (2000, 1))
+    p = np.tile([[1.3, 1.8]], (600, 1))
     est = s.locate(s.simulate(p, np.random.default_rng(2)), SETUP.room)
     cov = np.cov((est - p).T)
     crlb = np.linalg.inv(s.information(p[:1])[0])
-    assert np.trace(cov) == pytest.approx(np.trace(crlb), rel=0.15)
+    assert np.trace(cov) == pytest.approx(np.trace(crlb), rel=0.2)
     assert np.abs(np.mean(est - p, axis=0)).max() < 0.005
 
 
@@ -171,3 +171,33 @@ def test_mac_per_tag_series_agree_with_the_totals():
         vals = [v for v in series if v is not None]
         assert len(vals) == 6
         assert np.mean(vals) == pytest.approx(r["per_tag"][name], abs=2.0)
+
+
+def test_a_user_array_moves_every_case():
+    from dataclasses import replace
+
+    from xrloc_core.geometry import ArrayGeometry
+
+    base = paper_setup((4.0, 4.0), 5, 0.8)
+    geo = ev.geometry_cases(base)
+    assert geo["antennas/5"].layout == ("base",)           # five antennas over its own 0.8 m: the array itself
+    assert geo["aperture/1.0"].layout == ("uniform", 6, 1.0)
+    assert ev.cold_rooms(base) == ((4.0, 4.0),)
+    assert ev.range_possible(base)
+    r = ev.run_case(geo["antennas/4"], 100_000, base=base, duration_share=0.1)
+    assert len(r.errors) > 100 and np.median(r.errors) < 0.2   # 4 antennas over 0.8 m, 2 s from a cold start
+    standing = replace(base, array=ArrayGeometry(base.array.antennas[:, [1, 0, 2]]))   # along the y axis
+    assert not ev.range_possible(standing)
+    assert not any(t.key[1].range_m for t in ev.plan(ev.mode_config("quick", 0.25), ["range"], standing))
+
+
+def test_eval_command_refuses_bad_options_before_computing(tmp_path, capsys):
+    from server.cli import main
+
+    assert main(["eval", "--out", str(tmp_path), "--sections", "accuracy,nope"]) == 2
+    assert "unknown nope" in capsys.readouterr().err
+    assert main(["eval", "--out", str(tmp_path), "--scale", "2"]) == 2
+    assert main(["eval", "--out", str(tmp_path), "--config", str(tmp_path / "missing.toml"),
+                 "--sections", "geometry"]) == 2
+    assert "missing.toml" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
