@@ -13,12 +13,17 @@ import os
 import pathlib
 import subprocess
 import sys
+import tomllib
 
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 PACKAGES = ("server", "xrloc_core")
 OWN_DISTRIBUTIONS = ("xrloc_client",)
+EXTRA_ONLY = {"matplotlib": "eval", "tqdm": "eval"}
+"""Imports that belong to an install extra (``pip install 'xrloc[eval]'``): a plain install may lack
+them; the modules importing them must then fail with that import only (``xrloc eval`` says what to
+install before it computes)."""
 """This repository's other distributions: the stream client (clients/python), which the benches use
 and ``make venv`` installs beside xrloc; a user of the daemon needs neither."""
 
@@ -66,7 +71,13 @@ def test_every_module_imports_from_a_plain_pip_install(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert str(venv) in out["file"], out["file"]  # the installed package, not this checkout
-    assert out["failed"] == {} and out["missing"] == {}, out
+    extra_missing = {m for m in out["missing"] if m in EXTRA_ONLY}
+    failed = {name: err for name, err in out["failed"].items()
+              if not any(f"No module named '{m}'" in err for m in extra_missing)}
+    assert failed == {} and {m: v for m, v in out["missing"].items() if m not in EXTRA_ONLY} == {}, out
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["project"]["optional-dependencies"]
+    for module, extra in EXTRA_ONLY.items():
+        assert any(req.startswith(module) for req in extras[extra]), (module, extra)
     assert out["modules"] > 60
     r = subprocess.run([str(py), "-m", "server.cli", "--version"], capture_output=True, text=True, timeout=120,
                        cwd=tmp_path, env=env)
