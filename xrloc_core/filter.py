@@ -73,6 +73,11 @@ class FilterParams:
     """Speed cap: a running person or a swung hand; no hand-held tag moves faster."""
     room_margin_m: float = 0.05
     """Particles may sit this far outside the room box (a tag on the wall, survey errors)."""
+    wall_turn_zone_m: float = 0.3
+    """Within this distance of a wall (of the box with the margin) a tag moving towards it turns
+    before it reaches it: hazard speed / distance, the turn point uniform over the distance
+    left. Without it only the wall itself turns particles, and a cloud lags a tag that turned
+    back a few cm before it. 0 disables."""
     ess_threshold: float = 0.5
     """Resample when ESS < 0.5 N (the usual rule)."""
     temper_ess: float = 0.05
@@ -97,13 +102,19 @@ class FilterParams:
     """Fewer receivers with a TOA or phase make the blink a predict-only step."""
     track_sigma_m: float = 0.05
     """The filter is 'tracking' once the largest position sigma is below 5 cm."""
-    divergence_cost: float = 2.5
-    """Re-seed when the median over the last blinks of the best particle's misfit (-2 log L per
-    degree of freedom without its worst receiver) exceeds this: ~0.75 on the truth, 3+ off it."""
-    divergence_blinks: int = 15
-    """Blinks in that median (while tight): a median rides out NLOS outliers on single blinks."""
+    divergence_cost: float = 1.3
+    """Allowance of the divergence evidence: a CUSUM of the best particle's misfit (-2 log L per
+    degree of freedom, every receiver) less this, per tight blink. ~0.8 on the truth; 1.5-3 on
+    a point beside the array that fits every receiver but one, or behind a manoeuvre."""
+    divergence_evidence: float = 10.0
+    """Re-seed when the evidence exceeds this: a misfit of 2.5 re-seeds after ~9 blinks, 1.8
+    after ~20; the truth (~0.8, with NLOS receivers) less than once in 10^5 blinks."""
+    divergence_clip: float = 3.0
+    """A blink adds at most this misfit to the evidence: one NLOS receiver (a different one
+    each time) moves it little."""
     divergence_fast_cost: float = 8.0
-    """A far worse misfit (a wrong phase ambiguity costs ~12) re-seeds after fewer blinks."""
+    """A far worse misfit without the worst receiver (a wrong phase ambiguity costs ~12) re-seeds
+    after fewer blinks."""
     divergence_fast_blinks: int = 5
     """Blinks in the median of the fast rule."""
     track_after_blinks: int = 3
@@ -132,6 +143,9 @@ class FilterParams:
     guide_max_step_m: float = 0.05
     """A linearisation that moves further from the predicted mean (and further than 4 sigma of
     the predicted cloud) is not trusted."""
+    guide_sigma_m: float = 0.25
+    """The guided proposal is used once the cloud's largest sigma is below this (a cloud on one
+    peak, its range spread up to tens of cm far from the array or at low rates)."""
     guide_outlier_sigma: float = 4.0
     """Receivers this many sigmas off the others are left out of the linearisation (NLOS)."""
     noise_gain: float = 0.005
@@ -159,8 +173,8 @@ class FilterParams:
                self.share_agile, self.start_rate_hz, self.stop_rate_hz, self.switch_rate_hz) < 0 \
                 or self.share_slow + self.share_walk + self.share_agile <= 0:
             raise ValueError("regime densities, shares and rates must be >= 0 (and some share > 0)")
-        if not (self.max_substep_s > 0 and self.v_max_m_s > 0):
-            raise ValueError("max_substep_s and v_max_m_s must be > 0")
+        if not (self.max_substep_s > 0 and self.v_max_m_s > 0 and self.wall_turn_zone_m >= 0):
+            raise ValueError("max_substep_s and v_max_m_s must be > 0, wall_turn_zone_m >= 0")
         if not (0 <= self.guide_share <= 1 and self.guide_inflation >= 1 and self.guide_max_step_m > 0
                 and self.guide_outlier_sigma > 0):
             raise ValueError("guide_share in [0, 1], guide_inflation >= 1, guide_max_step_m and "
@@ -169,8 +183,10 @@ class FilterParams:
                 and 0 < self.noise_scale_min <= 1 <= self.noise_scale_max):
             raise ValueError("noise_gain in (0, 1], noise_warmup >= 1, noise_clip > 0, "
                              "noise_scale_min <= 1 <= noise_scale_max")
-        if min(self.divergence_blinks, self.divergence_fast_blinks, self.track_after_blinks) < 1:
-            raise ValueError("divergence_blinks, divergence_fast_blinks and track_after_blinks must be >= 1")
+        if min(self.divergence_fast_blinks, self.track_after_blinks) < 1:
+            raise ValueError("divergence_fast_blinks and track_after_blinks must be >= 1")
+        if not (self.divergence_evidence > 0 and self.divergence_clip > self.divergence_cost > 0):
+            raise ValueError("divergence_evidence > 0 and divergence_clip > divergence_cost > 0")
         if self.min_receivers < 2:
             raise ValueError("min_receivers must be at least 2")
 
@@ -547,7 +563,7 @@ class TagFilter:
                 ma.tag_z, ma.ants, ma.kwave, ma.alpha, ma.beta, ma.gamma, ma.delta_m, self._rho,
                 self._ph, self._vt, self._vp, self._lp, sc.f, self._st)
             self._args_scratch = sc
-        n = pf._pf_step(*args, n, dt, self.state == "tracking")
+        n = pf._pf_step(*args, n, dt, pf._guide_ok(self._bk, self._fp))
         self._bk[pf.BK_N] = n
         return n
 
@@ -579,7 +595,8 @@ def _pack_fp(p: FilterParams, setup: Setup, ma: ModelArrays, n_limit: int) -> np
     fp[pf.FP_TRACK_SIGMA] = p.track_sigma_m
     fp[pf.FP_TRACK_AFTER] = p.track_after_blinks
     fp[pf.FP_DIV_COST] = p.divergence_cost
-    fp[pf.FP_DIV_BLINKS] = p.divergence_blinks
+    fp[pf.FP_DIV_EVIDENCE] = p.divergence_evidence
+    fp[pf.FP_DIV_CLIP] = p.divergence_clip
     fp[pf.FP_DIV_FAST_COST] = p.divergence_fast_cost
     fp[pf.FP_DIV_FAST_BLINKS] = p.divergence_fast_blinks
     fp[pf.FP_CONVERGE_MAX] = p.converge_max_blinks
@@ -592,8 +609,10 @@ def _pack_fp(p: FilterParams, setup: Setup, ma: ModelArrays, n_limit: int) -> np
     fp[pf.FP_GUIDE_INFLATION] = p.guide_inflation
     fp[pf.FP_GUIDE_MAX_STEP] = p.guide_max_step_m
     fp[pf.FP_GUIDE_OUTLIER] = p.guide_outlier_sigma
+    fp[pf.FP_GUIDE_SIGMA] = p.guide_sigma_m
     fp[pf.FP_TEMPER_GUIDED] = p.temper_ess_guided
     fp[pf.FP_COV_FLOOR] = p.cov_floor_m
+    fp[pf.FP_WALL_ZONE] = p.wall_turn_zone_m
     fp[pf.FP_KWAVE] = ma.kwave
     fp[pf.FP_TAG_Z] = ma.tag_z
     fp[pf.FP_Q:pf.FP_Q + pf.NREG] = (0.0, p.q_slow_m2_s3, p.q_walk_m2_s3, p.q_agile_m2_s3)

@@ -101,7 +101,7 @@ def test_predict_kernel_equals_numpy(h):
     f = TagFilter(SETUP, seed=0)
     fp = f._fp.copy()
     za = rng.normal(size=2 * n + 2)
-    um = rng.random(n)
+    um = rng.random(3 * n)
     a = _cloud(rng, n)
     b = [x.copy() for x in a]
     mats = np.zeros((4, pf.NREG, pf.NREG))
@@ -152,7 +152,7 @@ def test_guided_predict_and_linearisation_equal_numpy():
     cloud[1] = truth[1] + rng.normal(0, 0.03, n)
     logw = np.full(n, -math.log(n))
     za = rng.normal(size=2 * n + 2)
-    um = rng.random(n)
+    um = rng.random(3 * n)
     cum = reference.transitions(fp, 0.01)
     a = [x.copy() for x in cloud]
     b = [x.copy() for x in cloud]
@@ -175,7 +175,7 @@ def _evolve(fp, n, total_s, h, mo0, seed):
     mo = np.full(n, float(mo0))
     rs = seed_state(seed)
     z = np.empty(8 * n)
-    u = np.empty(2 * n + 2)
+    u = np.empty(3 * n + 2)
     mats = np.zeros((4, pf.NREG, pf.NREG))
     st = np.zeros(pf.ST_SIZE)
     steps = int(round(total_s / h))
@@ -495,8 +495,9 @@ def test_bad_measurement_is_rejected_and_the_filter_unchanged():
 
 def test_params_validation():
     for bad in ({"n_min": 1}, {"ess_threshold": 0.0}, {"stop_rate_hz": -1.0}, {"share_slow": 0, "share_walk": 0,
-                "share_agile": 0}, {"init_density_per_m2": -1.0}, {"divergence_blinks": 0}, {"kld_bin_m": math.nan},
-                {"guide_share": 1.5}, {"noise_scale_min": 1.2}, {"max_substep_s": 0.0}):
+                "share_agile": 0}, {"init_density_per_m2": -1.0}, {"divergence_fast_blinks": 0}, {"kld_bin_m": math.nan},
+                {"guide_share": 1.5}, {"noise_scale_min": 1.2}, {"max_substep_s": 0.0}, {"wall_turn_zone_m": -0.1},
+                {"divergence_clip": 1.0}, {"divergence_evidence": 0.0}):
         with pytest.raises(ValueError):
             FilterParams(**bad)
 
@@ -604,24 +605,60 @@ def test_fused_update_equals_the_general_path(seed):
     np.testing.assert_array_equal(fused._bk, general._bk)
 
 
-def test_divergence_windows_equal_running_medians():
+def test_divergence_evidence_is_a_cusum_and_the_fast_window_a_running_median():
     fp = TagFilter(SETUP, seed=0)._fp
-    ks, kf = int(fp[pf.FP_DIV_BLINKS]), int(fp[pf.FP_DIV_FAST_BLINKS])
+    kf = int(fp[pf.FP_DIV_FAST_BLINKS])
     bk = np.zeros(pf.bk_size(fp, 6))
+    bk[pf.BK_NOISE_N] = 100.0
     rng = np.random.default_rng(17)
     costs = []
-    for k in range(400):
-        if k % 97 == 96:  # a loose blink empties both windows
+    s = 0.0
+    fired = 0
+    for k in range(600):
+        if k % 97 == 96:  # a loose blink forgets both
             pf._clear_windows(bk)
-            costs = []
+            costs, s = [], 0.0
             continue
-        c = float(rng.choice([0.7, 3.0, 12.0], p=[0.5, 0.3, 0.2]))
+        c = float(rng.choice([0.7, 3.0, 12.0], p=[0.6, 0.3, 0.1]))
+        full = c + float(rng.choice([0.0, 0.5, 6.0], p=[0.5, 0.4, 0.1]))
         costs.append(c)
-        pf._push_windows(bk, fp, c)
-        slow = len(costs) >= ks and np.median(costs[-ks:]) > fp[pf.FP_DIV_COST]
+        pf._push_windows(bk, fp, c, full)
+        s = max(0.0, s + min(full, fp[pf.FP_DIV_CLIP]) - fp[pf.FP_DIV_COST])
+        assert bk[pf.BK_CUSUM] == pytest.approx(s)
         fast = len(costs) >= kf and np.median(costs[-kf:]) > fp[pf.FP_DIV_FAST_COST]
-        assert pf._diverged(bk, fp) == (slow or fast)
-        assert bk[pf.BK_N_SLOW] == sum(x > fp[pf.FP_DIV_COST] for x in costs[-ks:])
+        assert pf._diverged(bk, fp) == (s > fp[pf.FP_DIV_EVIDENCE] or fast)
+        fired += s > fp[pf.FP_DIV_EVIDENCE]
+    assert fired > 0
+
+
+def test_divergence_evidence_separates_a_point_beside_the_truth_from_the_truth():
+    # the misfit of the truth (chi-square per degree of freedom, ~6 % of blinks with an NLOS
+    # receiver at the clip) re-seeds at most once in 2 10^5 blinks; one receiver off on every
+    # other blink (a point beside the array that fits all but one) within a few dozen
+    fp = TagFilter(SETUP, seed=0)._fp
+    rng = np.random.default_rng(18)
+    bk = np.zeros(pf.bk_size(fp, 6))
+    bk[pf.BK_NOISE_N] = 100.0   # a settled noise estimate
+    truth = rng.chisquare(8, 200_000) / 10.0
+    truth[rng.random(len(truth)) < 0.06] = 20.0
+    fired = 0
+    for m in truth:
+        pf._push_windows(bk, fp, 0.5, m)
+        if pf._diverged(bk, fp):
+            fired += 1
+            pf._clear_windows(bk)
+    assert fired <= 1
+    # before the noise estimate settles the misfit says nothing (a mis-declared noise)
+    bk[pf.BK_NOISE_N] = 3.0
+    for _ in range(100):
+        pf._push_windows(bk, fp, 0.5, 4.0)
+    assert not pf._diverged(bk, fp)
+    bk[pf.BK_NOISE_N] = 100.0
+    blinks = 0
+    while not pf._diverged(bk, fp):
+        blinks += 1
+        pf._push_windows(bk, fp, 0.5, rng.chisquare(8) / 10.0 + (3.0 if blinks % 2 else 0.0))
+    assert blinks <= 40
 
 
 def test_any_array_type_is_fused_like_float64():

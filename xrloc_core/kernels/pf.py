@@ -36,15 +36,15 @@ acceleration of its own density q each)."""
  FP_KLD_Z, FP_N_MIN, FP_N_MAX, FP_ROUGH, FP_BETA_MIN, FP_SUBSTEP,
  # the blink-level decisions (FilterParams of the same names)
  FP_MIN_RX, FP_GAP_GROW, FP_GAP_RESEED, FP_LATE_TOL, FP_N_LIMIT, FP_TRACK_SIGMA, FP_TRACK_AFTER,
- FP_DIV_COST, FP_DIV_BLINKS, FP_DIV_FAST_COST, FP_DIV_FAST_BLINKS, FP_CONVERGE_MAX,
+ FP_DIV_COST, FP_DIV_EVIDENCE, FP_DIV_FAST_COST, FP_DIV_FAST_BLINKS, FP_CONVERGE_MAX,
  # the noise estimate
  FP_NOISE_GAIN, FP_NOISE_WARMUP, FP_NOISE_CLIP, FP_NOISE_LO, FP_NOISE_HI,
  # the guided proposal
  FP_GUIDE_SHARE, FP_GUIDE_INFLATION, FP_GUIDE_MAX_STEP, FP_GUIDE_OUTLIER, FP_TEMPER_GUIDED,
- FP_COV_FLOOR,
+ FP_COV_FLOOR, FP_WALL_ZONE, FP_DIV_CLIP, FP_GUIDE_SIGMA,
  # the model's scalars (ModelArrays.kwave, tag_z)
- FP_KWAVE, FP_TAG_Z) = range(40)
-FP_Q = 40
+ FP_KWAVE, FP_TAG_Z) = range(43)
+FP_Q = 43
 """NREG acceleration densities (m^2/s^3) per regime (regime 0: 0)."""
 FP_GEN = FP_Q + NREG
 """The regimes' generator matrix (NREG, NREG), rates in 1/s, rows summing to zero."""
@@ -54,8 +54,8 @@ FP_SIZE = FP_LP + LP_SIZE
 
 (ST_X, ST_Y, ST_VX, ST_VY, ST_CXX, ST_CXY, ST_CYY, ST_CVXX, ST_CVYY, ST_ESS, ST_LL_BEST, ST_BETA,
  ST_N, ST_RESAMPLED, ST_BINS, ST_COST, ST_SIGMA, ST_P_STATIC, ST_RHO_T, ST_RHO_P, ST_NU_T,
- ST_NU_P, ST_CXU, ST_CXV, ST_CYU, ST_CYV, ST_CUV, ST_PV, ST_TR_H) = range(29)
-ST_TR = 29
+ ST_NU_P, ST_CXU, ST_CXV, ST_CYU, ST_CYV, ST_CUV, ST_PV, ST_TR_H, ST_FULL, ST_GUIDED) = range(31)
+ST_TR = 31
 """The regimes' cumulative transition probabilities (NREG, NREG) over the step ST_TR_H (s),
 kept from one blink to the next (:func:`_transitions`)."""
 ST_SIZE = ST_TR + NREG * NREG
@@ -63,21 +63,23 @@ ST_SIZE = ST_TR + NREG * NREG
 flag, KLD bins, misfit, largest sigma, the weight of the standing regime, per channel the noise
 statistic rho (posterior mean of the pair sum over its degrees of freedom nu), the
 position-velocity covariances (u, v = vx, vy) and the mean of the particles' velocity variances
-(the velocity covariance is ST_CVXX .. ST_CUV of the means plus ST_PV on the diagonal)."""
+(the velocity covariance is ST_CVXX .. ST_CUV of the means plus ST_PV on the diagonal), and the
+best particle's misfit with every receiver (ST_COST leaves its worst out), and whether the
+positions came from the guided proposal (1.0) or the prior (0.0)."""
 
 # Bookkeeping of a filter between blinks, after the results st in one array ``bk`` (float64):
 # last blink time (NaN before the first), particle count, blinks since the (re-)seed, blinks with
-# a loose cloud, lost flag, last misfit, state (index into measurement.STATES), the two
-# divergence windows as rings of 0/1 flags with running sums, lengths and oldest positions, the
+# a loose cloud, lost flag, last misfit, state (index into measurement.STATES), the divergence
+# evidence (a CUSUM of the misfit) and the fast window as a ring of 0/1 flags with its running
+# sum, length and oldest position, the
 # noise estimate (variance scales of TDoA and PDoA, count of updates) with the likelihood
 # tunables it implies, and last the packed blink (4, R): rho, phase, vt, vp (see likelihood._pack).
-(BK_T_LAST, BK_N, BK_SINCE_SEED, BK_LOOSE, BK_LOST, BK_COST, BK_STATE, BK_N_SLOW, BK_N_FAST,
- BK_LEN_SLOW, BK_LEN_FAST, BK_HEAD_SLOW, BK_HEAD_FAST, BK_NOISE_T, BK_NOISE_P,
- BK_NOISE_N, BK_FLOOR2) = range(ST_SIZE, ST_SIZE + 17)
-BK_LP = ST_SIZE + 17
+(BK_T_LAST, BK_N, BK_SINCE_SEED, BK_LOOSE, BK_LOST, BK_COST, BK_STATE, BK_CUSUM, BK_N_FAST,
+ BK_LEN_FAST, BK_HEAD_FAST, BK_NOISE_T, BK_NOISE_P, BK_NOISE_N, BK_FLOOR2) = range(ST_SIZE, ST_SIZE + 15)
+BK_LP = ST_SIZE + 15
 """Likelihood tunables (LP_SIZE) at the estimated noise: what every step uses."""
 BK_RING = BK_LP + LP_SIZE
-"""Slow window's flags at BK_RING .. + divergence_blinks, the fast window's after them."""
+"""The fast window's flags at BK_RING .. + divergence_fast_blinks."""
 
 STATE_CONVERGING, STATE_TRACKING, STATE_LOST = 0, 1, 2
 """Indices of measurement.STATES."""
@@ -95,7 +97,7 @@ seed but fuse nothing (a long gap ended by an unusable blink); ignore (an unusab
 
 def bk_size(fp: np.ndarray, nr: int) -> int:
     """Length of the bookkeeping array for the tunables fp and nr receivers."""
-    return BK_RING + int(fp[FP_DIV_BLINKS]) + int(fp[FP_DIV_FAST_BLINKS]) + 4 * nr
+    return BK_RING + int(fp[FP_DIV_FAST_BLINKS]) + 4 * nr
 
 
 GUIDE_TABLE = 16
@@ -108,7 +110,7 @@ guided step's per-regime table."""
 
 def scratch_size(nr: int, cap: int) -> int:
     """Length of the scratch buffer of :func:`_pf_step` for cap particles (see :func:`_views`)."""
-    return (24 + 3 * nr) * cap + SCRATCH_FIXED + RESIDUALS_WS_SIZE
+    return (25 + 3 * nr) * cap + SCRATCH_FIXED + RESIDUALS_WS_SIZE
 
 
 def model_size(nr: int) -> int:
@@ -119,18 +121,18 @@ def model_size(nr: int) -> int:
 @njit(cache=True, nogil=True)
 def _scratch_cap(fs, nr):
     """The particle capacity of the scratch buffer fs, or -1 if it has no valid length."""
-    c = (fs.shape[0] - SCRATCH_FIXED - RESIDUALS_WS_SIZE) // (24 + 3 * nr)
-    return c if c >= 0 and fs.shape[0] == (24 + 3 * nr) * c + SCRATCH_FIXED + RESIDUALS_WS_SIZE else -1
+    c = (fs.shape[0] - SCRATCH_FIXED - RESIDUALS_WS_SIZE) // (25 + 3 * nr)
+    return c if c >= 0 and fs.shape[0] == (25 + 3 * nr) * c + SCRATCH_FIXED + RESIDUALS_WS_SIZE else -1
 
 
 @njit(cache=True, nogil=True)
 def _views(fs, nr):
     """The kernels' work arrays as views of one float64 scratch buffer for cap particles
-    (:func:`scratch_size`): ll (cap,), w (cap,), tmp (6, cap), z (8 cap,), u (2 cap + 2,),
+    (:func:`scratch_size`): ll (cap,), w (cap,), tmp (6, cap), z (8 cap,), u (3 cap + 2,),
     ws (RESIDUALS_WS_SIZE,), work (3, nr, cap), llt (cap,), mats (4, NREG, NREG), tab
     (GUIDE_TABLE, NREG), then int64 idx (cap,) and table (4 cap,)."""
     c = _scratch_cap(fs, nr)
-    o = 18 * c + 2
+    o = 19 * c + 2
     o1 = o + RESIDUALS_WS_SIZE + 3 * nr * c
     o2 = o1 + c + 4 * NREG * NREG
     o3 = o2 + GUIDE_TABLE * NREG
@@ -231,6 +233,22 @@ def _walls(k, x, y, u, v, fp):
     return min(max(x, x0), x1), min(max(y, y0), y1), u, v
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _turn(k, x, y, u, v, h, ux, uy, fp):
+    """Before a wall a tag turns: within FP_WALL_ZONE of a wall, moving towards it at speed s
+    from distance d, a particle turns with probability s h / d over the step (hazard s / d: the
+    turn point uniform over the distance left, so every tag turns before the wall, and
+    none needs the wall itself to turn it). Odd particles turn back (the normal velocity
+    reversed), even ones stop (it dropped). ux, uy uniforms. Branch-free."""
+    zone = fp[FP_WALL_ZONE]
+    dx = x - fp[FP_XMIN] if u < 0.0 else fp[FP_XMAX] - x
+    dy = y - fp[FP_YMIN] if v < 0.0 else fp[FP_YMAX] - y
+    f = 1.0 + float(k & 1)
+    tx = f if dx < zone and ux * dx < abs(u) * h else 0.0
+    ty = f if dy < zone and uy * dy < abs(v) * h else 0.0
+    return u * (1.0 - tx), v * (1.0 - ty)
+
+
 @njit(cache=True, nogil=True, fastmath=True)
 def _predict(px, py, vx, vy, mo, pv, n, h, za, um, fp, cum):
     """One step of h seconds of the jump-Markov motion model, continuous in time.
@@ -249,7 +267,10 @@ def _predict(px, py, vx, vy, mo, pv, n, h, za, um, fp, cum):
     stops drops its velocity; one that starts accelerates from rest. Velocity means are capped at
     v_max; walls: :func:`_walls`. pv gets each particle's P.
 
-    za (>= 2n,) standard normals, um (>= n,) uniforms.
+    Near a wall a moving particle may turn first (:func:`_turn`).
+
+    za (>= 2n,) standard normals, um (>= 3n,) uniforms: the regime's, then two per particle for
+    the turns.
     """
     vmax = fp[FP_V_MAX]
     h3 = h * h * h
@@ -268,8 +289,7 @@ def _predict(px, py, vx, vy, mo, pv, n, h, za, um, fp, cum):
         sd = s1 if nr_ == 1 else (s2 if nr_ == 2 else (s3 if nr_ == 3 else 0.0))
         pr = p1 if nr_ == 1 else (p2 if nr_ == 2 else (p3 if nr_ == 3 else 0.0))
         mv = 1.0 if nr_ > 0 and r > 0 else 0.0   # the velocity carries over only while moving
-        u0 = mv * vx[k]
-        v0 = mv * vy[k]
+        u0, v0 = _turn(k, px[k], py[k], mv * vx[k], mv * vy[k], h, um[n + 2 * k], um[n + 2 * k + 1], fp)
         dx = sd * za[2 * k]
         dy = sd * za[2 * k + 1]
         x = px[k] + u0 * h + dx                   # x' = x + v h + sqrt(Sxx) z
@@ -459,7 +479,7 @@ def _predict_guided(px, py, vx, vy, mo, pv, logw, n, h, za, um, fp, cum, lin, ta
     guided one gets log p~ - log L~(x) added to logw, one from the prior nothing; the caller
     weights the likelihood as for any step. The velocity follows the drawn position as in
     :func:`_predict`; everything per regime is a constant of the step, in tab (GUIDE_TABLE,
-    NREG). Same draws: za (>= 2n,) normals, um (>= n,) uniforms. (The regime draw and the cap,
+    NREG). Same draws: za (>= 2n,) normals, um (>= 3n,) uniforms. (The regime draw and the cap,
     walls and stores at the end repeat :func:`_predict`'s lines on purpose: moved into shared
     inline helpers they stop the loop from vectorising, a third of the update's time.)
     """
@@ -512,8 +532,7 @@ def _predict_guided(px, py, vx, vy, mo, pv, logw, n, h, za, um, fp, cum, lin, ta
         uk = um[k]
         nr_ = (1 if uk >= cum[r, 0] else 0) + (1 if uk >= cum[r, 1] else 0) + (1 if uk >= cum[r, 2] else 0)
         mv = 1.0 if nr_ > 0 and r > 0 else 0.0
-        u0 = mv * vx[k]
-        v0 = mv * vy[k]
+        u0, v0 = _turn(k, px[k], py[k], mv * vx[k], mv * vy[k], h, um[n + 2 * k], um[n + 2 * k + 1], fp)
         ex = px[k] + u0 * h                               # prior mean m of the new position
         ey = py[k] + v0 * h
         d1 = mx - ex
@@ -595,13 +614,13 @@ def _transitions(fp, h, mats, st):
 @njit(cache=True, nogil=True)
 def _predict_steps(px, py, vx, vy, mo, pv, n, dt, rs, z, u, fp, mats, st):
     """Predict by dt in sub-steps of at most FP_SUBSTEP seconds (speed cap and walls apply to
-    each). Draws per sub-step: 2n normals, then n uniforms."""
+    each). Draws per sub-step: 2n normals, then 3n uniforms."""
     ns = max(1, int(math.ceil(dt / fp[FP_SUBSTEP] - 1e-3)))  # a 10 Hz tag's 100.002 ms is one step
     h = dt / ns
     _transitions(fp, h, mats, st)
     for _ in range(ns):
         _fill_normal_into(rs, z, 2 * n)
-        _fill_uniform(rs, u, n)
+        _fill_uniform(rs, u, 3 * n)
         _predict(px, py, vx, vy, mo, pv, n, h, z, u, fp, mats[0])
 
 
@@ -932,6 +951,12 @@ def _misfit(x, y, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, v
     The divergence detector watches this for the best particle: one NLOS receiver (all its pairs
     at the cap) does not raise it, a wrong peak (every receiver somewhat off) does.
     """
+    return _misfits(x, y, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp)[0]
+
+
+@njit(cache=True, nogil=True)
+def _misfits(x, y, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp):
+    """(:func:`_misfit`, the same with every receiver) at (x, y)."""
     nr = ants.shape[0]
     return _misfit_ws(x, y, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
                       np.empty((3, nr, 1)), np.empty((4, max(nr, 1))), np.empty(RESIDUALS_WS_SIZE))
@@ -940,7 +965,7 @@ def _misfit(x, y, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, v
 @njit(cache=True, nogil=True)
 def _misfit_ws(x, y, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
                work, tmp, ws):
-    """:func:`_misfit` with caller-owned scratch: work (3, R, >= 1), tmp (>= 4, >= R), ws."""
+    """:func:`_misfits` with caller-owned scratch: work (3, R, >= 1), tmp (>= 4, >= R), ws."""
     px = tmp[0]
     py = tmp[1]
     px[0] = x
@@ -951,8 +976,9 @@ def _misfit_ws(x, y, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase
 
 @njit(cache=True, nogil=True)
 def _misfit_at(work, k, vt, vp, lp, tmp):
-    """The misfit of particle k from the residuals work (3, R, > k) of :func:`_residuals_ws`;
-    tmp (>= 4, >= R) scratch. A filter step takes them from its likelihood pass."""
+    """The misfits of particle k, without its worst receiver and with every receiver, from the
+    residuals work (3, R, > k) of :func:`_residuals_ws`; tmp (>= 4, >= R) scratch. A filter step
+    takes them from its likelihood pass."""
     nr = vt.shape[0]
     st_ = tmp[2]
     sp_ = tmp[3]
@@ -982,7 +1008,8 @@ def _misfit_at(work, k, vt, vp, lp, tmp):
                 sp_[j] += q
     dof = max(nt - 1.0, 0.0) + max(npp - 1.0, 0.0)
     full = 2.0 * ((tt / nt if nt >= 2.0 else 0.0) + (tp / npp if npp >= 2.0 else 0.0))
-    best = full / max(dof, 1.0)
+    full /= max(dof, 1.0)
+    best = full
     for i in range(nr):
         mt = nt - vt[i]
         mp = npp - vp[i]
@@ -991,7 +1018,7 @@ def _misfit_at(work, k, vt, vp, lp, tmp):
             continue  # too few receivers left to judge the fit
         c = 2.0 * (((tt - st_[i]) / mt if mt >= 2.0 else 0.0) + ((tp - sp_[i]) / mp if mp >= 2.0 else 0.0))
         best = min(best, c / d)
-    return best
+    return best, full
 
 
 @njit(cache=True, nogil=True)
@@ -1005,7 +1032,7 @@ def _pf_step(px, py, vx, vy, mo, logw, pv, rs, fp,
     of the arguments in one tuple. With guide (a converged cloud) and dt within one sub-step, the
     positions are drawn from the guided proposal (:func:`_predict_guided`) when the blink's
     likelihood linearises (:func:`_linearise`). Returns the new particle count. rs (4,) uint64 generator state;
-    draws, in this order: per predict sub-step 2n normals and n uniforms (only when dt > 0),
+    draws, in this order: per predict sub-step 2n normals and 3n uniforms (only when dt > 0),
     2 uniforms (resampler) and 8 n_new uniforms (roughening), only when resampling. lp: the
     likelihood tunables at the estimated noise. fs: scratch buffer (:func:`scratch_size`) for at
     least n_max particles.
@@ -1034,10 +1061,11 @@ def _pf_step(px, py, vx, vy, mo, logw, pv, rs, fp,
         if guided:
             _transitions(fp, dt, mats, st)
             _fill_normal_into(rs, z, 2 * n)
-            _fill_uniform(rs, u, n)
+            _fill_uniform(rs, u, 3 * n)
             _predict_guided(px, py, vx, vy, mo, pv, logw, n, dt, z, u, fp, mats[0], lin, tab)
         else:
             _predict_steps(px, py, vx, vy, mo, pv, n, dt, rs, z, u, fp, mats, st)
+    st[ST_GUIDED] = 1.0 if guided else 0.0
     _loglik_split_ws(px, py, n, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
                      work, ll, llt, ws)
     # a guided step put the particles where the likelihood is: a low ESS there means the
@@ -1061,7 +1089,7 @@ def _pf_step(px, py, vx, vy, mo, logw, pv, rs, fp,
             kb = k
     # from the residuals of the likelihood pass (their bias series differs from an exact
     # evaluation by < 1e-6 rad); tmp is free until the resampler
-    st[ST_COST] = _misfit_at(work, kb, vt, vp, lp, tmp)
+    st[ST_COST], st[ST_FULL] = _misfit_at(work, kb, vt, vp, lp, tmp)
     if st[ST_ESS] < fp[FP_ESS_FRAC] * n:
         _fill_uniform(rs, u, 2)
         n = _resample(px, py, vx, vy, mo, logw, pv, n, w, u[0], u[1], fp, idx, tmp, table, st)
@@ -1072,12 +1100,10 @@ def _pf_step(px, py, vx, vy, mo, logw, pv, rs, fp,
 
 @njit(cache=True, nogil=True)
 def _clear_windows(bk):
-    """Empty both divergence windows."""
-    bk[BK_N_SLOW] = 0.0
+    """Forget the divergence evidence and empty the fast window."""
+    bk[BK_CUSUM] = 0.0
     bk[BK_N_FAST] = 0.0
-    bk[BK_LEN_SLOW] = 0.0
     bk[BK_LEN_FAST] = 0.0
-    bk[BK_HEAD_SLOW] = 0.0
     bk[BK_HEAD_FAST] = 0.0
 
 
@@ -1097,25 +1123,33 @@ def _push_ring(bk, base, size, i_n, i_len, i_head, flag):
 
 
 @njit(cache=True, nogil=True)
-def _push_windows(bk, fp, cost):
-    """Record a tight blink's misfit: one flag per window, set when cost exceeds its threshold.
+def _push_windows(bk, fp, cost, full):
+    """Record a tight blink's misfits.
 
-    The median of a window exceeds its threshold exactly when more than half its flags are set."""
-    ks = int(fp[FP_DIV_BLINKS])
+    The evidence of a diverged cloud is a CUSUM of the misfit with every receiver (full):
+    S = max(0, S + min(full, clip) - allowance), once the noise estimate has settled (16
+    converged blinks). On the truth the misfit is ~0.8 and S stays
+    near zero; a cloud that fits every receiver but one (a point beside the array where one
+    receiver is always off) or lags a manoeuvre adds ~1-2 per blink. The clip keeps a single
+    NLOS receiver (a different one each time, ~6 % of blinks) from adding more than a little.
+    The fast window flags the misfit without the worst receiver above its threshold (a wrong
+    phase ambiguity); its median exceeds the threshold exactly when more than half its flags
+    are set."""
     kf = int(fp[FP_DIV_FAST_BLINKS])
-    _push_ring(bk, BK_RING, ks, BK_N_SLOW, BK_LEN_SLOW, BK_HEAD_SLOW,
-               1.0 if cost > fp[FP_DIV_COST] else 0.0)
-    _push_ring(bk, BK_RING + ks, kf, BK_N_FAST, BK_LEN_FAST, BK_HEAD_FAST,
+    if bk[BK_NOISE_N] >= 2.0 * fp[FP_NOISE_WARMUP]:
+        # in units of the noise estimate: only once it has settled (a 2x mis-declared noise
+        # reads as a misfit of 4 until then)
+        bk[BK_CUSUM] = max(0.0, bk[BK_CUSUM] + min(full, fp[FP_DIV_CLIP]) - fp[FP_DIV_COST])
+    _push_ring(bk, BK_RING, kf, BK_N_FAST, BK_LEN_FAST, BK_HEAD_FAST,
                1.0 if cost > fp[FP_DIV_FAST_COST] else 0.0)
 
 
 @njit(cache=True, nogil=True)
 def _diverged(bk, fp):
-    """A full window whose median misfit is above its threshold."""
-    ks = fp[FP_DIV_BLINKS]
+    """Enough evidence of a diverged cloud, or a full fast window whose median misfit is above
+    its threshold."""
     kf = fp[FP_DIV_FAST_BLINKS]
-    return ((bk[BK_LEN_SLOW] == ks and 2.0 * bk[BK_N_SLOW] > ks)
-            or (bk[BK_LEN_FAST] == kf and 2.0 * bk[BK_N_FAST] > kf))
+    return bk[BK_CUSUM] > fp[FP_DIV_EVIDENCE] or (bk[BK_LEN_FAST] == kf and 2.0 * bk[BK_N_FAST] > kf)
 
 
 @njit(cache=True, nogil=True)
@@ -1207,6 +1241,15 @@ def _noise_update(bk, fp, st):
 
 
 @njit(cache=True, nogil=True)
+def _guide_ok(bk, fp):
+    """Whether the next step may use the guided proposal: the cloud has converged to one peak
+    (largest sigma below FP_GUIDE_SIGMA, a few blinks after a seed). Wider than the 'tracking'
+    threshold: far from the array, and at low rates, the range spread of a converged cloud is
+    several cm, and a prior proposal there wastes most particles."""
+    return bk[ST_SIGMA] < fp[FP_GUIDE_SIGMA] and bk[BK_SINCE_SEED] >= fp[FP_TRACK_AFTER]
+
+
+@njit(cache=True, nogil=True)
 def _blink_state(bk, fp):
     """The state after a fused blink from the cloud's largest sigma (st) and the counters."""
     st = bk[:ST_SIZE]
@@ -1245,7 +1288,7 @@ def _blink_end(bk, fp, n):
     cost = st[ST_COST]
     bk[BK_COST] = cost
     if st[ST_SIGMA] < fp[FP_TRACK_SIGMA]:
-        _push_windows(bk, fp, cost)
+        _push_windows(bk, fp, cost, st[ST_FULL])
         bk[BK_LOOSE] = 0.0
     else:
         _clear_windows(bk)
@@ -1323,5 +1366,5 @@ def _pf_update(toa, phase, t, state, rs, pk, bk, fs):
     bk[BK_T_LAST] = t_last
     n = _pf_step(state[0], state[1], state[2], state[3], state[4], state[5], state[6], rs, fp, fp[FP_TAG_Z],
                  ants, fp[FP_KWAVE], bias[0], bias[1], bias[2], bias[3], rho, ph, vt, vp,
-                 bk[BK_LP:BK_LP + LP_SIZE], fs, bk[:ST_SIZE], n, dt, bk[BK_STATE] == STATE_TRACKING)
+                 bk[BK_LP:BK_LP + LP_SIZE], fs, bk[:ST_SIZE], n, dt, _guide_ok(bk, fp))
     return _blink_end(bk, fp, n)

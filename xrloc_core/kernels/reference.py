@@ -95,7 +95,7 @@ def transitions(fp: np.ndarray, h: float) -> np.ndarray:
 
 def _regimes(mo: np.ndarray, um: np.ndarray, cum: np.ndarray) -> np.ndarray:
     rows = cum[mo.astype(np.int64)]
-    return (um[:, None] >= rows[:, :pf.NREG - 1]).sum(axis=1)
+    return (um[:len(mo), None] >= rows[:, :pf.NREG - 1]).sum(axis=1)
 
 
 def _walls(x, y, u, v, fp):
@@ -108,6 +108,20 @@ def _walls(x, y, u, v, fp):
                  np.where(y > y1, np.minimum(v, 0) - rf * np.maximum(v, 0), v))
     y = np.where(y < y0, y0 + rf * (y0 - y), np.where(y > y1, y1 - rf * (y - y1), y))
     return np.clip(x, x0, x1), np.clip(y, y0, y1), u, v
+
+
+def _turn(px, py, u, v, h, ut, fp):
+    """Turns before a wall (:func:`.pf._turn`): probability speed h / distance within the zone;
+    odd particles turn back, even ones stop. ut (2n,) uniforms, two per particle."""
+    zone = fp[pf.FP_WALL_ZONE]
+    f = 1.0 + (np.arange(len(px)) & 1)
+    out = []
+    for pos, vel, lo, hi, uu in ((px, u, fp[pf.FP_XMIN], fp[pf.FP_XMAX], ut[0::2]),
+                                 (py, v, fp[pf.FP_YMIN], fp[pf.FP_YMAX], ut[1::2])):
+        d = np.where(vel < 0, pos - lo, hi - pos)
+        turn = (d < zone) & (uu * d < np.abs(vel) * h)
+        out.append(np.where(turn, vel * (1.0 - f), vel))
+    return out
 
 
 def _motion(nr_: np.ndarray, fp: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -131,8 +145,8 @@ def predict(px, py, vx, vy, mo, pv, h, za, um, fp, cum) -> None:
     nr_ = _regimes(mo, um, cum)
     moving = (nr_ > 0) & (r > 0)
     sxx, sxv, p = _motion(nr_, fp, h)
-    u0 = np.where(moving, vx, 0.0)
-    v0 = np.where(moving, vy, 0.0)
+    n = len(px)
+    u0, v0 = _turn(px, py, np.where(moving, vx, 0.0), np.where(moving, vy, 0.0), h, um[n:3 * n], fp)
     dx = np.sqrt(sxx) * za[0::2][:len(px)]
     dy = np.sqrt(sxx) * za[1::2][:len(px)]
     gain = np.divide(sxv, sxx, out=np.zeros_like(sxx), where=sxx > 0)
@@ -204,8 +218,7 @@ def predict_guided(px, py, vx, vy, mo, pv, logw, h, za, um, fp, cum, lin) -> Non
     sxx, sxv, p = _motion(nr_, fp, h)
     jm = np.array([[lin[2], lin[3]], [lin[3], lin[4]]]) / fp[pf.FP_GUIDE_INFLATION]
     mu = lin[:2]
-    u0 = np.where(moving, vx, 0.0)
-    v0 = np.where(moving, vy, 0.0)
+    u0, v0 = _turn(px, py, np.where(moving, vx, 0.0), np.where(moving, vy, 0.0), h, um[n:3 * n], fp)
     m = np.column_stack([px + u0 * h, py + v0 * h])
     share = math.floor(16.0 * fp[pf.FP_GUIDE_SHARE] + 0.5)
     guided = ((np.arange(n) & 15) + 0.5) < share
@@ -263,9 +276,9 @@ def step(px: np.ndarray, py: np.ndarray, vx: np.ndarray, vy: np.ndarray, mo: np.
             guided = True
             cum = transitions(fp, dt)
             za = np.empty(2 * n + 2)
-            um = np.empty(n)
+            um = np.empty(3 * n)
             _fill_normal_into(rs, za, 2 * n)
-            _fill_uniform(rs, um, n)
+            _fill_uniform(rs, um, 3 * n)
             lw = logw[:n].copy()
             predict_guided(*P[:5], P[5], lw, dt, za, um, fp, cum, lin)
             logw[:n] = lw
@@ -275,10 +288,11 @@ def step(px: np.ndarray, py: np.ndarray, vx: np.ndarray, vy: np.ndarray, mo: np.
             cum = transitions(fp, h)
             for _ in range(ns):
                 za = np.empty(2 * n + 2)
-                um = np.empty(n)
+                um = np.empty(3 * n)
                 _fill_normal_into(rs, za, 2 * n)
-                _fill_uniform(rs, um, n)
+                _fill_uniform(rs, um, 3 * n)
                 predict(*P, h, za, um, fp, cum)
+    st[pf.ST_GUIDED] = 1.0 if guided else 0.0
     x, y, u, v, m, pvv = P
     ll, llt = loglik_split(x, y, tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp)
     b = _temper(logw[:n], ll, fp, guided)
@@ -308,8 +322,8 @@ def step(px: np.ndarray, py: np.ndarray, vx: np.ndarray, vy: np.ndarray, mo: np.
     st[pf.ST_RHO_P] = -2.0 * (w @ (ll - llt)) / st[pf.ST_NU_P] if npp >= 2 else 0.0
     st[pf.ST_SIGMA] = math.sqrt(max(np.linalg.eigvalsh(cov[:2, :2])[1], 0.0))
     kb = int(np.argmax(ll))
-    st[pf.ST_COST] = pf._misfit(x[kb], y[kb], tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho,
-                                phase, vt, vp, lp)
+    st[pf.ST_COST], st[pf.ST_FULL] = pf._misfits(x[kb], y[kb], tag_z, ants, kwave, alpha, beta, gamma, delta_m,
+                                                 rho, phase, vt, vp, lp)
     if st[pf.ST_ESS] >= fp[pf.FP_ESS_FRAC] * n:
         return n
     ur = np.empty(2)
