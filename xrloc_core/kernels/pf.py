@@ -54,8 +54,9 @@ FP_SIZE = FP_LP + LP_SIZE
 
 (ST_X, ST_Y, ST_VX, ST_VY, ST_CXX, ST_CXY, ST_CYY, ST_CVXX, ST_CVYY, ST_ESS, ST_LL_BEST, ST_BETA,
  ST_N, ST_RESAMPLED, ST_BINS, ST_COST, ST_SIGMA, ST_P_STATIC, ST_RHO_T, ST_RHO_P, ST_NU_T,
- ST_NU_P, ST_CXU, ST_CXV, ST_CYU, ST_CYV, ST_CUV, ST_PV, ST_TR_H, ST_FULL, ST_GUIDED) = range(31)
-ST_TR = 31
+ ST_NU_P, ST_CXU, ST_CXV, ST_CYU, ST_CYV, ST_CUV, ST_PV, ST_TR_H, ST_FULL, ST_GUIDED,
+ ST_SX, ST_SY, ST_SXX, ST_SXY, ST_SYY) = range(36)
+ST_TR = 36
 """The regimes' cumulative transition probabilities (NREG, NREG) over the step ST_TR_H (s),
 kept from one blink to the next (:func:`_transitions`)."""
 ST_SIZE = ST_TR + NREG * NREG
@@ -65,7 +66,8 @@ statistic rho (posterior mean of the pair sum over its degrees of freedom nu), t
 position-velocity covariances (u, v = vx, vy) and the mean of the particles' velocity variances
 (the velocity covariance is ST_CVXX .. ST_CUV of the means plus ST_PV on the diagonal), and the
 best particle's misfit with every receiver (ST_COST leaves its worst out), and whether the
-positions came from the guided proposal (1.0) or the prior (0.0)."""
+positions came from the guided proposal (1.0) or the prior (0.0), and the mean and covariance of
+the standing particles' positions (ST_SX .. ST_SYY; the cloud's when none stands)."""
 
 # Bookkeeping of a filter between blinks, after the results st in one array ``bk`` (float64):
 # last blink time (NaN before the first), particle count, blinks since the (re-)seed, blinks with
@@ -234,19 +236,32 @@ def _walls(k, x, y, u, v, fp):
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _turn_axis(rf, x, u, h, ut, lo, hi, zone):
+    """One axis of :func:`_turn`: (mean velocity over the step, velocity after it)."""
+    d = max(x - lo if u < 0.0 else hi - x, 0.0)   # roughening may have left a particle outside
+    s = abs(u)
+    # the turn point: ut d along the remaining distance d (uniform), reached after tau = ut d / s;
+    # within this step when tau < h (never for s = 0)
+    turn = d < zone and ut * d < s * h
+    tau = ut * d / max(s, 1e-300) if turn else h
+    # turned back at tau: u tau - u (h - tau) over the step; stopped at tau: u tau
+    mean = u * ((tau - rf * (h - tau)) / h)
+    return mean, (-rf * u if turn else u)
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _turn(k, x, y, u, v, h, ux, uy, fp):
     """Before a wall a tag turns: within FP_WALL_ZONE of a wall, moving towards it at speed s
-    from distance d, a particle turns with probability s h / d over the step (hazard s / d: the
-    turn point uniform over the distance left, so every tag turns before the wall, and
-    none needs the wall itself to turn it). Odd particles turn back (the normal velocity
-    reversed), even ones stop (it dropped). ux, uy uniforms. Branch-free."""
+    from distance d, it turns at a point uniform over the distance left (hazard s / d: every tag
+    turns before the wall, and none needs the wall itself to turn it), within this step with
+    probability s h / d. Odd particles turn back (the normal velocity reversed), even ones stop
+    (it dropped) at the turn point. Returns the mean velocity over the step (the displacement
+    over h) and the velocity after it, per axis; ux, uy uniforms."""
+    rf = float(k & 1)
     zone = fp[FP_WALL_ZONE]
-    dx = x - fp[FP_XMIN] if u < 0.0 else fp[FP_XMAX] - x
-    dy = y - fp[FP_YMIN] if v < 0.0 else fp[FP_YMAX] - y
-    f = 1.0 + float(k & 1)
-    tx = f if dx < zone and ux * dx < abs(u) * h else 0.0
-    ty = f if dy < zone and uy * dy < abs(v) * h else 0.0
-    return u * (1.0 - tx), v * (1.0 - ty)
+    mu, u1 = _turn_axis(rf, x, u, h, ux, fp[FP_XMIN], fp[FP_XMAX], zone)
+    mv, v1 = _turn_axis(rf, y, v, h, uy, fp[FP_YMIN], fp[FP_YMAX], zone)
+    return mu, mv, u1, v1
 
 
 @njit(cache=True, nogil=True, fastmath=True)
@@ -289,11 +304,12 @@ def _predict(px, py, vx, vy, mo, pv, n, h, za, um, fp, cum):
         sd = s1 if nr_ == 1 else (s2 if nr_ == 2 else (s3 if nr_ == 3 else 0.0))
         pr = p1 if nr_ == 1 else (p2 if nr_ == 2 else (p3 if nr_ == 3 else 0.0))
         mv = 1.0 if nr_ > 0 and r > 0 else 0.0   # the velocity carries over only while moving
-        u0, v0 = _turn(k, px[k], py[k], mv * vx[k], mv * vy[k], h, um[n + 2 * k], um[n + 2 * k + 1], fp)
+        # a turn before a wall: mean velocity over the step (m0, n0), velocity after it (u0, v0)
+        m0, n0, u0, v0 = _turn(k, px[k], py[k], mv * vx[k], mv * vy[k], h, um[n + 2 * k], um[n + 2 * k + 1], fp)
         dx = sd * za[2 * k]
         dy = sd * za[2 * k + 1]
-        x = px[k] + u0 * h + dx                   # x' = x + v h + sqrt(Sxx) z
-        y = py[k] + v0 * h + dy
+        x = px[k] + m0 * h + dx                   # x' = x + v h + sqrt(Sxx) z
+        y = py[k] + n0 * h + dy
         u = u0 + gain * dx                        # v' = v + Sxv / Sxx (x' - x - v h)
         v = v0 + gain * dy
         sp = math.sqrt(u * u + v * v)
@@ -532,9 +548,9 @@ def _predict_guided(px, py, vx, vy, mo, pv, logw, n, h, za, um, fp, cum, lin, ta
         uk = um[k]
         nr_ = (1 if uk >= cum[r, 0] else 0) + (1 if uk >= cum[r, 1] else 0) + (1 if uk >= cum[r, 2] else 0)
         mv = 1.0 if nr_ > 0 and r > 0 else 0.0
-        u0, v0 = _turn(k, px[k], py[k], mv * vx[k], mv * vy[k], h, um[n + 2 * k], um[n + 2 * k + 1], fp)
-        ex = px[k] + u0 * h                               # prior mean m of the new position
-        ey = py[k] + v0 * h
+        m0, n0, u0, v0 = _turn(k, px[k], py[k], mv * vx[k], mv * vy[k], h, um[n + 2 * k], um[n + 2 * k + 1], fp)
+        ex = px[k] + m0 * h                               # prior mean m of the new position
+        ey = py[k] + n0 * h
         d1 = mx - ex
         d2 = my - ey
         z1 = za[2 * k]
@@ -629,7 +645,10 @@ LOG_FLOOR = -1e300
 
 TEMPER_SAMPLE = 1024
 """The tempering search estimates the ESS share from at most ~1024 particles (a regular stride):
-plenty for a fraction, and the first blink's 4500 particles cost a quarter of the exponentials."""
+plenty for a fraction, and the first blink's 4500 particles cost a quarter of the exponentials.
+The exponent found is then checked on every particle: a stride can miss the one particle that
+carries all the weight (a wide cloud along a ridge of the likelihood with one point that an
+NLOS receiver happens to fit), and the search goes on with all of them when it did."""
 
 
 @njit(cache=True, nogil=True, fastmath=True)
@@ -666,6 +685,15 @@ def _temper(logw, ll, n, fp, w, guided):
             lo = mid
         else:
             hi = mid
+    if stride > 1 and _ess(logw, ll, n, math.exp(lo), w, 1) < target:
+        hi = lo
+        lo = math.log(fp[FP_BETA_MIN])
+        for _ in range(TEMPER_STEPS):
+            mid = 0.5 * (lo + hi)
+            if _ess(logw, ll, n, math.exp(mid), w, 1) >= target:
+                lo = mid
+            else:
+                hi = mid
     return math.exp(lo)
 
 
@@ -703,6 +731,11 @@ def _normalise_and_moments(px, py, vx, vy, mo, pv, logw, ll, llt, n, beta, w, st
     v0 = vy[0]
     s2 = 0.0
     still = 0.0
+    ssx = 0.0
+    ssy = 0.0
+    sxx_ = 0.0
+    sxy_ = 0.0
+    syy_ = 0.0
     mpv = 0.0
     e_all = 0.0
     e_t = 0.0
@@ -725,7 +758,8 @@ def _normalise_and_moments(px, py, vx, vy, mo, pv, logw, ll, llt, n, beta, w, st
         wk = w[k] * inv
         w[k] = wk
         s2 += wk * wk
-        still += wk * (1.0 if mo[k] == 0.0 else 0.0)
+        ws = wk * (1.0 if mo[k] == 0.0 else 0.0)
+        still += ws
         mpv += wk * pv[k]
         e_all -= wk * ll[k]
         e_t -= wk * llt[k]
@@ -740,6 +774,11 @@ def _normalise_and_moments(px, py, vx, vy, mo, pv, logw, ll, llt, n, beta, w, st
         cxx += wk * dx * dx
         cxy += wk * dx * dy
         cyy += wk * dy * dy
+        ssx += ws * dx
+        ssy += ws * dy
+        sxx_ += ws * dx * dx
+        sxy_ += ws * dx * dy
+        syy_ += ws * dy * dy
         cvx += wk * du * du
         cvy += wk * dv * dv
         cxu += wk * dx * du
@@ -779,6 +818,23 @@ def _normalise_and_moments(px, py, vx, vy, mo, pv, logw, ll, llt, n, beta, w, st
     st[ST_LL_BEST] = best
     st[ST_BETA] = beta
     st[ST_P_STATIC] = still
+    if still > 1e-12:
+        # the standing particles' own moments (their roughening keeps them apart from the
+        # moving ones, whose spread would otherwise stop a still tag's cloud from shrinking)
+        inv_s = 1.0 / still
+        ax = ssx * inv_s
+        ay = ssy * inv_s
+        st[ST_SX] = x0 + ax
+        st[ST_SY] = y0 + ay
+        st[ST_SXX] = sxx_ * inv_s - ax * ax
+        st[ST_SXY] = sxy_ * inv_s - ax * ay
+        st[ST_SYY] = syy_ * inv_s - ay * ay
+    else:
+        st[ST_SX] = mx
+        st[ST_SY] = my
+        st[ST_SXX] = cxx
+        st[ST_SXY] = cxy
+        st[ST_SYY] = cyy
     st[ST_PV] = mpv
     st[ST_RHO_T] = e_t
     st[ST_RHO_P] = e_all - e_t
@@ -906,7 +962,9 @@ def _roughen(px, py, vx, vy, mo, n, zr, st, fp, lo):
     does not inflate it. Position and velocity are jittered together: far to the side of the
     array only bearings are measured well, and range and speed are known only jointly (a cloud
     spread along range must keep speeds that match), so independent jitter would collapse it.
-    Standing particles get the position part only and keep a zero velocity.
+    Standing particles are a component of their own: they keep a zero velocity and are jittered
+    and shrunk with their own position moments (ST_SX .. ST_SYY), so that the moving particles'
+    spread does not stop a still tag's cloud from shrinking as its blinks average down.
 
     zr (>= 8n,) uniforms: each jitter is sqrt(6) (u1 + u2 - 1), a triangular kernel of unit
     variance (compact like the optimal Epanechnikov kernel, and a third of the cost of normals);
@@ -931,15 +989,27 @@ def _roughen(px, py, vx, vy, mo, n, zr, st, fp, lo):
     l31 = h * lo[3, 1]
     l32 = h * lo[3, 2]
     l33 = h * lo[3, 3]
+    # the standing component: its own 2 x 2 position factor (at least the floor)
+    fl2 = fp[FP_COV_FLOOR] ** 2
+    s11 = max(st[ST_SXX], fl2)
+    s22 = max(st[ST_SYY], fl2)
+    q00 = math.sqrt(s11 + 1e-12)
+    q10 = st[ST_SXY] / q00
+    q11 = math.sqrt(max(s22 - q10 * q10, 0.0) + 1e-12)
+    q00 *= h
+    q10 *= h
+    q11 *= h
+    sx = (1.0 - a) * st[ST_SX]
+    sy = (1.0 - a) * st[ST_SY]
     r6 = math.sqrt(6.0)
     for k in range(n):
         z1 = r6 * (zr[8 * k] + zr[8 * k + 1] - 1.0)
         z2 = r6 * (zr[8 * k + 2] + zr[8 * k + 3] - 1.0)
         z3 = r6 * (zr[8 * k + 4] + zr[8 * k + 5] - 1.0)
         z4 = r6 * (zr[8 * k + 6] + zr[8 * k + 7] - 1.0)
-        px[k] = a * px[k] + mx + l00 * z1
-        py[k] = a * py[k] + my + l10 * z1 + l11 * z2
         m = 1.0 if mo[k] > 0.0 else 0.0
+        px[k] = a * px[k] + m * (mx + l00 * z1) + (1.0 - m) * (sx + q00 * z1)
+        py[k] = a * py[k] + m * (my + l10 * z1 + l11 * z2) + (1.0 - m) * (sy + q10 * z1 + q11 * z2)
         vx[k] = m * (a * vx[k] + mu + l20 * z1 + l21 * z2 + l22 * z3)
         vy[k] = m * (a * vy[k] + mv + l30 * z1 + l31 * z2 + l32 * z3 + l33 * z4)
 

@@ -78,6 +78,14 @@ def _temper(logw: np.ndarray, ll: np.ndarray, fp: np.ndarray, guided: bool) -> f
             lo = mid
         else:
             hi = mid
+    if stride > 1 and _ess(logw, ll, math.exp(lo)) < target:   # checked on every particle
+        lo, hi = math.log(fp[pf.FP_BETA_MIN]), lo
+        for _ in range(pf.TEMPER_STEPS):
+            mid = 0.5 * (lo + hi)
+            if _ess(logw, ll, math.exp(mid)) >= target:
+                lo = mid
+            else:
+                hi = mid
     return math.exp(lo)
 
 
@@ -111,17 +119,21 @@ def _walls(x, y, u, v, fp):
 
 
 def _turn(px, py, u, v, h, ut, fp):
-    """Turns before a wall (:func:`.pf._turn`): probability speed h / distance within the zone;
-    odd particles turn back, even ones stop. ut (2n,) uniforms, two per particle."""
+    """Turns before a wall (:func:`.pf._turn`): the turn point uniform over the distance left
+    within the zone, reached after tau = ut d / s; odd particles turn back, even ones stop there.
+    ut (2n,) uniforms, two per particle. Returns (mean velocity over h, velocity after) per axis."""
     zone = fp[pf.FP_WALL_ZONE]
-    f = 1.0 + (np.arange(len(px)) & 1)
+    rf = (np.arange(len(px)) & 1).astype(float)
     out = []
     for pos, vel, lo, hi, uu in ((px, u, fp[pf.FP_XMIN], fp[pf.FP_XMAX], ut[0::2]),
                                  (py, v, fp[pf.FP_YMIN], fp[pf.FP_YMAX], ut[1::2])):
-        d = np.where(vel < 0, pos - lo, hi - pos)
-        turn = (d < zone) & (uu * d < np.abs(vel) * h)
-        out.append(np.where(turn, vel * (1.0 - f), vel))
-    return out
+        d = np.maximum(np.where(vel < 0, pos - lo, hi - pos), 0.0)
+        s = np.abs(vel)
+        turn = (d < zone) & (uu * d < s * h)
+        tau = np.where(turn, uu * d / np.where(turn, s, 1.0), h)
+        out.append((vel * (tau - rf * (h - tau)) / h, np.where(turn, -rf * vel, vel)))
+    (mu, u1), (mv, v1) = out
+    return mu, mv, u1, v1
 
 
 def _motion(nr_: np.ndarray, fp: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -146,12 +158,12 @@ def predict(px, py, vx, vy, mo, pv, h, za, um, fp, cum) -> None:
     moving = (nr_ > 0) & (r > 0)
     sxx, sxv, p = _motion(nr_, fp, h)
     n = len(px)
-    u0, v0 = _turn(px, py, np.where(moving, vx, 0.0), np.where(moving, vy, 0.0), h, um[n:3 * n], fp)
+    m0, n0, u0, v0 = _turn(px, py, np.where(moving, vx, 0.0), np.where(moving, vy, 0.0), h, um[n:3 * n], fp)
     dx = np.sqrt(sxx) * za[0::2][:len(px)]
     dy = np.sqrt(sxx) * za[1::2][:len(px)]
     gain = np.divide(sxv, sxx, out=np.zeros_like(sxx), where=sxx > 0)
     u, v = _cap(u0 + gain * dx, v0 + gain * dy, fp)
-    x, y, u, v = _walls(px + u0 * h + dx, py + v0 * h + dy, u, v, fp)
+    x, y, u, v = _walls(px + m0 * h + dx, py + n0 * h + dy, u, v, fp)
     px[:], py[:], vx[:], vy[:], pv[:], mo[:] = x, y, u, v, p, nr_
 
 
@@ -218,8 +230,8 @@ def predict_guided(px, py, vx, vy, mo, pv, logw, h, za, um, fp, cum, lin) -> Non
     sxx, sxv, p = _motion(nr_, fp, h)
     jm = np.array([[lin[2], lin[3]], [lin[3], lin[4]]]) / fp[pf.FP_GUIDE_INFLATION]
     mu = lin[:2]
-    u0, v0 = _turn(px, py, np.where(moving, vx, 0.0), np.where(moving, vy, 0.0), h, um[n:3 * n], fp)
-    m = np.column_stack([px + u0 * h, py + v0 * h])
+    m0, n0, u0, v0 = _turn(px, py, np.where(moving, vx, 0.0), np.where(moving, vy, 0.0), h, um[n:3 * n], fp)
+    m = np.column_stack([px + m0 * h, py + n0 * h])
     share = math.floor(16.0 * fp[pf.FP_GUIDE_SHARE] + 0.5)
     guided = ((np.arange(n) & 15) + 0.5) < share
     z = np.column_stack([za[0:2 * n:2], za[1:2 * n:2]])
@@ -314,6 +326,16 @@ def step(px: np.ndarray, py: np.ndarray, vx: np.ndarray, vy: np.ndarray, mo: np.
     st[pf.ST_LL_BEST] = ll.max()
     st[pf.ST_BETA] = b
     st[pf.ST_P_STATIC] = w @ (m == 0)
+    standing = m == 0
+    if st[pf.ST_P_STATIC] > 1e-12:
+        ws = w * standing / st[pf.ST_P_STATIC]
+        ms = ws @ s4[:, :2]
+        ds = s4[:, :2] - ms
+        cs = (ds * ws[:, None]).T @ ds
+    else:
+        ms, cs = mean[:2], cov[:2, :2]
+    st[pf.ST_SX], st[pf.ST_SY] = ms
+    st[pf.ST_SXX], st[pf.ST_SXY], st[pf.ST_SYY] = cs[0, 0], cs[0, 1], cs[1, 1]
     st[pf.ST_PV] = w @ pvv
     nt, npp = vt.sum(), vp.sum()
     st[pf.ST_NU_T] = nt - 1.0 if nt >= 2 else 0.0
@@ -353,8 +375,12 @@ def step(px: np.ndarray, py: np.ndarray, vx: np.ndarray, vy: np.ndarray, mo: np.
     lo = np.linalg.cholesky(cr + 1e-12 * np.eye(4))
     jit = (lo @ np.column_stack([zr[0::4], zr[1::4], zr[2::4], zr[3::4]]).T).T * h
     moving = (m > 0).astype(float)
-    px[:n_new] = a * x + (1 - a) * mean[0] + jit[:, 0]
-    py[:n_new] = a * y + (1 - a) * mean[1] + jit[:, 1]
+    # standing particles: their own position moments
+    csr = np.array([[max(cs[0, 0], fl), cs[0, 1]], [cs[0, 1], max(cs[1, 1], fl)]])
+    los = np.linalg.cholesky(csr + 1e-12 * np.eye(2))
+    jit_s = (los @ np.column_stack([zr[0::4], zr[1::4]]).T).T * h
+    px[:n_new] = a * x + moving * ((1 - a) * mean[0] + jit[:, 0]) + (1 - moving) * ((1 - a) * ms[0] + jit_s[:, 0])
+    py[:n_new] = a * y + moving * ((1 - a) * mean[1] + jit[:, 1]) + (1 - moving) * ((1 - a) * ms[1] + jit_s[:, 1])
     vx[:n_new] = moving * (a * u + (1 - a) * mean[2] + jit[:, 2])
     vy[:n_new] = moving * (a * v + (1 - a) * mean[3] + jit[:, 3])
     mo[:n_new] = m
