@@ -54,7 +54,7 @@ def test_step_kernel_equals_numpy_reference(seed):
         arrays, n, rs = snapshot(f)
         st = f._st.copy()                      # the last step's results: the guided step starts there
         lp = f._lp.copy()
-        guide = f.state == "tracking"
+        guide = bool(pf._guide_ok(f._bk, f._fp))   # the decision the kernel takes
         dt = m.t - f._t_last
         f.update(m)
         if f.reseeds:
@@ -65,8 +65,15 @@ def test_step_kernel_equals_numpy_reference(seed):
         # same moments (the kernels' polynomial sine and bias series differ by < 1e-6 rad)
         np.testing.assert_allclose(st[[pf.ST_X, pf.ST_Y]], f._st[[pf.ST_X, pf.ST_Y]], atol=1e-6)
         np.testing.assert_allclose(st[[pf.ST_VX, pf.ST_VY]], f._st[[pf.ST_VX, pf.ST_VY]], atol=1e-4)
-        for i in (pf.ST_CXX, pf.ST_CXY, pf.ST_CYY, pf.ST_CXU, pf.ST_CVXX, pf.ST_PV):
-            assert st[i] == pytest.approx(f._st[i], rel=1e-3, abs=1e-12)
+        for i in (pf.ST_CXX, pf.ST_CYY, pf.ST_CVXX, pf.ST_PV, pf.ST_SXX, pf.ST_SYY):
+            assert st[i] == pytest.approx(f._st[i], rel=1e-3, abs=1e-12), (k, i)
+        # cross terms to 1e-3 of the scale of their axes
+        for i, a, b in ((pf.ST_CXY, pf.ST_CXX, pf.ST_CYY), (pf.ST_CXU, pf.ST_CXX, pf.ST_CVXX),
+                        (pf.ST_SXY, pf.ST_SXX, pf.ST_SYY)):
+            assert st[i] == pytest.approx(f._st[i], abs=1e-3 * math.sqrt(st[a] * st[b]) + 1e-15), (k, i)
+        np.testing.assert_allclose(st[[pf.ST_SX, pf.ST_SY]], f._st[[pf.ST_SX, pf.ST_SY]], atol=1e-6)
+        assert st[pf.ST_GUIDED] == f._st[pf.ST_GUIDED]
+        assert st[pf.ST_FULL] == pytest.approx(f._st[pf.ST_FULL], rel=1e-4, abs=1e-6)
         for i in (pf.ST_ESS, pf.ST_P_STATIC, pf.ST_RHO_T, pf.ST_RHO_P, pf.ST_BETA):
             assert st[i] == pytest.approx(f._st[i], rel=1e-3, abs=1e-9), i
         assert st[pf.ST_RESAMPLED] == f._st[pf.ST_RESAMPLED]
