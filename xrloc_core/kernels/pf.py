@@ -102,8 +102,10 @@ def bk_size(fp: np.ndarray, nr: int) -> int:
     return BK_RING + int(fp[FP_DIV_FAST_BLINKS]) + 4 * nr
 
 
-GUIDE_TABLE = 16
-"""Per-regime constants of a guided step (:func:`_predict_guided`)."""
+GUIDE_LOGT = 13
+GUIDE_TABLE = GUIDE_LOGT + NREG
+"""Per-regime constants of a guided step (:func:`_predict_guided`): 13 rows, then the log
+transition probabilities (NREG rows)."""
 SCRATCH_FIXED = 2 + 4 * NREG * NREG + GUIDE_TABLE * NREG
 """Scratch entries that do not scale with the particles: two spare, four NREG x NREG matrices
 (the regimes' transition probabilities and scratch, the linearisation of a blink), and the
@@ -483,21 +485,25 @@ def _linearise(x, y, w11, w12, w22, tag_z, ants, kwave, alpha, beta, gamma, delt
 
 @njit(cache=True, nogil=True, fastmath=True)
 def _predict_guided(px, py, vx, vy, mo, pv, logw, n, h, za, um, fp, cum, lin, tab):
-    """:func:`_predict` with positions drawn from prior x Gaussian approximation of the blink's
-    likelihood (lin = (mx, my, j11, j12, j22) of :func:`_linearise`, its information J divided
-    by FP_GUIDE_INFLATION) for a share of the particles (FP_GUIDE_SHARE in 16ths, by index),
-    the rest from the prior. With the prior N(m, S) of a particle's new position, the guided
-    proposal is N(m + S B^-1 J (mu - m), S B^-1), B = I + S J, and
+    """:func:`_predict` with regimes and positions drawn from prior x Gaussian approximation of
+    the blink's likelihood (lin = (mx, my, j11, j12, j22) of :func:`_linearise`, its information
+    J divided by FP_GUIDE_INFLATION) for a share of the particles (FP_GUIDE_SHARE in 16ths, by
+    index), the rest from the prior. With the prior N(m_r, S_r) of a particle's new position in
+    regime r, the guided proposal is N(m + S B^-1 J (mu - m), S B^-1), B = I + S J, and
 
-        q_guided(x) / prior(x) = L~(x) / p~,   p~ = det(B)^-1/2 exp(-(mu - m)' (J^-1 + S)^-1 (mu - m) / 2)
+        q_guided(x) / prior(x) = L~(x) / p~_r,   p~_r = det(B)^-1/2 exp(-(mu - m)' (J^-1 + S)^-1 (mu - m) / 2)
 
-    (L~ the Gaussian approximation). Each particle is weighted against its own proposal: a
-    guided one gets log p~ - log L~(x) added to logw, one from the prior nothing; the caller
-    weights the likelihood as for any step. The velocity follows the drawn position as in
-    :func:`_predict`; everything per regime is a constant of the step, in tab (GUIDE_TABLE,
-    NREG). Same draws: za (>= 2n,) normals, um (>= 3n,) uniforms. (The regime draw and the cap,
-    walls and stores at the end repeat :func:`_predict`'s lines on purpose: moved into shared
-    inline helpers they stop the loop from vectorising, a third of the update's time.)
+    (L~ the Gaussian approximation, p~_r the blink's predictive likelihood under regime r). A
+    guided particle also draws its regime in proportion to T(r_old, r) p~_r (T the transition
+    probabilities): the regime that can reach the blink is chosen instead of one at random, the
+    fully adapted proposal of the discrete part, so the weights no longer depend on the luck of
+    the regime draw. Its weight is then log sum_r T p~_r - log L~(x); one from the prior gets
+    nothing; the caller weights the likelihood as for any step. The velocity follows the drawn
+    position as in :func:`_predict`; everything per regime is a constant of the step, in tab
+    (GUIDE_TABLE, NREG), with log T in its last NREG rows. Same draws: za (>= 2n,) normals,
+    um (>= 3n,) uniforms. (The regime draw and the cap, walls and stores at the end repeat
+    :func:`_predict`'s lines on purpose: moved into shared inline helpers they stop the loop from
+    vectorising, a third of the update's time.)
     """
     vmax = fp[FP_V_MAX]
     share = math.floor(16.0 * fp[FP_GUIDE_SHARE] + 0.5)
@@ -543,29 +549,59 @@ def _predict_guided(px, py, vx, vy, mo, pv, logw, n, h, za, um, fp, cum, lin, ta
         tab[10, r] = f11 / det_f
         tab[11, r] = 0.5 * math.log(det_b)
         tab[12, r] = q * h * RB_P
+        # log T(r, j) from the cumulative rows (the last entry of a row is a guard)
+        prev = 0.0
+        for j in range(NREG):
+            c = cum[r, j] if j < NREG - 1 else 1.0
+            tab[GUIDE_LOGT + r, j] = math.log(max(c - prev, 1e-300))
+            prev = c
     for k in range(n):
         r = int(mo[k])
         uk = um[k]
-        nr_ = (1 if uk >= cum[r, 0] else 0) + (1 if uk >= cum[r, 1] else 0) + (1 if uk >= cum[r, 2] else 0)
-        mv = 1.0 if nr_ > 0 and r > 0 else 0.0
-        m0, n0, u0, v0 = _turn(k, px[k], py[k], mv * vx[k], mv * vy[k], h, um[n + 2 * k], um[n + 2 * k + 1], fp)
-        ex = px[k] + m0 * h                               # prior mean m of the new position
-        ey = py[k] + n0 * h
+        g = 1.0 if float(k & 15) + 0.5 < share else 0.0   # guided, or from the prior
+        was = 1.0 if r > 0 else 0.0
+        # moving on (from a moving regime, with a turn before a wall) or standing at x
+        m0, n0, u1, v1 = _turn(k, px[k], py[k], was * vx[k], was * vy[k], h, um[n + 2 * k], um[n + 2 * k + 1], fp)
+        s1 = mx - px[k]                                   # mu - m for a particle that stands
+        s2 = my - py[k]
+        t1 = s1 - m0 * h                                  # ... and for one that moves on
+        t2 = s2 - n0 * h
+        # the regime in proportion to T(r, j) p~_j (a standing particle starts from rest)
+        lq0 = tab[GUIDE_LOGT + r, 0] - 0.5 * (tab[8, 0] * s1 * s1 + 2.0 * tab[9, 0] * s1 * s2 + tab[10, 0] * s2 * s2)
+        lq1 = tab[GUIDE_LOGT + r, 1] - tab[11, 1] - 0.5 * (tab[8, 1] * t1 * t1 + 2.0 * tab[9, 1] * t1 * t2
+                                                            + tab[10, 1] * t2 * t2)
+        lq2 = tab[GUIDE_LOGT + r, 2] - tab[11, 2] - 0.5 * (tab[8, 2] * t1 * t1 + 2.0 * tab[9, 2] * t1 * t2
+                                                            + tab[10, 2] * t2 * t2)
+        lq3 = tab[GUIDE_LOGT + r, 3] - tab[11, 3] - 0.5 * (tab[8, 3] * t1 * t1 + 2.0 * tab[9, 3] * t1 * t2
+                                                            + tab[10, 3] * t2 * t2)
+        lm = max(max(lq0, lq1), max(lq2, lq3))
+        e0 = math.exp(lq0 - lm)
+        e1 = math.exp(lq1 - lm)
+        e2 = math.exp(lq2 - lm)
+        e3 = math.exp(lq3 - lm)
+        tot = e0 + e1 + e2 + e3
+        v = uk * tot
+        ng = (1 if v >= e0 else 0) + (1 if v >= e0 + e1 else 0) + (1 if v >= e0 + e1 + e2 else 0)
+        npr = (1 if uk >= cum[r, 0] else 0) + (1 if uk >= cum[r, 1] else 0) + (1 if uk >= cum[r, 2] else 0)
+        nr_ = ng if g > 0.0 else npr
+        mv = was if nr_ > 0 else 0.0                      # the velocity carries over only while moving
+        ex = px[k] + mv * m0 * h                          # prior mean m of the new position
+        ey = py[k] + mv * n0 * h
+        u0 = mv * u1
+        v0 = mv * v1
         d1 = mx - ex
         d2 = my - ey
         z1 = za[2 * k]
         z2 = za[2 * k + 1]
-        g = 1.0 if float(k & 15) + 0.5 < share else 0.0   # guided, or from the prior
         sd = tab[0, nr_]
         dx = g * (tab[1, nr_] * d1 + tab[2, nr_] * d2 + tab[5, nr_] * z1) + (1.0 - g) * sd * z1
         dy = g * (tab[3, nr_] * d1 + tab[4, nr_] * d2 + tab[6, nr_] * z1 + tab[7, nr_] * z2) + (1.0 - g) * sd * z2
         x = ex + dx
         y = ey + dy
-        # guided: log prior / q_guided at x = log p~ - log L~(x)
-        e1 = x - mx
-        e2 = y - my
-        lr = (0.5 * (a11 * e1 * e1 + 2.0 * a12 * e1 * e2 + a22 * e2 * e2)
-              - 0.5 * (tab[8, nr_] * d1 * d1 + 2.0 * tab[9, nr_] * d1 * d2 + tab[10, nr_] * d2 * d2) - tab[11, nr_])
+        # guided: log [sum_j T p~_j] - log L~(x)
+        e1_ = x - mx
+        e2_ = y - my
+        lr = 0.5 * (a11 * e1_ * e1_ + 2.0 * a12 * e1_ * e2_ + a22 * e2_ * e2_) + lm + math.log(tot)
         logw[k] += g * lr
         u = u0 + gain * dx                                # velocity conditioned on the drawn position
         v = v0 + gain * dy

@@ -220,22 +220,45 @@ def linearise(x: float, y: float, w: np.ndarray, tag_z, ants, kwave, alpha, beta
 
 
 def predict_guided(px, py, vx, vy, mo, pv, logw, h, za, um, fp, cum, lin) -> None:
-    """numpy twin of :func:`.pf._predict_guided`: per particle, prior N(m, S I) of the new
-    position; guided share drawn from N(m + S B^-1 J (mu - m), S B^-1) with the log weight
-    correction log p~ - log L~(x), the rest from the prior."""
+    """numpy twin of :func:`.pf._predict_guided`: per particle and regime r, prior N(m_r, S_r I)
+    of the new position; the guided share draws its regime in proportion to T(r_old, r) p~_r and
+    its position from N(m + S B^-1 J (mu - m), S B^-1), with the log weight correction
+    log sum_r T p~_r - log L~(x); the rest draws both from the prior."""
     n = len(px)
-    r = mo.astype(np.int64)
-    nr_ = _regimes(mo, um, cum)
-    moving = (nr_ > 0) & (r > 0)
-    sxx, sxv, p = _motion(nr_, fp, h)
+    r_old = mo.astype(np.int64)
+    was = r_old > 0
     jm = np.array([[lin[2], lin[3]], [lin[3], lin[4]]]) / fp[pf.FP_GUIDE_INFLATION]
     mu = lin[:2]
-    m0, n0, u0, v0 = _turn(px, py, np.where(moving, vx, 0.0), np.where(moving, vy, 0.0), h, um[n:3 * n], fp)
-    m = np.column_stack([px + m0 * h, py + n0 * h])
     share = math.floor(16.0 * fp[pf.FP_GUIDE_SHARE] + 0.5)
     guided = ((np.arange(n) & 15) + 0.5) < share
-    z = np.column_stack([za[0:2 * n:2], za[1:2 * n:2]])
     eye = np.eye(2)
+    # the mean velocity over the step of a particle that moves on (a turn before a wall)
+    m0, n0, u1, v1 = _turn(px, py, np.where(was, vx, 0.0), np.where(was, vy, 0.0), h, um[n:3 * n], fp)
+    stay = np.column_stack([px, py])
+    move = stay + h * np.column_stack([m0, n0])
+    # the regime: from the prior, or (guided) in proportion to T(r_old, r) p~_r
+    trans = np.diff(np.concatenate([np.zeros((pf.NREG, 1)), cum[:, :-1], np.ones((pf.NREG, 1))], axis=1), axis=1)
+    lq = np.empty((n, pf.NREG))
+    for r in range(pf.NREG):
+        q = fp[pf.FP_Q + r] if r > 0 else 0.0
+        sxx = q * h ** 3 * (1.0 / 3.0 + 1.0 / math.sqrt(12.0))
+        d = mu - (move if r > 0 else stay)
+        d = np.where(was[:, None] | (r == 0), d, mu - stay)
+        f = np.linalg.inv(np.linalg.inv(jm) + sxx * eye)
+        lq[:, r] = (np.log(np.maximum(trans[r_old, r], 1e-300)) - 0.5 * np.log(np.linalg.det(eye + sxx * jm))
+                    - 0.5 * np.einsum("ni,ij,nj->n", d, f, d))
+    lm = lq.max(axis=1)
+    e = np.exp(lq - lm[:, None])
+    tot = e.sum(axis=1)
+    ce = np.cumsum(e, axis=1)
+    ng = (um[:n, None] * tot[:, None] >= ce[:, :pf.NREG - 1]).sum(axis=1)
+    nr_ = np.where(guided, ng, _regimes(mo, um, cum))
+    moving = (nr_ > 0) & was
+    sxx, sxv, p = _motion(nr_, fp, h)
+    m = np.where(moving[:, None], move, stay)
+    u0 = np.where(moving, u1, 0.0)
+    v0 = np.where(moving, v1, 0.0)
+    z = np.column_stack([za[0:2 * n:2], za[1:2 * n:2]])
     # batched 2 x 2 algebra over the particles: B = I + S J, cov = S B^-1, mean = m + cov J (mu - m)
     bm = eye + sxx[:, None, None] * jm
     cov = sxx[:, None, None] * np.linalg.inv(bm)
@@ -246,9 +269,7 @@ def predict_guided(px, py, vx, vy, mo, pv, logw, h, za, um, fp, cum, lin) -> Non
     lo[pos] = np.linalg.cholesky(cov[pos])
     new = np.where(guided[:, None], mean + np.einsum("nij,nj->ni", lo, z), m + np.sqrt(sxx)[:, None] * z)
     e = new - mu
-    f = np.linalg.inv(np.linalg.inv(jm) + sxx[:, None, None] * eye)
-    corr = np.where(guided, 0.5 * np.einsum("ni,ij,nj->n", e, jm, e) - 0.5 * np.einsum("ni,nij,nj->n", d, f, d)
-                    - 0.5 * np.log(np.linalg.det(bm)), 0.0)
+    corr = np.where(guided, 0.5 * np.einsum("ni,ij,nj->n", e, jm, e) + lm + np.log(tot), 0.0)
     logw += corr
     gain = np.divide(sxv, sxx, out=np.zeros_like(sxx), where=sxx > 0)
     u, v = _cap(u0 + gain * (new[:, 0] - m[:, 0]), v0 + gain * (new[:, 1] - m[:, 1]), fp)
