@@ -134,6 +134,21 @@ class FilterParams:
     """Smallest reported position sigma per axis, and of the roughening jitter's spread: a few
     particles carrying all the weight know nothing finer than the phase noise resolves in one blink
     (0.8 mm per receiver). Keeps the covariance honest when a cloud collapses."""
+    cov_nis_gain: float = 0.2
+    """Gain per blink of the running mean of the guided blinks' normalised innovation squared / 2
+    (1 while the cloud's spread matches the blinks); above 1 it scales the reported covariance:
+    a cloud lagging a start or a turn keeps a tight spread while the blinks fall further from
+    its prediction (~5 blinks to notice, ~5 to forget)."""
+    cov_misfit_gain: float = 0.2
+    """Gain per blink of the running mean of the best particle's misfit (every receiver, clipped
+    at divergence_clip) that flags a cloud on a wrong peak."""
+    cov_misfit_level: float = 2.0
+    cov_misfit_width: float = 0.1
+    """The running misfit (~0.8 on the truth, 1.0-1.4 with NLOS receivers and a manoeuvre) gives
+    the probability of a wrong peak logistic((m - level) / width): 0.5 at a misfit of 2.0."""
+    cov_peak_m: float = 0.05
+    """How far a wrong peak lies (phase ambiguities a few cm apart beside the array, range
+    ridges further out): the reported covariance gets this squared times that probability per axis."""
     guide_share: float = 0.75
     """Share of a converged cloud drawn from the guided proposal (prior x the blink's linearised
     likelihood); the rest comes from the prior, so a poor linearisation cannot lose the track."""
@@ -185,6 +200,10 @@ class FilterParams:
                              "noise_scale_min <= 1 <= noise_scale_max")
         if min(self.divergence_fast_blinks, self.track_after_blinks) < 1:
             raise ValueError("divergence_fast_blinks and track_after_blinks must be >= 1")
+        if not (0 < self.cov_nis_gain <= 1 and 0 < self.cov_misfit_gain <= 1 and self.cov_misfit_width > 0
+                and self.cov_misfit_level > 0 and self.cov_peak_m >= 0):
+            raise ValueError("cov_nis_gain and cov_misfit_gain in (0, 1], cov_misfit_level and "
+                             "cov_misfit_width > 0, cov_peak_m >= 0")
         if not (self.divergence_evidence > 0 and self.divergence_clip > self.divergence_cost > 0):
             raise ValueError("divergence_evidence > 0 and divergence_clip > divergence_cost > 0")
         if self.min_receivers < 2:
@@ -258,6 +277,7 @@ class TagFilter:
         self._cost = 0.0
         self.reseeds = 0
         pf._noise_reset(self._bk, self._fp)
+        pf._doubt_reset(self._bk)
 
     def set_bias(self, bias: HardwareBias) -> None:
         """Use a new hardware bias from the next blink on (the cloud is kept; the noise estimate
@@ -613,6 +633,11 @@ def _pack_fp(p: FilterParams, setup: Setup, ma: ModelArrays, n_limit: int) -> np
     fp[pf.FP_TEMPER_GUIDED] = p.temper_ess_guided
     fp[pf.FP_COV_FLOOR] = p.cov_floor_m
     fp[pf.FP_WALL_ZONE] = p.wall_turn_zone_m
+    fp[pf.FP_COV_NIS_GAIN] = p.cov_nis_gain
+    fp[pf.FP_COV_MISFIT_GAIN] = p.cov_misfit_gain
+    fp[pf.FP_COV_MISFIT_LEVEL] = p.cov_misfit_level
+    fp[pf.FP_COV_MISFIT_WIDTH] = p.cov_misfit_width
+    fp[pf.FP_COV_PEAK] = p.cov_peak_m
     fp[pf.FP_KWAVE] = ma.kwave
     fp[pf.FP_TAG_Z] = ma.tag_z
     fp[pf.FP_Q:pf.FP_Q + pf.NREG] = (0.0, p.q_slow_m2_s3, p.q_walk_m2_s3, p.q_agile_m2_s3)

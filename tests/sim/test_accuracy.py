@@ -78,6 +78,11 @@ def test_reported_covariance_is_honest(reports, name):
     # switch faster than blinks can tell them apart and the filter errs on the cautious side
     lo = 0.55 if name == "ou_walk_10hz" else 0.9
     assert lo <= r.nees_median <= 2.0, r.summary()
+    # the mean, which the rare fixes far off with a tight covariance dominate (a cloud lagging a
+    # start, a wrong peak beside the array): the doubt terms of the reported covariance keep it
+    # near 2. At twice the declared noise the first fixes, before the estimate has settled, are
+    # overconfident by up to 4x
+    assert 1.2 <= r.nees_mean <= (6.0 if name == "ou_noise_2x" else 3.5), r.summary()
     if name in ("ou_walk", "circle", "lemniscate", "stop_and_go", "walk", "figure_eight", "ou_walk_30hz"):
         assert 1.2 <= r.nees_core <= 4.0, r.summary()
 

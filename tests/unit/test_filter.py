@@ -73,6 +73,7 @@ def test_step_kernel_equals_numpy_reference(seed):
             assert st[i] == pytest.approx(f._st[i], abs=1e-3 * math.sqrt(st[a] * st[b]) + 1e-15), (k, i)
         np.testing.assert_allclose(st[[pf.ST_SX, pf.ST_SY]], f._st[[pf.ST_SX, pf.ST_SY]], atol=1e-6)
         assert st[pf.ST_GUIDED] == f._st[pf.ST_GUIDED]
+        assert st[pf.ST_NIS] == pytest.approx(f._st[pf.ST_NIS], rel=1e-4, abs=1e-6)
         assert st[pf.ST_FULL] == pytest.approx(f._st[pf.ST_FULL], rel=1e-4, abs=1e-6)
         for i in (pf.ST_ESS, pf.ST_P_STATIC, pf.ST_RHO_T, pf.ST_RHO_P, pf.ST_BETA):
             assert st[i] == pytest.approx(f._st[i], rel=1e-3, abs=1e-9), i
@@ -666,6 +667,42 @@ def test_divergence_evidence_separates_a_point_beside_the_truth_from_the_truth()
         blinks += 1
         pf._push_windows(bk, fp, 0.5, rng.chisquare(8) / 10.0 + (3.0 if blinks % 2 else 0.0))
     assert blinks <= 40
+
+
+def test_fix_covariance_widens_with_the_innovation_and_the_misfit():
+    # known answer of the reported covariance from the cloud's moments and the two running means
+    f = TagFilter(SETUP, seed=0)
+    fp = f._fp
+    bk = np.zeros(pf.bk_size(fp, 6))
+    pf._noise_reset(bk, fp)
+    pf._doubt_reset(bk)
+    bk[pf.ST_CXX], bk[pf.ST_CXY], bk[pf.ST_CYY], bk[pf.ST_ESS] = 4e-6, 1e-6, 9e-6, 99.0
+    fl = fp[pf.FP_COV_FLOOR] ** 2
+
+    def cov(nis_ew, misfit_ew):
+        bk[pf.BK_NIS_EW], bk[pf.BK_MISFIT_EW] = nis_ew, misfit_ew
+        r = pf._fix_tuple(bk, fp, pf.STATE_TRACKING)
+        return np.array([[r[5], r[6]], [r[6], r[7]]])
+
+    base = (1.0 + 1.0 / 99.0) * np.array([[4e-6, 1e-6], [1e-6, 9e-6]]) + fl * np.eye(2)
+    peak = fp[pf.FP_COV_PEAK] ** 2 * np.eye(2)
+
+    def p_peak(m):
+        return 1.0 / (1.0 + math.exp(-(m - fp[pf.FP_COV_MISFIT_LEVEL]) / fp[pf.FP_COV_MISFIT_WIDTH]))
+
+    assert p_peak(0.8) < 1e-5 and p_peak(1.2) < 1e-3   # on the truth and with NLOS receivers: nothing
+    np.testing.assert_allclose(cov(1.0, 0.8), base + p_peak(0.8) * peak, rtol=1e-9)
+    np.testing.assert_allclose(cov(0.6, 0.8), base + p_peak(0.8) * peak, rtol=1e-9)  # never narrower
+    np.testing.assert_allclose(cov(3.0, 0.8), 3.0 * base + p_peak(0.8) * peak, rtol=1e-9)  # lagging: scaled
+    np.testing.assert_allclose(cov(1.0, fp[pf.FP_COV_MISFIT_LEVEL]), base + 0.5 * peak, rtol=1e-9)
+    np.testing.assert_allclose(cov(2.0, 3.0), 2.0 * base + p_peak(3.0) * peak, rtol=1e-9)
+    assert p_peak(3.0) > 0.9999
+    # the running means: NIS / 2 and the clipped misfit, gains from the parameters
+    pf._doubt_reset(bk)
+    bk[pf.ST_NIS], bk[pf.ST_FULL] = 10.0, 50.0
+    pf._doubt_update(bk, fp)
+    assert bk[pf.BK_NIS_EW] == pytest.approx(1.0 + fp[pf.FP_COV_NIS_GAIN] * (5.0 - 1.0))
+    assert bk[pf.BK_MISFIT_EW] == pytest.approx(0.8 + fp[pf.FP_COV_MISFIT_GAIN] * (fp[pf.FP_DIV_CLIP] - 0.8))
 
 
 def test_any_array_type_is_fused_like_float64():

@@ -42,9 +42,11 @@ acceleration of its own density q each)."""
  # the guided proposal
  FP_GUIDE_SHARE, FP_GUIDE_INFLATION, FP_GUIDE_MAX_STEP, FP_GUIDE_OUTLIER, FP_TEMPER_GUIDED,
  FP_COV_FLOOR, FP_WALL_ZONE, FP_DIV_CLIP, FP_GUIDE_SIGMA,
+ # the reported covariance's doubt (innovation and misfit running means)
+ FP_COV_NIS_GAIN, FP_COV_MISFIT_GAIN, FP_COV_MISFIT_LEVEL, FP_COV_MISFIT_WIDTH, FP_COV_PEAK,
  # the model's scalars (ModelArrays.kwave, tag_z)
- FP_KWAVE, FP_TAG_Z) = range(43)
-FP_Q = 43
+ FP_KWAVE, FP_TAG_Z) = range(48)
+FP_Q = 48
 """NREG acceleration densities (m^2/s^3) per regime (regime 0: 0)."""
 FP_GEN = FP_Q + NREG
 """The regimes' generator matrix (NREG, NREG), rates in 1/s, rows summing to zero."""
@@ -55,8 +57,8 @@ FP_SIZE = FP_LP + LP_SIZE
 (ST_X, ST_Y, ST_VX, ST_VY, ST_CXX, ST_CXY, ST_CYY, ST_CVXX, ST_CVYY, ST_ESS, ST_LL_BEST, ST_BETA,
  ST_N, ST_RESAMPLED, ST_BINS, ST_COST, ST_SIGMA, ST_P_STATIC, ST_RHO_T, ST_RHO_P, ST_NU_T,
  ST_NU_P, ST_CXU, ST_CXV, ST_CYU, ST_CYV, ST_CUV, ST_PV, ST_TR_H, ST_FULL, ST_GUIDED,
- ST_SX, ST_SY, ST_SXX, ST_SXY, ST_SYY) = range(36)
-ST_TR = 36
+ ST_SX, ST_SY, ST_SXX, ST_SXY, ST_SYY, ST_NIS) = range(37)
+ST_TR = 37
 """The regimes' cumulative transition probabilities (NREG, NREG) over the step ST_TR_H (s),
 kept from one blink to the next (:func:`_transitions`)."""
 ST_SIZE = ST_TR + NREG * NREG
@@ -67,18 +69,23 @@ position-velocity covariances (u, v = vx, vy) and the mean of the particles' vel
 (the velocity covariance is ST_CVXX .. ST_CUV of the means plus ST_PV on the diagonal), and the
 best particle's misfit with every receiver (ST_COST leaves its worst out), and whether the
 positions came from the guided proposal (1.0) or the prior (0.0), and the mean and covariance of
-the standing particles' positions (ST_SX .. ST_SYY; the cloud's when none stands)."""
+the standing particles' positions (ST_SX .. ST_SYY; the cloud's when none stands), and the
+guided step's normalised innovation squared (ST_NIS; 2, its expectation, after a step from the
+prior)."""
 
 # Bookkeeping of a filter between blinks, after the results st in one array ``bk`` (float64):
 # last blink time (NaN before the first), particle count, blinks since the (re-)seed, blinks with
 # a loose cloud, lost flag, last misfit, state (index into measurement.STATES), the divergence
 # evidence (a CUSUM of the misfit) and the fast window as a ring of 0/1 flags with its running
-# sum, length and oldest position, the
-# noise estimate (variance scales of TDoA and PDoA, count of updates) with the likelihood
-# tunables it implies, and last the packed blink (4, R): rho, phase, vt, vp (see likelihood._pack).
+# sum, length and oldest position, the noise estimate (variance scales of TDoA and PDoA, count
+# of updates), the covariance floor squared, the running means of the innovation (NIS / 2) and
+# of the misfit that widen the reported covariance (:func:`_fix_tuple`), the likelihood tunables
+# at the estimated noise, and last the packed blink (4, R): rho, phase, vt, vp (see
+# likelihood._pack).
 (BK_T_LAST, BK_N, BK_SINCE_SEED, BK_LOOSE, BK_LOST, BK_COST, BK_STATE, BK_CUSUM, BK_N_FAST,
- BK_LEN_FAST, BK_HEAD_FAST, BK_NOISE_T, BK_NOISE_P, BK_NOISE_N, BK_FLOOR2) = range(ST_SIZE, ST_SIZE + 15)
-BK_LP = ST_SIZE + 15
+ BK_LEN_FAST, BK_HEAD_FAST, BK_NOISE_T, BK_NOISE_P, BK_NOISE_N, BK_FLOOR2, BK_NIS_EW,
+ BK_MISFIT_EW) = range(ST_SIZE, ST_SIZE + 17)
+BK_LP = ST_SIZE + 17
 """Likelihood tunables (LP_SIZE) at the estimated noise: what every step uses."""
 BK_RING = BK_LP + LP_SIZE
 """The fast window's flags at BK_RING .. + divergence_fast_blinks."""
@@ -1128,6 +1135,27 @@ def _misfit_at(work, k, vt, vp, lp, tmp):
 
 
 @njit(cache=True, nogil=True)
+def _nis(mx, my, c11, c12, c22, lin):
+    """Normalised innovation squared of a blink against the predicted cloud: v' (C + J^-1)^-1 v,
+    v = mu - m, with the predicted mean m and covariance C and the blink's linearised likelihood
+    lin = (mu, J) (:func:`_linearise`). Chi-squared with 2 degrees of freedom (mean 2) while the
+    cloud's spread is honest; larger when the cloud lags the tag (a start, a manoeuvre). Capped
+    at 1e4."""
+    dj = lin[2] * lin[4] - lin[3] * lin[3]
+    if not dj > 0.0:
+        return 2.0
+    s11 = c11 + lin[4] / dj
+    s12 = c12 - lin[3] / dj
+    s22 = c22 + lin[2] / dj
+    ds = s11 * s22 - s12 * s12
+    if not ds > 0.0:
+        return 2.0
+    v1 = lin[0] - mx
+    v2 = lin[1] - my
+    return min((s22 * v1 * v1 - 2.0 * s12 * v1 * v2 + s11 * v2 * v2) / ds, 1e4)
+
+
+@njit(cache=True, nogil=True)
 def _pf_step(px, py, vx, vy, mo, logw, pv, rs, fp,
              tag_z, ants, kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp,
              fs, st, n, dt, guide):
@@ -1147,6 +1175,7 @@ def _pf_step(px, py, vx, vy, mo, logw, pv, rs, fp,
     st[ST_RESAMPLED] = 0.0
     st[ST_N] = n
     st[ST_BINS] = 0.0
+    st[ST_NIS] = 2.0
     guided = False
     if dt > 0.0:
         lin = mats[3].reshape(NREG * NREG)
@@ -1164,6 +1193,8 @@ def _pf_step(px, py, vx, vy, mo, logw, pv, rs, fp,
             guided = dc > 0.0 and _linearise(st[ST_X] + st[ST_VX] * dt, st[ST_Y] + st[ST_VY] * dt, c22 / dc,
                                              -c12 / dc, c11 / dc, tag_z, ants, kwave, alpha, beta, gamma,
                                              delta_m, rho, phase, vt, vp, lp, fp, lin, tmp)
+            if guided:
+                st[ST_NIS] = _nis(st[ST_X] + st[ST_VX] * dt, st[ST_Y] + st[ST_VY] * dt, c11, c12, c22, lin)
         if guided:
             _transitions(fp, dt, mats, st)
             _fill_normal_into(rs, z, 2 * n)
@@ -1369,20 +1400,52 @@ def _blink_state(bk, fp):
 
 
 @njit(cache=True, nogil=True)
-def _fix_tuple(bk, code):
-    """The fix of the last step. Its covariance is the cloud's, P, plus the Monte Carlo error of
-    the weighted mean, P / ESS (the error of the reported position is both), plus a floor of
-    FP_COV_FLOOR per axis: a few particles that carry all the weight say nothing finer."""
+def _fix_tuple(bk, fp, code):
+    """The fix of the last step. Its covariance starts from the cloud's, P, plus the Monte Carlo
+    error of the weighted mean, P / ESS (the error of the reported position is both), plus a floor
+    of FP_COV_FLOOR per axis (a few particles that carry all the weight say nothing finer). Two
+    doubts widen it, both from the blinks themselves:
+
+    - lag: scaled by the running mean of NIS / 2 (:func:`_nis`) when above 1. A cloud that lags a
+      start or a turn sees blinks further from its prediction than its spread allows, blink after
+      blink, while its own spread stays tight (covariance matching, as in adaptive Kalman filters);
+    - a wrong peak: plus D^2 p on the diagonal, D = FP_COV_PEAK (how far the competing peaks of
+      the phase and range ambiguities lie) and p = logistic((m - level) / width) from the running
+      mean m of the best particle's misfit (-2 log L per degree of freedom, every receiver, ~0.8
+      on the truth). A cloud on a wrong peak beside the array fits every receiver a little
+      worse, blink after blink, without a misfit large enough to re-seed yet.
+    """
     st = bk[:ST_SIZE]
-    f = 1.0 + 1.0 / max(st[ST_ESS], 1.0)
-    fl = bk[BK_FLOOR2]  # FP_COV_FLOOR squared, set with the noise estimate
+    lam = max(bk[BK_NIS_EW], 1.0)
+    f = lam * (1.0 + 1.0 / max(st[ST_ESS], 1.0))
+    z = (bk[BK_MISFIT_EW] - fp[FP_COV_MISFIT_LEVEL]) / fp[FP_COV_MISFIT_WIDTH]
+    peak = fp[FP_COV_PEAK] ** 2 / (1.0 + math.exp(-min(max(z, -50.0), 50.0)))
+    fl = lam * bk[BK_FLOOR2] + peak  # BK_FLOOR2: FP_COV_FLOOR squared (set with the noise estimate)
     return (code, st[ST_X], st[ST_Y], st[ST_VX], st[ST_VY], f * st[ST_CXX] + fl, f * st[ST_CXY],
             f * st[ST_CYY] + fl, st[ST_P_STATIC])
 
 
 @njit(cache=True, nogil=True)
+def _doubt_reset(bk):
+    """No doubt yet: innovation as expected, misfit as on the truth."""
+    bk[BK_NIS_EW] = 1.0
+    bk[BK_MISFIT_EW] = 0.8
+
+
+@njit(cache=True, nogil=True)
+def _doubt_update(bk, fp):
+    """Fold the last step's innovation (ST_NIS) and misfit (ST_FULL, clipped at FP_DIV_CLIP) into
+    the running means that widen the reported covariance (:func:`_fix_tuple`)."""
+    g = fp[FP_COV_NIS_GAIN]
+    bk[BK_NIS_EW] += g * (0.5 * bk[ST_NIS] - bk[BK_NIS_EW])
+    g = fp[FP_COV_MISFIT_GAIN]
+    bk[BK_MISFIT_EW] += g * (min(bk[ST_FULL], fp[FP_DIV_CLIP]) - bk[BK_MISFIT_EW])
+
+
+@njit(cache=True, nogil=True)
 def _blink_end(bk, fp, n):
-    """After a step that left n particles: counters, divergence windows, state, noise estimate.
+    """After a step that left n particles: counters, the covariance's doubt, divergence windows,
+    state, noise estimate.
 
     Returns (code, x, y, vx, vy, cxx, cxy, cyy, p_static): a STATE_* code with the fix's mean
     (m, m/s), covariance (m^2) and standing weight, or UPDATE_RESEED / UPDATE_RESEED_KEEP when
@@ -1393,6 +1456,7 @@ def _blink_end(bk, fp, n):
     bk[BK_SINCE_SEED] += 1.0
     cost = st[ST_COST]
     bk[BK_COST] = cost
+    _doubt_update(bk, fp)
     if st[ST_SIGMA] < fp[FP_TRACK_SIGMA]:
         _push_windows(bk, fp, cost, st[ST_FULL])
         bk[BK_LOOSE] = 0.0
@@ -1400,15 +1464,15 @@ def _blink_end(bk, fp, n):
         _clear_windows(bk)
         bk[BK_LOOSE] += 1.0
     if _diverged(bk, fp):
-        return _fix_tuple(bk, UPDATE_RESEED_KEEP)
+        return _fix_tuple(bk, fp, UPDATE_RESEED_KEEP)
     if bk[BK_LOOSE] > fp[FP_CONVERGE_MAX]:
-        return _fix_tuple(bk, UPDATE_RESEED)
+        return _fix_tuple(bk, fp, UPDATE_RESEED)
     code = _blink_state(bk, fp)
     # only blinks that fit like noise: a wrong ambiguity or a wrong model (an uncalibrated
     # receiver) must be found by the divergence rules, not absorbed into the noise estimate
     if code == STATE_TRACKING and st[ST_BETA] == 1.0 and cost <= fp[FP_DIV_FAST_COST]:
         _noise_update(bk, fp, st)
-    return _fix_tuple(bk, code)
+    return _fix_tuple(bk, fp, code)
 
 
 @njit(cache=True, nogil=True)
@@ -1419,7 +1483,7 @@ def _blink_restart(bk, fp, n):
     bk[BK_LOOSE] = 0.0
     bk[BK_LOST] = 1.0
     bk[BK_COST] = bk[ST_COST]
-    return _fix_tuple(bk, _blink_state(bk, fp))
+    return _fix_tuple(bk, fp, _blink_state(bk, fp))
 
 
 _F8 = types.float64

@@ -297,6 +297,7 @@ def step(px: np.ndarray, py: np.ndarray, vx: np.ndarray, vy: np.ndarray, mo: np.
     st[pf.ST_RESAMPLED] = 0.0
     st[pf.ST_N] = n
     st[pf.ST_BINS] = 0.0
+    st[pf.ST_NIS] = 2.0
     P = [a[:n] for a in (px, py, vx, vy, mo, pv)]
     guided = False
     if dt > 0.0:
@@ -307,6 +308,10 @@ def step(px: np.ndarray, py: np.ndarray, vx: np.ndarray, vy: np.ndarray, mo: np.
                             kwave, alpha, beta, gamma, delta_m, rho, phase, vt, vp, lp, fp)
         if lin is not None:
             guided = True
+            # the blink's normalised innovation against the predicted cloud
+            v = lin[:2] - [st[pf.ST_X] + st[pf.ST_VX] * dt, st[pf.ST_Y] + st[pf.ST_VY] * dt]
+            jm = np.array([[lin[2], lin[3]], [lin[3], lin[4]]])
+            st[pf.ST_NIS] = min(float(v @ np.linalg.solve(np.linalg.inv(w) + np.linalg.inv(jm), v)), 1e4)
             cum = transitions(fp, dt)
             za = np.empty(2 * n + 2)
             um = np.empty(3 * n)
