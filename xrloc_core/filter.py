@@ -121,6 +121,12 @@ class FilterParams:
     """Blinks after a (re-)seed before the filter may call itself 'tracking'."""
     converge_max_blinks: int = 200
     """Re-seed a filter whose cloud has stayed wider than track_sigma_m for this many blinks."""
+    reseed_local_m: float = 0.3
+    """A re-seed that keeps the old cloud also spreads a quarter of the weight over a box of this
+    half-width around it, 9x denser than the room-wide cloud: a diverged cloud usually sits on a
+    peak a few to twenty cm beside the truth (a phase ambiguity beside the array), whose own peak
+    is too narrow there for the room-wide cloud's 4.5 cm spacing, and the old cloud would win the
+    next blinks again. 0 disables."""
     gap_reseed_s: float = 5.0
     """After this long without a blink the old cloud says nothing: re-seed."""
     late_tolerance_s: float = 1.0
@@ -188,6 +194,8 @@ class FilterParams:
                self.share_agile, self.start_rate_hz, self.stop_rate_hz, self.switch_rate_hz) < 0 \
                 or self.share_slow + self.share_walk + self.share_agile <= 0:
             raise ValueError("regime densities, shares and rates must be >= 0 (and some share > 0)")
+        if self.reseed_local_m < 0:
+            raise ValueError("reseed_local_m must be >= 0")
         if not (self.max_substep_s > 0 and self.v_max_m_s > 0 and self.wall_turn_zone_m >= 0):
             raise ValueError("max_substep_s and v_max_m_s must be > 0, wall_turn_zone_m >= 0")
         if not (0 <= self.guide_share <= 1 and self.guide_inflation >= 1 and self.guide_max_step_m > 0
@@ -504,7 +512,9 @@ class TagFilter:
     def _seed_cloud(self, keep: bool = False) -> None:
         """Spread the initial cloud over the room. With ``keep`` the current particles stay in it
         with half the weight: when the misfit was only a lag behind a sharp turn, the old cloud
-        wins the next blink and nothing is lost; when it was a wrong peak, the new one takes over."""
+        wins the next blink and nothing is lost; when it was a wrong peak, the new one takes over.
+        Half of the new particles then go into a box of +-reseed_local_m around the old cloud
+        (a quarter of the weight), the rest over the room."""
         n = self._n_init
         old = None
         if keep and 0 < self.n_particles < n:
@@ -527,6 +537,21 @@ class TagFilter:
             self._pv[:mt] = tiled[6]
             self._logw[:mt] = lw + math.log(0.5)
             self._logw[mt:n] = math.log(0.5 / (n - mt))
+            r = self.params.reseed_local_m
+            nl = (n - mt) // 2
+            if r > 0 and nl >= 16:
+                # the prior (1/2 old cloud, 1/4 box around it, 1/4 room), each part equally weighted
+                w = np.exp(lw)
+                cx, cy = float(w @ tiled[0]), float(w @ tiled[1])
+                lo_x, hi_x = max(cx - r, room.min[0]), min(cx + r, room.max[0])
+                lo_y, hi_y = max(cy - r, room.min[1]), min(cy + r, room.max[1])
+                if hi_x > lo_x and hi_y > lo_y:
+                    box = np.zeros((7, nl))
+                    pf._seed(*box, nl, self._rs, lo_x, hi_x, lo_y, hi_y, self.params.init_speed_sigma_m_s,
+                             sc.z, sc.u)
+                    self._state[:, mt:mt + nl] = box
+                    self._logw[mt:mt + nl] = math.log(0.25 / nl)
+                    self._logw[mt + nl:n] = math.log(0.25 / (n - mt - nl))
         self.n_particles = n
         self._clear_windows()
         self._since_seed = 0

@@ -705,6 +705,35 @@ def test_fix_covariance_widens_with_the_innovation_and_the_misfit():
     assert bk[pf.BK_MISFIT_EW] == pytest.approx(0.8 + fp[pf.FP_COV_MISFIT_GAIN] * (fp[pf.FP_DIV_CLIP] - 0.8))
 
 
+def test_a_reseed_keeping_the_old_cloud_also_searches_around_it():
+    # prior after a divergence: 1/2 the old cloud, 1/4 a dense box around it, 1/4 the room
+    f = TagFilter(SETUP, seed=4)
+    old = np.column_stack([np.full(300, 1.4), np.full(300, 0.12), np.zeros(300), np.zeros(300)])
+    old[:, :2] += np.random.default_rng(2).normal(0, 0.002, (300, 2))
+    f.set_particles(old, 0.0)
+    f._seed_cloud(keep=True)
+    s, w = f.particles()
+    n = len(w)
+    assert n == f._n_init
+    r = f.params.reseed_local_m
+    near_old = np.hypot(s[:, 0] - 1.4, s[:, 1] - 0.12) < 0.02
+    in_box = (np.abs(s[:, 0] - 1.4) <= r) & (s[:, 1] >= 0.0) & (s[:, 1] <= 0.12 + r) & ~near_old
+    assert w[near_old].sum() == pytest.approx(0.5, abs=0.01)
+    # the box (clipped at the wall) is ~0.6 x 0.42 m: 1/4 of the weight on half the new particles
+    half_new = (n - n // 2) // 2
+    assert in_box.sum() >= half_new
+    room_box = 0.25 * 0.6 * 0.42 / SETUP.room.area_m2      # the room part's share inside the box
+    assert w[in_box].sum() == pytest.approx(0.25 + room_box, abs=0.01)
+    assert w.sum() == pytest.approx(1.0)
+    # disabled: the new half over the room only
+    g = TagFilter(SETUP, params=FilterParams(reseed_local_m=0.0), seed=4)
+    g.set_particles(old, 0.0)
+    g._seed_cloud(keep=True)
+    s2, w2 = g.particles()
+    in_box2 = (np.abs(s2[:, 0] - 1.4) <= r) & (s2[:, 1] <= 0.12 + r) & ~(np.hypot(s2[:, 0] - 1.4, s2[:, 1] - 0.12) < 0.02)
+    assert w2[in_box2].sum() == pytest.approx(0.5 * 0.6 * 0.42 / SETUP.room.area_m2, abs=0.01)
+
+
 def test_any_array_type_is_fused_like_float64():
     meas, _ = track(15, 0.6)
     a, b = TagFilter(SETUP, seed=1), TagFilter(SETUP, seed=1)
