@@ -87,7 +87,25 @@ def test_accuracy_falls_with_aperture_and_antenna_count(run):
     n = {k: v for k, v in f["antennas"].items()}
     bound = {k: v["tracker_bound_median_cm"] for k, v in n.items()}
     assert bound["6"] < bound["5"] < bound["4"], bound
-    assert n["4"]["median_cm"] > n["6"]["median_cm"], n
+    # the smoke run's 5 s runs are dominated by their cold starts: the antenna count's effect on the
+    # tracking error is checked on quick-mode runs below
+
+
+def test_quick_geometry_trends(tmp_path):
+    """The geometry section alone at quick size (4 runs of 10 s per case, some 20 s): fewer antennas
+    and a smaller aperture track worse, medians and p90s alike."""
+    env = dict(os.environ)
+    env.setdefault("NUMBA_CACHE_DIR", os.path.join(os.getcwd(), ".venv", "numba-cache"))
+    proc = subprocess.run([sys.executable, "-m", "server.cli", "eval", "--quick", "--sections", "geometry",
+                           "--out", str(tmp_path), "--json", "--no-progress"],
+                          capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    f = json.loads(proc.stdout.strip().splitlines()[-1])
+    n = {k: v["median_cm"] for k, v in f["antennas"].items()}
+    n90 = {k: v["p90_cm"] for k, v in f["antennas"].items()}
+    assert n["6"] < n["4"] and n90["6"] < n90["4"], f["antennas"]
+    ap = {k: v["median_cm"] for k, v in f["aperture"].items()}
+    assert ap["1.0"] < ap["0.8"] < ap["0.6"] < ap["0.4"], ap
 
 
 def test_calibration_and_the_mac_do_their_jobs(run):
