@@ -123,6 +123,8 @@ class TagOut(BaseModel):
     registered: bool
     slot: Slot | None
     live: dict[str, Any] | None
+    zone: str | None = Field(None, description="the first zone ([[zones]] order) the tag is in now")
+    zones: list[str] = Field(default_factory=list, description="every zone the tag is in now")
 
 
 ERROR_STATUS: tuple[tuple[type[XrlocError], int, str], ...] = (

@@ -39,6 +39,18 @@ The ``[array]``, ``[room]`` and ``[noise]`` tables are those of ``xrloc replay``
     [calibration]
     file = "/etc/xrloc/calibration.toml"   # optional
 
+    [mqtt]                         # optional: publish to a broker (server/mqtt.py, docs/hub.md)
+    url = "mqtt://broker.local:1883"
+
+    [site]                         # optional: this module's pose in a site of modules (server/site.py)
+    x = 0.0
+    y = 0.0
+    yaw_deg = 0.0
+
+    [[zones]]                      # optional: named floor polygons, enter / leave events
+    name = "sofa"
+    polygon = [[0.5, 1.0], [2.0, 1.0], [2.0, 2.2], [0.5, 2.2]]
+
 Every error is a :class:`~xrloc_core.errors.ConfigError` naming the file and the dotted key.
 The API token, first found first: ``XRLOC_API_TOKEN`` in the environment, the systemd credential
 ``api-token`` (``$CREDENTIALS_DIRECTORY/api-token``, which the unit loads from the root-only
@@ -57,8 +69,13 @@ from xrloc_core.errors import ConfigError
 from xrloc_core.geometry import Setup, load_toml, setup_from_mapping
 from xrloc_core.tables import reject_unknown, table
 
+from xrloc_core.fusion import Pose
+from xrloc_core.zones import Zone
+
 from .guard import DEFAULT_MAX_BODY_BYTES, normalise_origin
 from .mac import config_from_options
+from .mqtt import MqttSettings, mqtt_settings
+from .site import pose_from_table, zones_from_config
 
 DEFAULT_CONFIG_PATH = "/etc/xrloc/xrloc.toml"
 TOKEN_ENV = "XRLOC_API_TOKEN"
@@ -140,6 +157,9 @@ class DaemonConfig:
     calibration_file: str | None = None
     path: str | None = None
     stream: StreamConfig = field(default_factory=StreamConfig)
+    mqtt: MqttSettings | None = None
+    site: Pose | None = None
+    zones: tuple[Zone, ...] = ()
 
     @property
     def token_required(self) -> bool:
@@ -165,6 +185,9 @@ class DaemonConfig:
             "calibration": {"file": self.calibration_file},
             "stream": {"origin": list(self.stream.origin), "yaw_deg": self.stream.yaw_deg,
                        "tag_z_sigma_m": self.stream.tag_z_sigma_m, "send_timeout_s": self.stream.send_timeout_s},
+            "mqtt": None if self.mqtt is None else self.mqtt.redacted(),
+            "site": None if self.site is None else self.site.as_dict(),
+            "zones": [z.describe() for z in self.zones],
         }
 
 
@@ -229,7 +252,8 @@ def config_from_mapping(doc: Mapping[str, Any], path: str | None = None,
                         env: Mapping[str, str] | None = None) -> DaemonConfig:
     """Validate a parsed TOML document; ``env`` (default ``os.environ``) supplies overrides."""
     env = os.environ if env is None else env
-    known = {"array", "room", "noise", "receivers", "gateway", "server", "assembly", "mac", "calibration", "stream"}
+    known = {"array", "room", "noise", "receivers", "gateway", "server", "assembly", "mac", "calibration", "stream",
+             "mqtt", "site", "zones"}
     for k in doc:
         if k not in known:
             raise ConfigError(path, k, f"unknown table (allowed: {', '.join(sorted(known))})")
@@ -321,8 +345,12 @@ def config_from_mapping(doc: Mapping[str, Any], path: str | None = None,
         send_timeout_s=_float(st.get("send_timeout_s", ds.send_timeout_s), path, "stream.send_timeout_s", 0.05, 600.0),
     )
 
+    mqtt = mqtt_settings(doc["mqtt"], path, env) if "mqtt" in doc else None
+    site = pose_from_table(doc["site"], path, "site") if "site" in doc else None
+    zones = zones_from_config(doc.get("zones"), path, site=site, frames=("array", "site"))
+
     return DaemonConfig(setup, receivers, gateway, server, MacSettings(join, options), timeout, cal_file, path,
-                        stream)
+                        stream, mqtt, site, zones)
 
 
 def _credential(env: Mapping[str, str], name: str) -> str | None:

@@ -41,12 +41,15 @@ from .config import DaemonConfig
 from .gateway import GatewayClient
 from .mac import MacController, config_from_options
 from .metrics import LoopLagMonitor, Metrics
+from .mqtt_publisher import MqttPublisher
 from .pipeline import Pipeline
 from .ports import PortSupervisor
 from .services import Services
+from .site import ZoneService
 from .status import StatusService
 from .store import Store
 from .stream import WATCH_PERIOD_S, StreamHub, StreamService, StreamSettings, plain_message
+from .stream_messages import PROTOCOL
 from .tags import StoreFirstGateway, TagService
 from .tasks import LoopErrors, TaskSet, every
 from .web import WebServer
@@ -144,6 +147,17 @@ class Daemon:
                                     max_clients=cfg.server.max_stream_clients, token=token,
                                     tag_z_sigma_m=cfg.stream.tag_z_sigma_m),
             frames=frame_maps(Placement(cfg.stream.origin, cfg.stream.yaw_deg)))
+        # zones and the broker (both optional): listeners on the stream hub's publishing path
+        self.zones = ZoneService(cfg.zones, self.hub)
+        self.tags.zones_of = self.zones.zones_of
+        self.status.sections["zones"] = self.zones.status
+        self.mqtt: MqttPublisher | None = None
+        if cfg.mqtt is not None:
+            self.mqtt = MqttPublisher(cfg.mqtt, hello=self.mqtt_hello, status=self.status.brief,
+                                      server_time_us=self.pipeline.server_time_us, zones_of=self.zones.zones_of,
+                                      tag_name=self.tags.display_name, seed=seed)
+            self.hub.listeners.append(self.mqtt.listen)
+            self.status.sections["mqtt"] = self.mqtt.status
         self.web = WebServer(create_app(Services(tags=self.tags, calibration=self.calibration, status=self.status,
                                                  stream=self.stream, server=cfg.server)),
                              cfg.server.host, cfg.server.port)
@@ -232,6 +246,8 @@ class Daemon:
         self.tasks.spawn("assembly-timer", self._assembly_timer(), essential=True)
         for name, period_s, step in self._periodic:
             self._spawn_periodic(name, period_s, step)
+        if self.mqtt is not None:
+            self.mqtt.start(self.tasks)
         await self.web.start(self.tasks)
         # Everything built so far (web stack, numba, tables) lives as long as the daemon: keep it out
         # of the collector's full scans, which would otherwise stall the loop for tens of ms.
@@ -248,6 +264,8 @@ class Daemon:
     async def stop(self) -> None:
         """Stop in reverse order; safe to call twice or after a failed start."""
         self._running = False
+        if self.mqtt is not None:
+            await self.mqtt.goodbye()  # "offline" on the status topic before the connection closes
         await self.web.stop()  # uvicorn closes its sockets and connections before anything is cancelled
         await self.tasks.close()
         if self.mac is not None:
@@ -353,6 +371,17 @@ class Daemon:
             except Exception as exc:
                 self.loop_errors("assembly-timer", exc)
                 await asyncio.sleep(timeout)  # a persistent failure must not spin the loop
+
+    def mqtt_hello(self) -> dict[str, Any]:
+        """The retained ``hello`` of this module on the broker (docs/hub.md)."""
+        cfg = self.config
+        assert cfg.mqtt is not None
+        return {"type": "hello", "protocol": PROTOCOL, "module": cfg.mqtt.module,
+                "version": self.status.hello()["version"], "server_time_us": self.pipeline.server_time_us(),
+                "frame": "array", "array": self.status.array(),
+                "site": None if cfg.site is None else cfg.site.as_dict(),
+                "zones": self.zones.describe(), "max_rate_hz": cfg.mqtt.max_rate_hz or None,
+                "stream": "/v1/stream"}
 
     def _publish_status(self) -> None:
         if len(self.hub):

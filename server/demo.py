@@ -28,8 +28,11 @@ from typing import Any, Callable
 from xrloc_core.errors import XrlocError
 from xrloc_core.sim.scenario import max_tags
 
+from xrloc_core.errors import ConfigError
+from xrloc_core.geometry import load_toml
+
 from .calibration_demo import start_walkthrough
-from .config import TOKEN_ENV, load_config
+from .config import TOKEN_ENV, DaemonConfig, config_from_mapping
 from .daemon import Daemon
 from .emulator.process import EmulatorExited, EmulatorProcess, ProcessSpec
 from .serve import run_until_signalled
@@ -67,6 +70,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="MIN application id of the receivers' reports, 0..63 (default 0)")
     parser.add_argument("--framing", choices=("plain", "transport"), default="plain",
                         help="the receivers' MIN framing: plain, or the T-MIN transport (ACKed)")
+    parser.add_argument("--script", metavar="FILE",
+                        help="tag waypoints (JSONL or CSV tag,t,x,y; docs/emulator.md); overrides --tags and --trajectory")
+    parser.add_argument("--mqtt", metavar="URL", help="publish to this MQTT broker (mqtt://host:1883; docs/hub.md)")
+    parser.add_argument("--module", metavar="NAME", help="this module's name on the broker (default: the host name)")
+    parser.add_argument("--config", metavar="FILE",
+                        help="TOML tables added to the demo's config: [mqtt], [site], [[zones]], [stream]")
 
 
 def _check(args: argparse.Namespace) -> None:
@@ -81,6 +90,32 @@ def _check(args: argparse.Namespace) -> None:
         raise XrlocError(f"--tags x --rate must fit the MAC's 1000 blinks/s (got {args.tags} x {args.rate:g} Hz)")
     if args.port is not None and not 0 <= args.port <= 65535:
         raise XrlocError(f"--port must be 0..65535, got {args.port}")
+    if getattr(args, "module", None) and not (getattr(args, "mqtt", None) or getattr(args, "config", None)):
+        raise XrlocError("--module names this module on a broker: give --mqtt URL too")
+
+
+EXTRA_TABLES = ("mqtt", "site", "zones", "stream")
+"""What ``--config`` may add to the emulator's daemon config (the rest is the emulated hardware's)."""
+
+
+def demo_config(config_path: str, args: argparse.Namespace) -> DaemonConfig:
+    """The emulator's daemon config with ``--config``'s tables and ``--mqtt`` / ``--module`` added."""
+    doc = dict(load_toml(config_path))
+    path = config_path
+    extra_path = getattr(args, "config", None)
+    if extra_path:
+        extra = load_toml(extra_path)
+        for k in extra:
+            if k not in EXTRA_TABLES:
+                raise ConfigError(extra_path, k, f"xrloc demo takes only {', '.join(EXTRA_TABLES)} from --config "
+                                                 "(the rest is the emulated hardware's)")
+        doc.update(extra)
+        path = extra_path
+    if getattr(args, "mqtt", None):
+        doc["mqtt"] = {**doc.get("mqtt", {}), "url": args.mqtt}
+    if getattr(args, "module", None):
+        doc["mqtt"] = {**doc.get("mqtt", {}), "module": args.module}
+    return config_from_mapping(doc, path)
 
 
 def _port(args: argparse.Namespace) -> int:
@@ -140,8 +175,13 @@ async def demo(args: argparse.Namespace, on_ready=None, stop: asyncio.Event | No
     run_dir = tempfile.mkdtemp(prefix="xrloc-demo-")
     state_dir = args.state_dir or os.path.join(run_dir, "state")
     reports = getattr(args, "reports", "compact")
-    spec = ProcessSpec(scenario={"n_tags": args.tags, "rate_hz": args.rate, "trajectory": args.trajectory,
-                                 "seed": args.seed, "address_bits": 16 if reports == "extended" else 8},
+    script = getattr(args, "script", None)
+    scenario: dict[str, Any] = {"n_tags": args.tags, "rate_hz": args.rate, "seed": args.seed,
+                                "trajectory": "script" if script else args.trajectory,
+                                "address_bits": 16 if reports == "extended" else 8}
+    if script:
+        scenario["script_path"] = os.path.abspath(script)
+    spec = ProcessSpec(scenario=scenario,
                        realistic=bool(getattr(args, "realistic", False)), run_dir=run_dir, reports=reports,
                        min_id=getattr(args, "min_id", 0), framing=getattr(args, "framing", "plain"),
                        server_host=args.host, server_port=_port(args), state_dir=state_dir)
@@ -152,7 +192,7 @@ async def demo(args: argparse.Namespace, on_ready=None, stop: asyncio.Event | No
     try:
         await emu.start()
         emu.exited.add_done_callback(lambda _: stop.set())  # an emulator that ends stops the demo
-        config = load_config(emu.config_path)  # XRLOC_API_TOKEN applies here as in serve
+        config = demo_config(emu.config_path, args)  # XRLOC_API_TOKEN applies here as in serve
         if args.dispatch:
             config = dataclasses.replace(config, server=dataclasses.replace(config.server, dispatch=args.dispatch))
         daemon = Daemon(config, seed=args.seed)
@@ -163,7 +203,8 @@ async def demo(args: argparse.Namespace, on_ready=None, stop: asyncio.Event | No
             token = " (writes need the XRLOC_API_TOKEN bearer token)" if os.environ.get(TOKEN_ENV) else ""
             print(f"xrloc demo: {args.tags} emulated tags at {args.rate:g} Hz (emulator: pid {emu.pid})\n"
                   f"  viewer   {d.url}\n  API docs {d.url}docs\n  stream   {d.url.replace('http', 'ws')}v1/stream"
-                  f"{token}\nCtrl-C to stop.", flush=True)
+                  f"{token}" + (f"\n  mqtt     {d.mqtt.settings.url} as {d.mqtt.settings.topic('')}"
+                                if d.mqtt is not None else "") + "\nCtrl-C to stop.", flush=True)
             if spec.realistic:
                 start_walkthrough(d, emu)
             if on_ready is not None:

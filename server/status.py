@@ -49,6 +49,8 @@ class StatusService:
         self.gateway = gateway
         self.exporter = Exporter(metrics, self.export)
         self._started_s = time.time()
+        self.sections: dict[str, Callable[[], dict[str, Any]]] = {}
+        """More parts of ``/v1/status`` by name (the daemon wires zones and MQTT here)."""
 
     def started(self) -> None:
         """The daemon starts now: uptime counts from here."""
@@ -83,6 +85,7 @@ class StatusService:
             "tasks": self.tasks.names(),
             "task_crashes": self.tasks.crashes,
             "loop_errors": self.loop_errors.as_dict(),
+            **{name: _safe(fn) for name, fn in self.sections.items()},
         }
 
     def brief(self) -> dict[str, Any]:

@@ -43,10 +43,10 @@ __all__ = ["Client", "Connection", "StreamHub", "StreamService", "StreamSettings
 
 log = logging.getLogger(__name__)
 
-TYPES = ("location", "tag", "status", "calibration", "truth")
+TYPES = ("location", "tag", "zone", "status", "calibration", "truth")
 """Fan-out message types a client can subscribe to (replies - hello, pong, subscribed, error - always come)."""
 DEFAULT_TYPES = frozenset(TYPES) - {"truth"}
-TAGGED = frozenset({"location", "truth", "tag"})
+TAGGED = frozenset({"location", "truth", "tag", "zone"})
 """Types a tag subscription filters."""
 RATED = frozenset({"location", "truth"})
 """Types ``max_rate_hz`` thins."""
@@ -400,6 +400,10 @@ class StreamHub:
         self.client_errors: dict[str, int] = {}
         self._live: dict[str, _TagLive] = {}
         self._sends_gone = (0, 0, 0)
+        self.listeners: list[Callable[[str, str, Message], None]] = []
+        """Told ``(kind, tag, message)`` of every fan-out message and event as it is published,
+        clients or not (the MQTT publisher, the zone tracker): called on the publishing path, so a
+        listener only takes note and returns (its own task does the work)."""
 
     def __len__(self) -> int:
         return len(self._clients)
@@ -434,6 +438,8 @@ class StreamHub:
             msg.frame = self.fix_frames  # type: ignore[attr-defined]
             msg.z_var = self.z_var  # type: ignore[attr-defined]
             self._fix_seen(tag, msg)  # type: ignore[arg-type]
+        for fn in self.listeners:
+            fn(kind, tag, msg)
         if not self._clients:
             return
         key = (kind, tag)
@@ -477,9 +483,17 @@ class StreamHub:
             for c in self._clients:  # who asked for the tag by its old name keeps getting it
                 if c.tags is not None and was in c.tags and tag not in c.tags:
                     c.apply(replace(c.sub, tags=c.tags | {tag}), c.fmap)
-        msg = plain_message(doc, tag)
+        self.event(plain_message(doc, tag), was)
+
+    def event(self, msg: Message, was: str | None = None) -> None:
+        """An event (``tag``, ``zone``) to every client that takes its type and tag (or the tag's
+        former name ``was``), through their event FIFOs (never a latest-value slot: every event
+        counts), and to the listeners."""
+        kind, tag = msg.kind, msg.tag
+        for fn in self.listeners:
+            fn(kind, tag, msg)
         for c in self._clients:
-            if "tag" in c.types and (c.tags is None or tag in c.tags or (was is not None and was in c.tags)):
+            if kind in c.types and (not tag or c.tags is None or tag in c.tags or (was is not None and was in c.tags)):
                 c.push_event(msg)
 
     def _fix_seen(self, tag: str, msg: FixMessage) -> None:
@@ -566,7 +580,7 @@ class StreamService:
         self._tags = tags
         self.settings = settings
         self.frames = dict(frames) if frames is not None else frame_maps()
-        self.features: list[str] = ["location", "tag", "status", "calibration", "ping", "subscribe", "frames",
+        self.features: list[str] = ["location", "tag", "zone", "status", "calibration", "ping", "subscribe", "frames",
                                     "msgpack"]
         self._client_ids = 0
 

@@ -59,6 +59,8 @@ class TagService:
         self._tags: dict[str, TagRecord] = {}  # eui -> record, mirror of the store
         self._assign: dict[str, TagAssignment] = {}  # eui -> assignment, mirror of the store
         self._last_write: Future | None = None  # the newest store write queued by a MAC callback
+        self.zones_of: Callable[[str], list[str]] = lambda tag: []
+        """The zones a tag is in now (the zone service's), shown in the tag views."""
         self.on_event: Callable[[str, str, str | None], None] = lambda event, eui, name: None
         """Told ``(event, tag, name)`` when a tag ``left`` (deleted, disabled or timed out of the MAC)
         or was ``renamed``: the stream's tag events (the stream itself sees tags join and get lost)."""
@@ -192,6 +194,7 @@ class TagService:
             "slot": None if a is None else {"slot": a.slot, "period_slots": a.period_slots,
                                              "short_id": a.short_id, "rate_hz": a.rate_hz, "epoch": a.epoch},
             "live": None if live is None else live.as_dict(),
+            **self._zones(eui),
         }
 
     def views(self) -> list[dict[str, Any]]:
@@ -200,8 +203,12 @@ class TagService:
         for name, live in (self.pipeline.tags.items() if self.pipeline is not None else ()):
             if name not in self._tags:
                 out.append({"id": name, "name": "", "rate_hz": 0.0, "enabled": True, "registered": False,
-                            "slot": None, "live": live.as_dict()})
+                            "slot": None, "live": live.as_dict(), **self._zones(name)})
         return out
+
+    def _zones(self, tag: str) -> dict[str, Any]:
+        zones = self.zones_of(tag)
+        return {"zone": zones[0] if zones else None, "zones": zones}
 
     # -- REST operations ---------------------------------------------------------------------------
 

@@ -5,9 +5,13 @@ Trajectory kinds: ``static`` (tags spread over the room), ``walk`` (random waypo
 ``script`` (waypoints from a file). A script file is JSON Lines or CSV, one waypoint per line::
 
     {"tag": "t1", "t": 0.0, "x": 1.0, "y": 1.5}          # JSON Lines; "tag" optional
+    {"tag": "door", "eui": "70b3d59000000042", "t": 0.0, "x": 2.5, "y": 1.8}
     t1,0.0,1.0,1.5                                       # CSV: tag,t,x,y (or t,x,y)
 
 Waypoints of one tag must be at strictly increasing times; every tag in the file becomes one tag.
+A JSON line may give the tag's EUI-64 (``eui``, 16 hex digits): two emulated rooms then share a
+tag (one walking through both), or keep theirs apart. Tags without one are numbered from
+:data:`EUI_BASE` as usual, skipping the addresses (low 8 or 16 bits) already taken.
 """
 
 from __future__ import annotations
@@ -100,6 +104,12 @@ def load_script(path: str, room: Room | None = None) -> dict[str, tr.Path]:
     With ``room``, a waypoint outside it is refused too (naming the tag, the waypoint and the bounds):
     the emulator would otherwise place a tag where no daemon could ever find it.
     """
+    return _read_script(path, room)[0]
+
+
+def _read_script(path: str, room: Room | None = None) -> tuple[dict[str, tr.Path], dict[str, int]]:
+    """The paths of a waypoint file and the EUI-64s its JSON lines give (by tag)."""
+    euis: dict[str, int] = {}
     try:
         with open(path, encoding="utf-8") as fh:
             text = fh.read()
@@ -114,6 +124,13 @@ def load_script(path: str, room: Room | None = None) -> dict[str, tr.Path]:
             if line.startswith("{"):
                 doc = json.loads(line)
                 tag, t, x, y = str(doc.get("tag", "t1")), doc["t"], doc["x"], doc["y"]
+                if "eui" in doc:
+                    eui = doc["eui"]
+                    if not isinstance(eui, str) or len(eui) != 16:
+                        raise ValueError(f"eui must be 16 hex digits, got {eui!r}")
+                    value = int(eui, 16)
+                    if euis.setdefault(tag, value) != value:
+                        raise ValueError(f"tag {tag} has two EUIs")
             else:
                 row = next(csv.reader(io.StringIO(line)))
                 if len(row) == 3:
@@ -140,14 +157,16 @@ def load_script(path: str, room: Room | None = None) -> dict[str, tr.Path]:
             paths[tag] = tr.scripted(arr[:, 0] - arr[0, 0], arr[:, 1:])
         except ValueError as exc:
             raise ConfigError(path, f"tag {tag}", str(exc)) from None
-    return paths
+    return paths, euis
 
 
 def tag_specs(sc: Scenario, rng: np.random.Generator) -> tuple[TagSpec, ...]:
     """The scenario's tags, named t1..tN (or as in the script), EUIs from :data:`EUI_BASE`."""
     setup = sc.setup
+    euis: dict[str, int] = {}
     if sc.trajectory == "script":
-        named = list(load_script(sc.script_path, setup.room).items())
+        paths, euis = _read_script(sc.script_path, setup.room)
+        named = list(paths.items())
     else:
         spots = _spread(setup, sc.n_tags)
         named = []
@@ -162,9 +181,14 @@ def tag_specs(sc: Scenario, rng: np.random.Generator) -> tuple[TagSpec, ...]:
                 size = (max(0.4, room_w - 2 * WALL_CLEARANCE_M) * (0.5 + 0.5 * rng.random()), 0.6)
                 path = tr.figure_eight(centre, size, float(rng.uniform(6.0, 12.0)), sc.duration_s)
             named.append((f"t{k + 1}", path))
-    if len(named) > max_tags(sc.address_bits):
-        raise ValueError(f"at most {max_tags(sc.address_bits)} tags with {sc.address_bits}-bit UWB addresses")
-    return tuple(TagSpec(name, EUI_BASE + k + 1, path, sc.rate_hz) for k, (name, path) in enumerate(named))
+    most = max_tags(sc.address_bits)
+    if len(named) > most:
+        raise ValueError(f"at most {most} tags with {sc.address_bits}-bit UWB addresses")
+    mask = (1 << sc.address_bits) - 1
+    taken = {e & mask for e in euis.values()}
+    numbers = (n for n in range(1, mask + 1) if (EUI_BASE + n) & mask not in taken)
+    return tuple(TagSpec(name, euis[name] if name in euis else EUI_BASE + next(numbers), path, sc.rate_hz)
+                 for name, path in named)
 
 
 def room_config(sc: Scenario, **overrides) -> RoomConfig:
