@@ -21,7 +21,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "emulate": ("server.emulator.cli", "run the hardware emulator on pseudo-terminals"),
     "serve": ("server.serve", "run the localization daemon"),
     "demo": ("server.demo", "run the whole system on the emulator, with a web viewer"),
-    "bench": ("server.bench", "measure speed and capacity: core, wire, e2e, mac"),
+    "hub": ("server.hub", "merge several modules from an MQTT broker into one site stream"),
+    "bench": ("server.bench", "measure speed and capacity: core, wire, e2e, stream, mac, hub, ..."),
     "eval": ("server.eval", "the paper's evaluation in simulation, beside its figures and the bound"),
 }
 

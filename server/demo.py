@@ -201,7 +201,7 @@ async def demo(args: argparse.Namespace, on_ready=None, stop: asyncio.Event | No
 
         def ready(d: Daemon) -> None:
             token = " (writes need the XRLOC_API_TOKEN bearer token)" if os.environ.get(TOKEN_ENV) else ""
-            print(f"xrloc demo: {args.tags} emulated tags at {args.rate:g} Hz (emulator: pid {emu.pid})\n"
+            print(f"xrloc demo: {len(emu.tags)} emulated tags at {args.rate:g} Hz (emulator: pid {emu.pid})\n"
                   f"  viewer   {d.url}\n  API docs {d.url}docs\n  stream   {d.url.replace('http', 'ws')}v1/stream"
                   f"{token}" + (f"\n  mqtt     {d.mqtt.settings.url} as {d.mqtt.settings.topic('')}"
                                 if d.mqtt is not None else "") + "\nCtrl-C to stop.", flush=True)

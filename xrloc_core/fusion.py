@@ -12,8 +12,10 @@ makes the site estimate:
 1. the other modules' estimates are carried to the new one's time along their velocities, their
    covariance grown by ``(vel_sigma * dt)^2`` per axis; estimates older than ``timeout_s`` are dropped;
 2. the *reference* is the estimate with the smallest covariance (trace of the horizontal block);
-   the previous reference stays while it is within ``switch_ratio`` of the best, so two similar
-   modules do not swap on every blink;
+   the previous reference stays while it is within ``switch_ratio`` of the best, and a better one
+   takes over only once it has stayed better for ``hold_s`` (at once when the reference times out
+   or loses the tag), so two modules whose covariances wobble around each other do not swap on
+   every blink;
 3. estimates consistent with the reference (Mahalanobis distance squared of their difference under
    the sum of both covariances within the chi-square ``gate``, 2 degrees of freedom) are fused as
    independent Gaussian measurements of the same point (information form: ``P = (sum Pi^-1)^-1``,
@@ -51,7 +53,10 @@ GLIDE_S = 0.3
 over (5 %) within a second."""
 SWITCH_RATIO = 0.7
 """The reference changes to another module only when that one's covariance is below this fraction
-of the current reference's."""
+of the current reference's..."""
+HOLD_S = 0.5
+"""... and has stayed below it this long: two modules that disagree and take turns at being
+slightly better swap at most twice a second, and each swap glides (``GLIDE_S``)."""
 STATE_RANK = {"tracking": 2, "converging": 1, "lost": 0}
 
 
@@ -189,6 +194,7 @@ class TagTrack:
     timeout_s: float = TIMEOUT_S
     glide_s: float = GLIDE_S
     switch_ratio: float = SWITCH_RATIO
+    hold_s: float = HOLD_S
     vel_sigma: float = VEL_SIGMA_M_S
     latest: dict[str, Estimate] = field(default_factory=dict)
     reference: str | None = None
@@ -196,6 +202,10 @@ class TagTrack:
     last: Estimate | None = None
     """The previous output (with its glide)."""
     handovers: int = 0
+    switches: int = 0
+    """Reference changes (a handover changes the set of fused modules; a switch, the reference)."""
+    _challenger: str | None = None
+    _challenger_t: float = 0.0
     _offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
     _offset_t: float = 0.0
 
@@ -217,9 +227,21 @@ class TagTrack:
         best_m, best_e = ranked[0]
         ref = self.reference
         top = STATE_RANK.get(best_e.state, 0)
-        if ref in cands and STATE_RANK.get(cands[ref].state, 0) == top \
-                and best_e.trace >= self.switch_ratio * cands[ref].trace:
-            best_m, best_e = ref, cands[ref]
+        if best_m != ref and ref in cands and STATE_RANK.get(cands[ref].state, 0) == top:
+            if best_e.trace >= self.switch_ratio * cands[ref].trace:
+                self._challenger = None  # not clearly better: the reference stays
+                best_m, best_e = ref, cands[ref]
+            elif self._challenger != best_m:
+                self._challenger, self._challenger_t = best_m, t  # better from now: wait hold_s
+                best_m, best_e = ref, cands[ref]
+            elif t - self._challenger_t < self.hold_s:
+                best_m, best_e = ref, cands[ref]
+        elif best_m == ref:
+            self._challenger = None
+        if best_m != ref:
+            self._challenger = None
+            if ref is not None:
+                self.switches += 1
         self.reference = best_m
         used = [best_m] + [m for m, e in cands.items()
                            if m != best_m and STATE_RANK.get(e.state, 0) == top
