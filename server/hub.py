@@ -304,7 +304,8 @@ class Hub:
         track = self.tracks.get(tag)
         if track is None:
             h = self.config.hub
-            track = self.tracks[tag] = TagTrack(gate=h.gate, timeout_s=h.tag_timeout_s, glide_s=h.glide_s)
+            track = self.tracks[tag] = TagTrack(gate=h.gate, timeout_s=h.tag_timeout_s, glide_s=h.glide_s,
+                                                      hold_s=h.hold_s)
         fused = track.update(mod.name, est)
         if fused is None:
             mod.late += 1
@@ -373,6 +374,7 @@ class Hub:
             zones = self.zones.zones_of(tag)
             out.append({"id": tag, "name": "", "modules": list(t.modules), "reference": t.reference,
                         "seen_by": sorted(t.latest), "handovers": t.handovers,
+                        "reference_switches": t.switches,
                         "state": None if e is None else e.state,
                         "pos": None if e is None else [round(e.x, 5), round(e.y, 5), round(e.z, 5)],
                         "t_us": None if e is None else int(e.t_s * 1e6), "fixes": self._seq.get(tag, 0),

@@ -19,6 +19,7 @@
     tag_timeout_s = 0.5          # a module's estimate of a tag older than this is not fused
     glide_s = 0.3                # handover glide time constant
     gate = 13.82                 # chi-square gate (2 dof) of two modules' estimates
+    hold_s = 0.5                 # a better module becomes the reference after staying better this long
 
     [[modules]]                  # the modules to merge; a pose here overrides the module's [site]
     name = "living"
@@ -75,6 +76,7 @@ class HubSettings:
     tag_timeout_s: float = fusion.TIMEOUT_S
     glide_s: float = fusion.GLIDE_S
     gate: float = fusion.GATE_CHI2
+    hold_s: float = fusion.HOLD_S
 
 
 @dataclass(frozen=True)
@@ -106,7 +108,7 @@ class HubConfig:
                 "stream": {"origin": list(self.stream.origin), "yaw_deg": self.stream.yaw_deg,
                            "tag_z_sigma_m": self.stream.tag_z_sigma_m, "send_timeout_s": self.stream.send_timeout_s},
                 "hub": {"module_timeout_s": self.hub.module_timeout_s, "tag_timeout_s": self.hub.tag_timeout_s,
-                        "glide_s": self.hub.glide_s, "gate": self.hub.gate},
+                        "glide_s": self.hub.glide_s, "gate": self.hub.gate, "hold_s": self.hub.hold_s},
                 "modules": [{"name": m.name, "pose": None if m.pose is None else m.pose.as_dict()} for m in self.modules],
                 "zones": [z.describe() for z in self.zones]}
 
@@ -170,13 +172,14 @@ def hub_config_from_mapping(doc: Mapping[str, Any], path: str | None = None,
         send_timeout_s=_float(st.get("send_timeout_s", ds.send_timeout_s), path, "stream.send_timeout_s", 0.05, 600.0))
 
     h = table(doc, "hub", path)
-    reject_unknown(h, {"module_timeout_s", "tag_timeout_s", "glide_s", "gate"}, "hub", path)
+    reject_unknown(h, {"module_timeout_s", "tag_timeout_s", "glide_s", "gate", "hold_s"}, "hub", path)
     dh = HubSettings()
     hub = HubSettings(
         module_timeout_s=_float(h.get("module_timeout_s", dh.module_timeout_s), path, "hub.module_timeout_s", 0.1, 3600.0),
         tag_timeout_s=_float(h.get("tag_timeout_s", dh.tag_timeout_s), path, "hub.tag_timeout_s", 0.01, 60.0),
         glide_s=_float(h.get("glide_s", dh.glide_s), path, "hub.glide_s", 0.0, 60.0),
-        gate=_float(h.get("gate", dh.gate), path, "hub.gate", 0.1, 1e6))
+        gate=_float(h.get("gate", dh.gate), path, "hub.gate", 0.1, 1e6),
+        hold_s=_float(h.get("hold_s", dh.hold_s), path, "hub.hold_s", 0.0, 60.0))
 
     zones = zones_from_config(doc.get("zones"), path, site=None, frames=("site",))
     return HubConfig(mqtt, tuple(modules), publish, server, stream, hub, zones, path)
