@@ -231,7 +231,7 @@ class Hub:
             if doc.get("state") == "offline":
                 self._module_state(mod, "offline")
             else:
-                mod.last_seen = time.monotonic()
+                mod.last_seen = now_ns * 1e-9
                 self._module_state(mod, "online")
         elif kind == "hello" and len(levels) == 2:
             if not isinstance(doc, dict):
@@ -273,7 +273,7 @@ class Hub:
 
     def check_modules(self, now: float | None = None) -> None:
         """Modules silent past ``[hub] module_timeout_s`` go stale (their estimates leave the fusion)."""
-        now = time.monotonic() if now is None else now
+        now = time.perf_counter() if now is None else now
         limit = self.config.hub.module_timeout_s
         for mod in self.modules.values():
             if mod.state == "online" and now - mod.last_seen > limit:
@@ -287,8 +287,8 @@ class Hub:
             self._warn(f"pose:{mod.name}", "module %s has no pose (give it one in [[modules]] or [site] on the "
                                            "module): its fixes are skipped", mod.name)
             return
-        if mod.state != "online":  # a location is a sign of life too (the status may come later)
-            mod.last_seen = time.monotonic()
+        mod.last_seen = now_ns * 1e-9  # a location is a sign of life too (perf_counter is the monotonic clock)
+        if mod.state != "online":  # (the status may come later)
             self._module_state(mod, "online")
         mod.fixes += 1
         recv_us = self.hub.server_time_us(now_ns)
@@ -387,7 +387,7 @@ class Hub:
 
     def report(self) -> dict[str, Any]:
         """``/v1/status`` of the hub."""
-        now = time.monotonic()
+        now = time.perf_counter()
         lag = self.lag.summary
         return {
             "version": __version__, "role": "hub", "uptime_s": round(time.time() - self._started_s, 3),

@@ -10,7 +10,8 @@ and up by ``z``); :func:`to_site` carries a module's estimate over: position ``R
 makes the site estimate:
 
 1. the other modules' estimates are carried to the new one's time along their velocities, their
-   covariance grown by ``(vel_sigma * dt)^2`` per axis; estimates older than ``timeout_s`` are dropped;
+   covariance grown by ``(1 - p_static) (vel_sigma * dt)^2`` per axis (a tag the filter finds
+   standing still does not wander meanwhile); estimates older than ``timeout_s`` are dropped;
 2. the *reference* is the estimate with the smallest covariance (trace of the horizontal block);
    the previous reference stays while it is within ``switch_ratio`` of the best, and a better one
    takes over only once it has stayed better for ``hold_s`` (at once when the reference times out
@@ -109,6 +110,8 @@ class Estimate:
         """This estimate carried to ``t_s`` along its velocity (either way), covariance grown."""
         dt = t_s - self.t_s
         q = (vel_sigma * dt) ** 2
+        if self.p_static is not None:  # a still tag does not wander: the mixture's variance
+            q *= 1.0 - min(1.0, max(0.0, self.p_static))
         return replace(self, t_s=t_s, x=self.x + self.vx * dt, y=self.y + self.vy * dt, z=self.z + self.vz * dt,
                        pxx=self.pxx + q, pyy=self.pyy + q)
 

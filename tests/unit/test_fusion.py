@@ -145,3 +145,12 @@ def test_a_module_that_lost_the_tag_yields_to_one_that_tracks_it():
     assert f.modules == ("b",) and tr.reference == "b"
     tr.drop("b")
     assert set(tr.latest) == {"a"}
+
+
+def test_a_still_tags_estimate_is_carried_forward_without_growing():
+    moving = est(0.0, 1.0, 1.0, 1e-5)
+    still = Estimate(0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1e-5, 0.0, 1e-5, 1e-2, "tracking", 1.0)
+    assert math.isclose(moving.at(0.02).pxx, 1e-5 + (0.3 * 0.02) ** 2)
+    assert still.at(0.02).pxx == 1e-5
+    half = Estimate(0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1e-5, 0.0, 1e-5, 1e-2, "tracking", 0.5)
+    assert math.isclose(half.at(0.02).pxx, 1e-5 + 0.5 * (0.3 * 0.02) ** 2)
