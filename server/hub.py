@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import gc
 import logging
 import math
 import signal
@@ -140,6 +141,7 @@ class Hub:
         self.fused_multi = 0
         self.unknown_topics = 0
         self._started_s = time.time()
+        self._frozen = False
         prefix = cfg.mqtt.prefix
         self._plen = len(prefix.split("/"))
         self.zones = ZoneService(cfg.zones, self.hub)
@@ -180,12 +182,19 @@ class Hub:
         except BaseException:
             await self.stop()
             raise
+        # as the daemon: what lives as long as the hub stays out of the collector's full scans
+        gc.collect()
+        gc.freeze()
+        self._frozen = True
 
     async def stop(self) -> None:
         if self.publisher is not None:
             await self.publisher.goodbye()
         await self.web.stop()
         await self.tasks.close()
+        if self._frozen:
+            gc.unfreeze()
+            self._frozen = False
 
     # -- the broker ------------------------------------------------------------------------------------
 

@@ -14,9 +14,11 @@ Topics under ``{prefix}/{module}/``:
     events                   QoS 1: the stream's ``tag`` (joined / lost / found / renamed / left)
                              and ``zone`` (enter / leave) messages
 
-The publisher listens to the stream hub (:attr:`server.stream.StreamHub.listeners`): the pipeline's
-publish path only stores the message and wakes the publisher's task; the encoding and the socket
-work happen there. Its buffer is bounded: the newest fix per tag (a fix that replaces one not yet
+The publisher listens to the stream hub (:attr:`server.stream.StreamHub.listeners`). When nothing
+waits and the socket takes it, a fix goes out at once from the publishing path (one JSON encoding,
+shared with the stream's array-frame clients, and a non-blocking write: about 20 us); otherwise the
+path only stores the message and wakes the publisher's task, which sends what waits. Its buffer is
+bounded: the newest fix per tag (a fix that replaces one not yet
 sent is a drop, counted) and a FIFO of :data:`EVENTS_MAX` events (the oldest dropped beyond that,
 counted). While the broker is away fixes are dropped (counted: stale positions are worth nothing
 after a reconnect) and events wait in the FIFO. When the socket is full (a slow broker or network)
@@ -93,6 +95,8 @@ class MqttPublisher:
         self._zone_state: dict[str, str] = {}
         self._announced: set[str] = set()
         self._connected = False
+        self._client_now: MqttClient | None = None
+        """The connected client while a session runs (the fast path of :meth:`listen`)."""
         self._t_hello = settings.topic("hello")
         self._t_status = settings.topic("status")
         self._t_events = settings.topic("events")
@@ -106,6 +110,7 @@ class MqttPublisher:
         self.events_dropped = 0
         self.status_published = 0
         self.stalls = 0
+        self.direct = 0
         kw = {} if backoff_base_s is None else {"base_s": backoff_base_s}
         self.supervisor = Supervisor(f"mqtt {settings.module}", self._client, self._session, seed=seed, **kw)
 
@@ -116,6 +121,15 @@ class MqttPublisher:
             self.offered += 1
             if not self._connected:
                 self.offline_dropped += 1
+                return
+            client = self._client_now
+            if client is not None and not self._period and not self._ready and not self._events \
+                    and tag in self._topics and not client.backlogged:
+                # the fast path: nothing waits and the socket takes it, so the fix goes out now
+                # (one encoding and a non-blocking write, ~20 us) rather than a loop turn later
+                self._publish_fix(client, tag, msg)
+                self.published += 1
+                self.direct += 1
                 return
             if tag in self._ready:
                 self.superseded += 1
@@ -163,9 +177,11 @@ class MqttPublisher:
         self._publish_status(client)
         self._announced.clear()
         self._zone_state.clear()
+        self._topics.clear()  # a restarted broker may have lost the retained zones: each tag again
         self._ready.clear()
         self._held.clear()
         self._connected = True
+        self._client_now = client
         next_status = time.monotonic() + STATUS_PERIOD_S
         try:
             while True:
@@ -203,6 +219,7 @@ class MqttPublisher:
                 client.flush()
         finally:
             self._connected = False
+            self._client_now = None
 
     # -- sending ---------------------------------------------------------------------------------------
 
@@ -226,14 +243,17 @@ class MqttPublisher:
             if topic is None:
                 topic = topics[tag] = self.settings.topic("tags", tag, "location")
                 self._set_zone(client, tag, self._zone_of(tag))
-            enc, _ = msg.encoded(self.fmap, "json")
-            now_ns = time.perf_counter_ns()
-            client.publish(topic, render([(enc, msg.read_ns)], "json", now_ns, self._time_us(now_ns)), 0, False)
+            self._publish_fix(client, tag, msg)
             if period:
                 d = due.get(tag, 0.0)
                 due[tag] = d + period if now - d < period else now + period
         self.published += len(ready)
         ready.clear()
+
+    def _publish_fix(self, client: MqttClient, tag: str, msg: Message) -> None:
+        enc, _ = msg.encoded(self.fmap, "json")
+        now_ns = time.perf_counter_ns()
+        client.publish(self._topics[tag], render([(enc, msg.read_ns)], "json", now_ns, self._time_us(now_ns)), 0, False)
 
     def _publish_status(self, client: MqttClient) -> None:
         client.publish(self._t_status, dumps(self._status_doc("online")), 1, True)
@@ -298,7 +318,7 @@ class MqttPublisher:
                 "dropped": {"superseded": self.superseded, "offline": self.offline_dropped,
                             "events": self.events_dropped},
                 "events_published": self.events_published, "status_published": self.status_published,
-                "stalls": self.stalls, "pending": len(self._ready) + len(self._held) + len(self._events)}
+                "stalls": self.stalls, "sent_at_once": self.direct, "pending": len(self._ready) + len(self._held) + len(self._events)}
 
     def status(self) -> dict[str, Any]:
         """``/v1/status`` ``mqtt``: the connection and the publishing counters."""

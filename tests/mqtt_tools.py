@@ -5,79 +5,17 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
 import urllib.request
 
-MOSQUITTO = shutil.which("mosquitto") or next((p for p in ("/usr/sbin/mosquitto", "/usr/bin/mosquitto")
-                                                if os.path.exists(p)), None)
+from server.bench.broker import Mosquitto, free_port  # noqa: F401 (the tests' broker)
+
 START_TIMEOUT_S = 120.0
 """A cold numba cache compiles the filter kernels first; then the tags join over the emulated LoRa."""
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Mosquitto:
-    """mosquitto on 127.0.0.1 at a free port, its config and log in ``folder``; :meth:`kill` and
-    :meth:`start` again on the same port (no persistence: a restarted broker has lost its retained
-    messages, as after a crash without a database)."""
-
-    def __init__(self, folder, port: int | None = None) -> None:
-        if MOSQUITTO is None:
-            raise RuntimeError("mosquitto missing: `make test` installs Debian's mosquitto (apt-get install mosquitto)")
-        self.folder = str(folder)
-        self.port = port or free_port()
-        self.conf = os.path.join(self.folder, "mosquitto.conf")
-        with open(self.conf, "w", encoding="utf-8") as fh:
-            fh.write(f"listener {self.port} 127.0.0.1\nallow_anonymous true\npersistence false\n"
-                     "sys_interval 1\nmax_queued_messages 100000\n")
-        self.proc: subprocess.Popen | None = None
-        self.start()
-
-    @property
-    def url(self) -> str:
-        return f"mqtt://127.0.0.1:{self.port}"
-
-    def start(self) -> None:
-        log = open(os.path.join(self.folder, "mosquitto.log"), "a", encoding="utf-8")
-        self.proc = subprocess.Popen([MOSQUITTO, "-c", self.conf], stdout=log, stderr=subprocess.STDOUT)
-        log.close()
-        t0 = time.monotonic()
-        while True:
-            try:
-                with socket.create_connection(("127.0.0.1", self.port), timeout=0.5):
-                    return
-            except OSError:
-                if self.proc.poll() is not None or time.monotonic() - t0 > 10:
-                    raise RuntimeError(f"mosquitto did not start: {self.log()[-2000:]}") from None
-                time.sleep(0.05)
-
-    def log(self) -> str:
-        with open(os.path.join(self.folder, "mosquitto.log"), encoding="utf-8", errors="replace") as fh:
-            return fh.read()
-
-    def kill(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
 
 
 class Recorder:

@@ -1,4 +1,4 @@
-"""``xrloc bench core|wire|e2e|soak|emulator|replay|mac|stream``: speed measurements that print figures (never assertions).
+"""``xrloc bench core|wire|e2e|soak|emulator|replay|mac|stream|hub``: speed measurements that print figures (never assertions).
 
 Each benchmark is a module of this package with ``configure(parser)`` and ``run(args) -> int``;
 one that is not part of this build is left out of the choices. ``configure`` imports every bench
@@ -24,6 +24,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "replay": ("server.bench.replay", "xrloc replay: fixes per second, whole process and steady state, beside the filter"),
     "mac": ("server.bench.mac", "MAC simulation: blink success and onboarding, with and without the MAC"),
     "stream": ("server.bench.stream", "the stream: encode + send cost, 16-client fan-out, slow clients, clock sync"),
+    "hub": ("server.bench.hub", "two modules on a broker and a hub: added latency, broker messages/s, hub CPU"),
 }
 
 
