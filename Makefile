@@ -30,6 +30,9 @@ test: $(STAMP)
 	@command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1 || { \
 	  echo "headless Chromium missing (viewer tests): installing Debian's chromium"; \
 	  $(APT) update -qq && $(APT) install -y -qq chromium; }
+	@command -v mosquitto >/dev/null 2>&1 || [ -x /usr/sbin/mosquitto ] || { \
+	  echo "mosquitto missing (MQTT and hub tests start their own on a free port): installing Debian's mosquitto"; \
+	  $(APT) update -qq && $(APT) install -y -qq mosquitto; }
 	@$(MAKE) -s -C clients/unity mono   # Mono for the C# client's test (run by the suite)
 	$(BIN)/python -m pytest -q
 

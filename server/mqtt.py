@@ -37,6 +37,7 @@ import math
 import os
 import random
 import re
+import select
 import socket
 import ssl
 import threading
@@ -73,6 +74,8 @@ SNDBUF_BYTES = 64 * 1024
 """Kernel send buffer of the broker connection: 200 fixes. With the broker slow the socket fills,
 Paho holds what did not fit, and the publisher stops handing it more (its own buffer keeps only the
 newest fix per tag), instead of megabytes of stale fixes in an autotuned buffer."""
+READ_BURST = 256
+"""Packets read per readable event at most (then other tasks get their turn)."""
 _TOPIC_LEVEL_RE = re.compile(r"^[^+#/\x00]+$")
 
 
@@ -402,9 +405,25 @@ class MqttClient:
         self._drained.set()
 
     def _readable(self) -> None:
-        rc = self._client.loop_read()
-        if rc != self._paho.MQTT_ERR_SUCCESS:
-            self._fail(MqttLost(f"connection lost: {self._paho.error_string(rc)}"))
+        # Paho's loop_read takes one packet a call (when no QoS 1/2 flow is open): a subscriber
+        # getting 1000 messages a second would wait a loop turn per message. Read on while the
+        # socket (or the TLS layer) holds more, up to a bound that keeps the loop fair.
+        client, ok = self._client, self._paho.MQTT_ERR_SUCCESS
+        for _ in range(READ_BURST):
+            rc = client.loop_read()
+            if rc != ok:
+                self._fail(MqttLost(f"connection lost: {self._paho.error_string(rc)}"))
+                return
+            sock = client.socket()
+            if sock is None:
+                return
+            if isinstance(sock, ssl.SSLSocket) and sock.pending():
+                continue
+            try:
+                if not select.select((sock,), (), (), 0)[0]:
+                    return
+            except (OSError, ValueError):  # closed under us: the next read reports it
+                return
 
     def _writable(self) -> None:
         rc = self._client.loop_write()

@@ -13,7 +13,8 @@ one on module ``a``'s own stream, one on the hub's. Printed:
   to the hub's send, across the broker);
 * broker messages per second in and out (mosquitto's own ``$SYS/broker/messages/received`` and
   ``sent`` counters, every second);
-* CPU of the hub process, the broker and each demo process (daemon and emulator), % of one core.
+* CPU of the hub process, the broker and each demo process (daemon and emulator), % of one core;
+* the cost of one QoS-0 publish call with xrloc's client, beside aiomqtt's when it is installed.
 """
 
 from __future__ import annotations
@@ -175,6 +176,42 @@ async def _client(url: str, out: dict, key, stop: asyncio.Event) -> None:
                     out[key(m)] = (now, m.get("latency_us"))
 
 
+PUBLISH_N = 5000
+PAYLOAD = b"x" * 330
+"""About a JSON location message."""
+
+
+async def _publish_cost(port: int) -> dict[str, float | None]:
+    """us per QoS-0 publish call: xrloc's client (Paho on the loop) and, when installed, aiomqtt's
+    ``await publish()`` (the same Paho underneath, a future per message)."""
+    from ..mqtt import MqttClient, mqtt_settings
+
+    out: dict[str, float | None] = {}
+    c = MqttClient(mqtt_settings({"url": f"mqtt://127.0.0.1:{port}", "module": "cost"}, None, {}), "xrloc-bench-cost")
+    await c.connect()
+    try:
+        t0 = time.perf_counter()
+        for k in range(PUBLISH_N):
+            c.publish(f"bench/cost/{k % 10}", PAYLOAD)
+            if k % 50 == 49:
+                await asyncio.sleep(0)  # the socket drains between bursts, as between fixes
+        out["paho_on_loop_us"] = round((time.perf_counter() - t0) / PUBLISH_N * 1e6, 1)
+        await c.drained()
+    finally:
+        await c.disconnect()
+    try:
+        import aiomqtt
+    except ImportError:
+        out["aiomqtt_us"] = None
+        return out
+    async with aiomqtt.Client("127.0.0.1", port) as ac:
+        t0 = time.perf_counter()
+        for k in range(PUBLISH_N):
+            await ac.publish(f"bench/cost/{k % 10}", PAYLOAD)
+        out["aiomqtt_us"] = round((time.perf_counter() - t0) / PUBLISH_N * 1e6, 1)
+    return out
+
+
 async def _bench(args: argparse.Namespace) -> dict[str, Any]:
     import httpx
 
@@ -185,6 +222,7 @@ async def _bench(args: argparse.Namespace) -> dict[str, Any]:
     procs: dict[str, _Proc] = {}
     sysc = None
     try:
+        cost = await _publish_cost(broker.port)
         for m, (x, y, yaw) in POSES.items():
             with open(os.path.join(folder, f"{m}.jsonl"), "w", encoding="utf-8") as fh:
                 fh.writelines(json.dumps(line) + "\n" for line in _walks(m, args.tags, args.seed))
@@ -246,7 +284,7 @@ async def _bench(args: argparse.Namespace) -> dict[str, Any]:
             "hub_fix_latency_us": _q(hub_lat), "matched": f"{len(added)}/{len(mod_rx)}",
             "hub_fixes_per_s": round(len(hub_rx) / (w1 - w0 + 0.5), 1),
             "broker_messages_per_s": {k: round(v, 1) for k, v in rates.items()},
-            "cpu_percent_of_a_core": cpu, "folder": folder,
+            "cpu_percent_of_a_core": cpu, "publish_call_us": cost, "folder": folder,
         }
     finally:
         if sysc is not None:
@@ -276,4 +314,8 @@ def run(args: argparse.Namespace) -> int:
           f"(hub fixes on its stream: {r['hub_fixes_per_s']:.0f}/s)")
     print(f"  CPU, % of one core: hub {c['hub']}, broker {c['broker']}; baseline: demo a {c['a']}, demo b {c['b']} "
           "(daemon + emulator each)")
+    pc = r["publish_call_us"]
+    aio = "not installed" if pc["aiomqtt_us"] is None else f"{pc['aiomqtt_us']:g} us"
+    print(f"  one QoS-0 publish: {pc['paho_on_loop_us']:g} us (Paho on the event loop, as xrloc runs it); "
+          f"baseline: aiomqtt await publish() {aio}")
     return 0
