@@ -42,6 +42,7 @@ from xrloc_core.clockmap import ClockMap
 from xrloc_core.frames import Placement, frame_maps
 from xrloc_core.fusion import Fused, Pose, TagTrack, to_site
 
+from .hub_api import create_hub_app
 from .hub_config import HubConfig, load_hub_config
 from .logs import LogOnce
 from .metrics import LoopLagMonitor, Metrics
@@ -157,8 +158,6 @@ class Hub:
             self.publisher = MqttPublisher(cfg.mqtt, hello=self.mqtt_hello, status=self.brief,
                                            server_time_us=self.hub.server_time_us, zones_of=self.zones.zones_of)
             self.hub.listeners.append(self.publisher.listen)
-        from .hub_api import create_hub_app  # the web layer, kept apart like the daemon's
-
         self.web = WebServer(create_hub_app(self), cfg.server.host, cfg.server.port)
 
     @property
