@@ -129,3 +129,39 @@ def test_mqtt_settings(tmp_path):
                      ({"url": "mqtt://b", "qos": 1}, "mqtt.qos")]:
         with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
             mqtt_settings(tbl, str(tmp_path / "x.toml"), {})
+
+
+def test_hub_config_names_the_bad_key():
+    from server.hub_config import hub_config_from_mapping
+
+    good = {"mqtt": {"url": "mqtt://b"}, "modules": [{"name": "living", "x": 1.0, "yaw_deg": 90.0}, {"name": "bed"}],
+            "zones": [{"name": "door", "polygon": [[0, 0], [1, 0], [1, 1]]}], "hub": {"hold_s": 0.2}}
+    cfg = hub_config_from_mapping(good, "hub.toml", {})
+    assert cfg.modules[0].pose == Pose(1.0, 0.0, 90.0) and cfg.modules[1].pose is None
+    assert cfg.mqtt.module == "hub" and cfg.publish and cfg.hub.hold_s == 0.2 and cfg.zones[0].name == "door"
+    bad = [({"modules": [{"name": "a"}]}, "mqtt"),
+           ({"mqtt": {"url": "mqtt://b"}}, "modules"),
+           ({**good, "modules": [{"name": "a"}, {"name": "a"}]}, r"modules\[1\]\.name"),
+           ({**good, "modules": [{"name": "hub"}]}, r"modules\[0\]\.name"),
+           ({**good, "modules": [{"name": "a", "yaw": 1}]}, r"modules\[0\]\.yaw"),
+           ({**good, "hub": {"gate": -1}}, r"hub\.gate"),
+           ({**good, "zones": [{"name": "z", "polygon": [[0, 0], [1, 0], [1, 1]], "frame": "array"}]}, r"zones\[0\]\.frame"),
+           ({**good, "server": {"stream_token": True}}, r"server\.stream_token"),
+           ({**good, "daemon": {}}, "daemon")]
+    for doc, key in bad:
+        with pytest.raises(ConfigError, match=key):
+            hub_config_from_mapping(doc, "hub.toml", {})
+
+
+def test_demo_config_takes_only_the_site_tables(tmp_path):
+    import argparse
+
+    from server.demo import demo_config
+
+    base = tmp_path / "emu.toml"
+    base.write_text('[array]\nantennas = [[1.0, 0.0, 0.0], [1.2, 0.0, 0.0], [1.4, 0.0, 0.0]]\n')
+    extra = tmp_path / "extra.toml"
+    extra.write_text("[receivers]\nports = []\n")
+    args = argparse.Namespace(config=str(extra), mqtt=None, module=None)
+    with pytest.raises(ConfigError, match="receivers"):
+        demo_config(str(base), args)
