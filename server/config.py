@@ -332,18 +332,7 @@ def config_from_mapping(doc: Mapping[str, Any], path: str | None = None,
     if cal_file is not None and path is not None and not os.path.isabs(cal_file):
         cal_file = os.path.join(os.path.dirname(os.path.abspath(path)), cal_file)
 
-    st = table(doc, "stream", path)
-    reject_unknown(st, {"origin", "yaw_deg", "tag_z_sigma_m", "send_timeout_s"}, "stream", path)
-    ds = StreamConfig()
-    origin = st.get("origin", list(ds.origin))
-    if not isinstance(origin, list) or len(origin) != 3:
-        raise ConfigError(path, "stream.origin", f"expected [x, y, z] in metres, got {origin!r}")
-    stream = StreamConfig(
-        origin=tuple(_float(v, path, f"stream.origin[{i}]", -1e4, 1e4) for i, v in enumerate(origin)),  # type: ignore[arg-type]
-        yaw_deg=_float(st.get("yaw_deg", ds.yaw_deg), path, "stream.yaw_deg", -360.0, 360.0),
-        tag_z_sigma_m=_float(st.get("tag_z_sigma_m", ds.tag_z_sigma_m), path, "stream.tag_z_sigma_m", 0.0, 10.0),
-        send_timeout_s=_float(st.get("send_timeout_s", ds.send_timeout_s), path, "stream.send_timeout_s", 0.05, 600.0),
-    )
+    stream = stream_config(doc, path)
 
     mqtt = mqtt_settings(doc["mqtt"], path, env) if "mqtt" in doc else None
     site = pose_from_table(doc["site"], path, "site") if "site" in doc else None
@@ -371,6 +360,22 @@ def _credential(env: Mapping[str, str], name: str) -> str | None:
         raise ConfigError(file, "api_token", "the credential is empty (deploy/install.sh writes one; remove "
                           "LoadCredential= from the unit to run without a token)")
     return text
+
+
+def stream_config(doc: Mapping[str, Any], path: str | None) -> StreamConfig:
+    """The ``[stream]`` table (the daemon's and the hub's)."""
+    st = table(doc, "stream", path)
+    reject_unknown(st, {"origin", "yaw_deg", "tag_z_sigma_m", "send_timeout_s"}, "stream", path)
+    ds = StreamConfig()
+    origin = st.get("origin", list(ds.origin))
+    if not isinstance(origin, list) or len(origin) != 3:
+        raise ConfigError(path, "stream.origin", f"expected [x, y, z] in metres, got {origin!r}")
+    return StreamConfig(
+        origin=tuple(_float(v, path, f"stream.origin[{i}]", -1e4, 1e4) for i, v in enumerate(origin)),  # type: ignore[arg-type]
+        yaw_deg=_float(st.get("yaw_deg", ds.yaw_deg), path, "stream.yaw_deg", -360.0, 360.0),
+        tag_z_sigma_m=_float(st.get("tag_z_sigma_m", ds.tag_z_sigma_m), path, "stream.tag_z_sigma_m", 0.0, 10.0),
+        send_timeout_s=_float(st.get("send_timeout_s", ds.send_timeout_s), path, "stream.send_timeout_s", 0.05, 600.0),
+    )
 
 
 def load_config(path: str = DEFAULT_CONFIG_PATH, env: Mapping[str, str] | None = None) -> DaemonConfig:

@@ -52,7 +52,7 @@ from xrloc_core.tables import reject_unknown, table
 from xrloc_core.zones import Zone
 
 from .config import (DEFAULT_MAX_STREAM_CLIENTS, MAX_STREAM_CLIENTS, TOKEN_ENV, StreamConfig, _bool, _float, _int,
-                     _str)
+                     _str, stream_config)
 from .mqtt import MqttSettings, mqtt_settings, topic_level
 from .site import pose_from_table, zones_from_config
 
@@ -159,17 +159,7 @@ def hub_config_from_mapping(doc: Mapping[str, Any], path: str | None = None,
     if server.stream_token and not server.api_token:
         raise ConfigError(path, "server.stream_token", f"needs a token to check: set {TOKEN_ENV} or server.api_token")
 
-    st = table(doc, "stream", path)
-    reject_unknown(st, {"origin", "yaw_deg", "tag_z_sigma_m", "send_timeout_s"}, "stream", path)
-    ds = StreamConfig()
-    origin = st.get("origin", list(ds.origin))
-    if not isinstance(origin, list) or len(origin) != 3:
-        raise ConfigError(path, "stream.origin", f"expected [x, y, z] in metres, got {origin!r}")
-    stream = StreamConfig(
-        origin=tuple(_float(v, path, f"stream.origin[{i}]", -1e4, 1e4) for i, v in enumerate(origin)),  # type: ignore[arg-type]
-        yaw_deg=_float(st.get("yaw_deg", ds.yaw_deg), path, "stream.yaw_deg", -360.0, 360.0),
-        tag_z_sigma_m=_float(st.get("tag_z_sigma_m", ds.tag_z_sigma_m), path, "stream.tag_z_sigma_m", 0.0, 10.0),
-        send_timeout_s=_float(st.get("send_timeout_s", ds.send_timeout_s), path, "stream.send_timeout_s", 0.05, 600.0))
+    stream = stream_config(doc, path)
 
     h = table(doc, "hub", path)
     reject_unknown(h, {"module_timeout_s", "tag_timeout_s", "glide_s", "gate", "hold_s"}, "hub", path)

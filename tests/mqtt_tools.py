@@ -12,7 +12,7 @@ import threading
 import time
 import urllib.request
 
-from server.bench.broker import Mosquitto, free_port  # noqa: F401 (the tests' broker)
+from server.bench.broker import Mosquitto, free_port, served_url  # noqa: F401 (the tests' broker)
 
 START_TIMEOUT_S = 120.0
 """A cold numba cache compiles the filter kernels first; then the tags join over the emulated LoRa."""
@@ -84,12 +84,7 @@ class XrlocProcess:
         while not self.url:
             if self.proc.poll() is not None or time.monotonic() - t0 > timeout:
                 raise RuntimeError(f"{self.name} did not start:\n{self.log()[-3000:]}")
-            for line in self.log().splitlines():
-                words = line.split()
-                if line.strip().startswith("viewer "):
-                    self.url = words[-1]
-                elif "serving on" in line:
-                    self.url = words[words.index("on") + 1]
+            self.url = served_url(self.log())
             time.sleep(0.1)
         return self.url
 

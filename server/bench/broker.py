@@ -14,6 +14,17 @@ MOSQUITTO = shutil.which("mosquitto") or next((p for p in ("/usr/sbin/mosquitto"
 START_TIMEOUT_S = 10.0
 
 
+def served_url(log_text: str) -> str:
+    """The URL an ``xrloc demo`` (``viewer URL``) or ``xrloc hub`` (``serving on URL``) printed, or ""."""
+    for line in log_text.splitlines():
+        words = line.split()
+        if line.strip().startswith("viewer "):
+            return words[-1]
+        if "serving on" in line:
+            return words[words.index("on") + 1]
+    return ""
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

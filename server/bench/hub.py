@@ -32,6 +32,8 @@ import threading
 import time
 from typing import Any
 
+from .broker import Mosquitto, served_url  # stdlib only: no cost to the other benches
+
 DEFAULT_TAGS = 5
 DEFAULT_RATE_HZ = 100.0
 DEFAULT_DURATION_S = 10.0
@@ -99,12 +101,7 @@ class _Proc:
         while not self.url:
             if self.proc.poll() is not None or time.monotonic() - t0 > START_TIMEOUT_S:
                 raise RuntimeError(f"{self.name} did not start:\n{self.log()[-2000:]}")
-            for line in self.log().splitlines():
-                w = line.split()
-                if line.strip().startswith("viewer "):
-                    self.url = w[-1]
-                elif "serving on" in line:
-                    self.url = w[w.index("on") + 1]
+            self.url = served_url(self.log())
             await asyncio.sleep(0.1)
         return self.url
 
@@ -214,8 +211,6 @@ async def _publish_cost(port: int) -> dict[str, float | None]:
 
 async def _bench(args: argparse.Namespace) -> dict[str, Any]:
     import httpx
-
-    from .broker import Mosquitto
 
     folder = tempfile.mkdtemp(prefix="xrloc-bench-hub-")
     broker = Mosquitto(folder)

@@ -5,7 +5,6 @@ killed and restarted: publishing resumes, the pipeline's latency unaffected; a c
 
 import asyncio
 import json
-import signal
 import statistics
 import time
 
