@@ -112,7 +112,7 @@ async def test_zone_events_with_hysteresis_on_the_stream_and_on_mqtt(module):
     kinds = [e[0] for e in stream]
     assert all(a != b for a, b in zip(kinds, kinds[1:]))
     gaps = [(b[2] - a[2]) / 1e6 for a, b in zip(stream, stream[1:])]
-    assert all(1.5 < g < 4.5 for g in gaps), gaps  # 2.2 s inside, 3.8 s outside per lap
+    assert all(1.5 < g < 4.5 for g in gaps), gaps  # 2.75 s inside, 3.25 s outside per lap
     await asyncio.sleep(0.3)
     mq = [(m["event"], m["tag"], m["t_us"]) for m in rec.docs("xrloc/living/events", t0 - 0.5) if m["type"] == "zone"]
     assert [e for e in mq if e in stream] == stream  # the same events on the broker
