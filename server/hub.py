@@ -132,11 +132,14 @@ class Hub:
         self.loop_errors = LoopErrors(self.metrics)
         self._warn = LogOnce(log)
         self.hub = StreamHub(tag_z_sigma_m=cfg.stream.tag_z_sigma_m)
+        self.hub.tag_name = lambda tag: self.names.get(tag, "")
         self.modules: dict[str, ModuleState] = {}
         for m in cfg.modules:
             st = self.modules[m.name] = ModuleState(m.name, m.pose)
             st.set_pose(m.pose, "config" if m.pose is not None else None)
         self.tracks: dict[str, TagTrack] = {}
+        self.names: dict[str, str] = {}
+        """Tag names as the modules' tag events give them."""
         self._seq: dict[str, int] = {}
         self.fused = 0
         self.fused_multi = 0
@@ -156,7 +159,8 @@ class Hub:
         self.publisher: MqttPublisher | None = None
         if cfg.publish:
             self.publisher = MqttPublisher(cfg.mqtt, hello=self.mqtt_hello, status=self.brief,
-                                           server_time_us=self.hub.server_time_us, zones_of=self.zones.zones_of)
+                                           server_time_us=self.hub.server_time_us, zones_of=self.zones.zones_of,
+                                           tag_name=self.hub.tag_name)
             self.hub.listeners.append(self.publisher.listen)
         self.web = WebServer(create_hub_app(self), cfg.server.host, cfg.server.port)
 
@@ -259,8 +263,12 @@ class Hub:
                 mod.bad_messages += 1
                 return
             mod.events += 1
-            if doc.get("type") == "tag" and doc.get("event") == "left" and isinstance(doc.get("tag"), str):
-                self._drop(mod.name, doc["tag"])
+            tag = doc.get("tag")
+            if doc.get("type") == "tag" and isinstance(tag, str):
+                if isinstance(doc.get("name"), str) and doc["name"]:
+                    self.names[tag] = doc["name"]  # the modules' names for their tags (joined, renamed)
+                if doc.get("event") == "left":
+                    self._drop(mod.name, tag)
         else:
             self.unknown_topics += 1
 
@@ -371,7 +379,8 @@ class Hub:
                 "zones": self.zones.describe()}
 
     def stream_tags(self) -> list[dict[str, Any]]:
-        return [{"id": tag, "name": "", "slot": None, "state": None if t.last is None else t.last.state}
+        return [{"id": tag, "name": self.names.get(tag, ""), "slot": None,
+                 "state": None if t.last is None else t.last.state}
                 for tag, t in self.tracks.items()]
 
     def tag_views(self) -> list[dict[str, Any]]:
@@ -380,7 +389,7 @@ class Hub:
         for tag, t in self.tracks.items():
             e = t.last
             zones = self.zones.zones_of(tag)
-            out.append({"id": tag, "name": "", "modules": list(t.modules), "reference": t.reference,
+            out.append({"id": tag, "name": self.names.get(tag, ""), "modules": list(t.modules), "reference": t.reference,
                         "seen_by": sorted(t.latest), "handovers": t.handovers,
                         "reference_switches": t.switches,
                         "state": None if e is None else e.state,

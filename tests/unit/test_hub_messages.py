@@ -69,8 +69,10 @@ async def test_module_states_offline_stale_and_back():
     assert h.report()["modules"][0]["state"] == "online"
     h.check_modules(time.perf_counter() + 1.5)  # silent beyond module_timeout_s
     assert h.report()["modules"][0]["state"] == "stale" and not h.tracks["t1"].latest
-    # a tag that left a module leaves its fusion at once
+    # the modules' tag events name the tags; a tag that left a module leaves its fusion at once
     h.message("xrloc/living/tags/t1/location", location(seq=3))
+    h.message("xrloc/living/events", orjson.dumps({"type": "tag", "event": "renamed", "tag": "t1", "name": "left hand"}))
+    assert h.tag_views()[0]["name"] == "left hand" and h.stream_tags()[0]["name"] == "left hand"
     h.message("xrloc/living/events", orjson.dumps({"type": "tag", "event": "left", "tag": "t1"}))
     assert not h.tracks["t1"].latest
 
