@@ -195,6 +195,19 @@ def _relative(p: str, config_path: str | None) -> str:
     return p
 
 
+class _TrackingContext(ssl.SSLContext):
+    """An SSL context that remembers the sockets it wrapped, so a failed handshake's can be closed."""
+
+    made: list
+
+    def wrap_socket(self, *args: Any, **kw: Any) -> Any:  # type: ignore[override]
+        sock = super().wrap_socket(*args, **kw)
+        if not hasattr(self, "made"):
+            self.made = []
+        self.made.append(sock)
+        return sock
+
+
 class MqttLost(Exception):
     """The broker connection failed or went away (the message says how)."""
 
@@ -227,6 +240,7 @@ class MqttClient:
         if settings.username is not None:
             c.username_pw_set(settings.username, settings.password)
         self._tls = settings.tls
+        self._ssl: _TrackingContext | None = None
         self._on_message = on_message
         self._connack: asyncio.Future[None] = self._loop.create_future()
         self.lost: asyncio.Future[None] = self._loop.create_future()
@@ -269,7 +283,11 @@ class MqttClient:
     def _blocking_connect(self) -> None:
         s = self.settings
         if self._tls:
-            ctx = ssl.create_default_context(cafile=s.ca_file)
+            ctx = self._ssl = _TrackingContext(ssl.PROTOCOL_TLS_CLIENT)  # verifies the chain and the host name
+            if s.ca_file:
+                ctx.load_verify_locations(cafile=s.ca_file)
+            else:
+                ctx.load_default_certs()
             self._client.tls_set_context(ctx)
         self._client.connect(s.host, s.port, s.keepalive_s)
 
@@ -288,6 +306,13 @@ class MqttClient:
     def _abort(self) -> None:
         """Close the socket now (paho's socket callbacks unregister it from the loop)."""
         self._closing = True
+        if self._ssl is not None:  # a TLS handshake that failed inside Paho leaves its socket open
+            made = getattr(self._ssl, "made", [])
+            for sock in made:
+                if sock is not self._client.socket():
+                    with contextlib.suppress(OSError):
+                        sock.close()
+            made.clear()
         if self._misc is not None:
             self._misc.cancel()
             self._misc = None

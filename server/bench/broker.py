@@ -4,6 +4,7 @@ log in a folder of the caller's, no persistence, ``$SYS`` counters every second.
 from __future__ import annotations
 
 import os
+import pwd
 import shutil
 import socket
 import subprocess
@@ -35,16 +36,26 @@ class Mosquitto:
     """mosquitto on 127.0.0.1 at a free port; :meth:`kill` and :meth:`start` again on the same port
     (no persistence: a restarted broker has lost its retained messages, as after a crash)."""
 
-    def __init__(self, folder: str, port: int | None = None) -> None:
+    def __init__(self, folder: str, port: int | None = None, *, tls: tuple[str, str, str] | None = None,
+                 password_file: str | None = None) -> None:
+        """``tls``: (CA, certificate, key) files for a TLS listener; ``password_file``: mosquitto's
+        (``mosquitto_passwd``), and anonymous clients refused."""
         if MOSQUITTO is None:
             raise RuntimeError("mosquitto is missing: apt-get install mosquitto (make test installs it)")
         self.folder = str(folder)
         self.port = port or free_port()
         self.conf = os.path.join(self.folder, "mosquitto.conf")
         self.log_path = os.path.join(self.folder, "mosquitto.log")
+        # started as root, mosquitto would switch to its own user, who cannot read files in the
+        # caller's private folder (certificates, passwords): it stays the caller
+        lines = [f"user {pwd.getpwuid(os.geteuid()).pw_name}", f"listener {self.port} 127.0.0.1", "persistence false",
+                 "sys_interval 1",
+                 "max_queued_messages 100000", "set_tcp_nodelay true"]
+        if tls is not None:
+            lines += [f"cafile {tls[0]}", f"certfile {tls[1]}", f"keyfile {tls[2]}"]
+        lines += [f"password_file {password_file}", "allow_anonymous false"] if password_file else ["allow_anonymous true"]
         with open(self.conf, "w", encoding="utf-8") as fh:
-            fh.write(f"listener {self.port} 127.0.0.1\nallow_anonymous true\npersistence false\n"
-                     "sys_interval 1\nmax_queued_messages 100000\nset_tcp_nodelay true\n")
+            fh.write("\n".join(lines) + "\n")
         self.proc: subprocess.Popen | None = None
         self.start()
 
