@@ -280,6 +280,7 @@ async def _bench(args: argparse.Namespace) -> dict[str, Any]:
             "hub_fixes_per_s": round(len(hub_rx) / (w1 - w0 + 0.5), 1),
             "broker_messages_per_s": {k: round(v, 1) for k, v in rates.items()},
             "cpu_percent_of_a_core": cpu, "publish_call_us": cost, "folder": folder,
+            "hub_cpu_us_per_fix": round(cpu["hub"] * 1e4 / max(1.0, len(hub_rx) / (w1 - w0 + 0.5)), 1),
         }
     finally:
         if sysc is not None:
@@ -307,8 +308,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"  {'hub fix latency_us, pty read -> hub send (us)':<46} {h['p50']:>9} {h['p99']:>9}")
     print(f"  broker messages/s: {b['received']:.0f} received, {b['sent']:.0f} sent "
           f"(hub fixes on its stream: {r['hub_fixes_per_s']:.0f}/s)")
-    print(f"  CPU, % of one core: hub {c['hub']}, broker {c['broker']}; baseline: demo a {c['a']}, demo b {c['b']} "
-          "(daemon + emulator each)")
+    print(f"  CPU, % of one core: hub {c['hub']} ({r['hub_cpu_us_per_fix']:g} us per fix), broker {c['broker']}; "
+          f"baseline: demo a {c['a']}, demo b {c['b']} (daemon + emulator each)")
     pc = r["publish_call_us"]
     aio = "not installed" if pc["aiomqtt_us"] is None else f"{pc['aiomqtt_us']:g} us"
     print(f"  one QoS-0 publish: {pc['paho_on_loop_us']:g} us (Paho on the event loop, as xrloc runs it); "
