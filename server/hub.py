@@ -62,6 +62,12 @@ CHECK_PERIOD_S = 0.25
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
+def local_id(module: str, tag: str) -> str:
+    """A tag's id at the hub: its EUI-64 as the modules give it, but a waiting tag's report address
+    (``addr-N``, before it joined a module's MAC) is that module's alone: ``addr-N@module``."""
+    return f"{tag}@{module}" if tag.startswith("addr-") else tag
+
+
 class HubFixMessage(FixMessage):
     """A fused ``location``: the stream's fields, plus ``modules`` (those fused into it) and
     ``source`` (the module whose fix made it, and that fix's ``seq``)."""
@@ -229,7 +235,7 @@ class Hub:
         if kind == "tags" and len(levels) == 4 and levels[3] == "location":
             if isinstance(doc, dict):
                 try:
-                    self._location(mod, levels[2], doc, now_ns)
+                    self._location(mod, local_id(mod.name, levels[2]), doc, now_ns)
                     return
                 except (KeyError, TypeError, ValueError, IndexError) as exc:
                     self._warn(f"bad:{mod.name}", "module %s: bad location message skipped: %s", mod.name, exc)
@@ -265,10 +271,13 @@ class Hub:
             mod.events += 1
             tag = doc.get("tag")
             if doc.get("type") == "tag" and isinstance(tag, str):
+                tag = local_id(mod.name, tag)
                 if isinstance(doc.get("name"), str) and doc["name"]:
                     self.names[tag] = doc["name"]  # the modules' names for their tags (joined, renamed)
                 if doc.get("event") == "left":
                     self._drop(mod.name, tag)
+                elif doc.get("event") == "identified" and isinstance(doc.get("was"), str):
+                    self._identified(mod.name, tag, local_id(mod.name, doc["was"]))
         else:
             self.unknown_topics += 1
 
@@ -281,6 +290,21 @@ class Hub:
                 self._drop(mod.name, tag)
         if state != "online" or prev != "unknown":
             log.info("module %s: %s -> %s", mod.name, prev, state)
+
+    def _identified(self, module: str, tag: str, was: str) -> None:
+        """A module's waiting tag (localized under its report address ``was``) joined as ``tag``:
+        the same track goes on under the new name, on the hub's stream too (an ``identified``
+        event), unless the hub already follows ``tag`` (from another module), when the module's
+        estimate under the old name is dropped."""
+        old = self.tracks.get(was)
+        if old is None:
+            return
+        if tag in self.tracks or set(old.latest) - {module}:
+            old.drop(module)
+            return
+        self.tracks[tag] = self.tracks.pop(was)
+        self._seq[tag] = self._seq.pop(was, 0)
+        self.hub.tag_event("identified", tag, was=was)
 
     def _drop(self, module: str, tag: str) -> None:
         track = self.tracks.get(tag)

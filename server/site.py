@@ -124,8 +124,15 @@ class ZoneService:
         if kind == "location":
             pos = msg.pos  # type: ignore[attr-defined]
             events = self.tracker.update(tag, pos[0], pos[1], msg.t_us * 1e-6)  # type: ignore[attr-defined]
-        elif kind == "tag" and msg.doc(None).get("event") == "left":  # type: ignore[arg-type]
-            events = self.tracker.remove(tag, time.time())
+        elif kind == "tag":
+            doc = msg.doc(None)  # type: ignore[arg-type]
+            if doc.get("event") == "left":
+                events = self.tracker.remove(tag, time.time())
+            elif doc.get("event") == "identified" and doc.get("was"):
+                self.tracker.rename(doc["was"], tag)  # the same tag under its EUI-64: its zones go on
+                return
+            else:
+                return
         else:
             return
         for e in events:

@@ -98,7 +98,9 @@ class XrlocProcess:
         while True:
             if self.proc.poll() is not None or time.monotonic() - t0 > timeout:
                 raise RuntimeError(f"{self.name}: tags never tracked:\n{self.log()[-3000:]}")
-            tracking = sorted(t["id"] for t in self.get("v1/tags") if t["live"] and t["live"]["state"] == "tracking")
+            # joined tags (by EUI-64); one still waiting is localized under its address until then
+            tracking = sorted(t["id"] for t in self.get("v1/tags") if t["live"] and t["live"]["state"] == "tracking"
+                              and not t["id"].startswith("addr-"))
             if len(tracking) >= n:
                 return tracking
             time.sleep(0.2)

@@ -203,6 +203,13 @@ class ZoneTracker:
             return []
         return [ZoneEvent("leave", tag, z.name, t_s) for z, st in zip(self.zones, states) if st.inside]
 
+    def rename(self, old: str, new: str) -> None:
+        """``old`` goes on as ``new`` (a waiting tag identified): its zone states move over, unless
+        ``new`` already has its own."""
+        states = self._tags.pop(old, None)
+        if states is not None and new not in self._tags:
+            self._tags[new] = states
+
     def zones_of(self, tag: str) -> list[str]:
         """The zones ``tag`` is in, in configuration order."""
         states = self._tags.get(tag)

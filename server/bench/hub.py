@@ -236,7 +236,7 @@ async def _bench(args: argparse.Namespace) -> dict[str, Any]:
             t0 = time.monotonic()
             while True:
                 tags = (await http.get(procs["hub"].url + "v1/tags")).json()
-                if sum(t["state"] == "tracking" for t in tags) >= 2 * args.tags:
+                if sum(t["state"] == "tracking" and not t["id"].startswith("addr-") for t in tags) >= 2 * args.tags:
                     break
                 if time.monotonic() - t0 > START_TIMEOUT_S:
                     raise RuntimeError(f"the hub never tracked all {2 * args.tags} tags: {len(tags)} seen")

@@ -144,9 +144,10 @@ async def test_both_rooms_in_the_site_frame_fused_in_the_doorway_then_a_handover
             R = np.array(fm.A)
             assert np.array(m["cov"])[:2, :2] == pytest.approx((R @ C @ R.T)[:2, :2], rel=2e-3, abs=1e-9)
         assert matched > 0.8 * len(by[BED])
-        # the hub's zones (site frame): the doorway tag entered before this client came, on the hub's events
-        assert any(m["type"] == "zone" and m["event"] == "enter" and m["tag"] == DOOR and m["zone"] == "doorway"
-                   for m in rec.docs("xrloc/hub/events"))
+        # the hub's zones (site frame): the doorway tag entered before this client came, on the hub's
+        # events (under its EUI, or under a module's address for it before it joined that module)
+        assert any(m["type"] == "zone" and m["event"] == "enter" and m["zone"] == "doorway"
+                   and (m["tag"] == DOOR or m["tag"].startswith("addr-")) for m in rec.docs("xrloc/hub/events"))
 
         status = hub.get("v1/status")
         mods = {m["name"]: m for m in status["modules"]}

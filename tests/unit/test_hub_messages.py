@@ -88,3 +88,18 @@ async def test_two_modules_clocks_apart_are_put_on_the_hubs_clock():
     t = h.tracks["t1"]
     assert abs(t.latest["living"].t_s - t.latest["bedroom"].t_s) < 0.05  # not 5 s apart
     assert t.modules == ("bedroom", "living")  # the same point in the site: fused
+
+
+async def test_a_waiting_tag_identified_on_a_module_goes_on_under_its_eui():
+    h = hub(zones=[{"name": "z", "polygon": [[-1, 2], [1, 2], [1, 3], [-1, 3]], "margin_m": 0.0, "dwell_s": 0.0}])
+    for k in range(3):
+        h.message("xrloc/living/tags/addr-5/location", location("addr-5", seq=k))
+    h.message("xrloc/bedroom/hello", orjson.dumps({"type": "hello", "site": Pose(9.0, 9.0, 0.0).as_dict()}))
+    h.message("xrloc/bedroom/tags/addr-5/location", location("addr-5"))  # another room's addr-5: another tag
+    assert h.zones.zones_of("addr-5@living") == ["z"] and set(h.tracks) == {"addr-5@living", "addr-5@bedroom"}
+    h.message("xrloc/living/events", orjson.dumps({"type": "tag", "event": "identified", "tag": "70b3d59000000005",
+                                                   "was": "addr-5", "name": ""}))
+    assert set(h.tracks) == {"70b3d59000000005", "addr-5@bedroom"} and h.tracks["70b3d59000000005"].latest
+    h.message("xrloc/living/tags/70b3d59000000005/location", location("70b3d59000000005", seq=3))
+    t = {v["id"]: v for v in h.tag_views()}["70b3d59000000005"]
+    assert t["fixes"] == 4 and t["zone"] == "z"
