@@ -59,6 +59,9 @@ log = logging.getLogger(__name__)
 STATUS_PERIOD_S = 1.0
 CHECK_PERIOD_S = 0.25
 """How often module silence is looked for: a stale module leaves the fusion within this of its timeout."""
+FORGET_S = 30.0
+"""A tag no module has reported for this long leaves the hub: the stream's ``lost`` came long before
+(after half a second), ``left`` follows here (a module's own ``left`` drops only its estimate)."""
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
@@ -149,6 +152,7 @@ class Hub:
         self._seq: dict[str, int] = {}
         self.fused = 0
         self.fused_multi = 0
+        self.forgotten = 0
         self.unknown_topics = 0
         self._started_s = time.time()
         self._frozen = False
@@ -318,6 +322,13 @@ class Hub:
         for mod in self.modules.values():
             if mod.state == "online" and now - mod.last_seen > limit:
                 self._module_state(mod, "stale")
+        # tags no module has reported for FORGET_S leave the hub (a `left` event, out of /v1/tags)
+        t_s = self.hub.server_time_us(None) * 1e-6
+        for tag in [k for k, t in self.tracks.items() if t.last is None or t_s - t.last.t_s > FORGET_S]:
+            del self.tracks[tag]
+            self._seq.pop(tag, None)
+            self.forgotten += 1
+            self.hub.tag_event("left", tag)
 
     # -- fixes -----------------------------------------------------------------------------------------
 
@@ -434,7 +445,7 @@ class Hub:
             "version": __version__, "role": "hub", "uptime_s": round(time.time() - self._started_s, 3),
             "modules": [m.view(now) for m in self.modules.values()],
             "fusion": {"tags": len(self.tracks), "fixes": self.fused, "fused_from_several": self.fused_multi,
-                       "handovers": sum(t.handovers for t in self.tracks.values())},
+                       "handovers": sum(t.handovers for t in self.tracks.values()), "forgotten": self.forgotten},
             "mqtt": {"subscriber": {"broker": f"{self.config.mqtt.host}:{self.config.mqtt.port}",
                                     **self.subscriber.status(), "unknown_topics": self.unknown_topics},
                      "publisher": None if self.publisher is None else self.publisher.status()},

@@ -103,3 +103,14 @@ async def test_a_waiting_tag_identified_on_a_module_goes_on_under_its_eui():
     h.message("xrloc/living/tags/70b3d59000000005/location", location("70b3d59000000005", seq=3))
     t = {v["id"]: v for v in h.tag_views()}["70b3d59000000005"]
     assert t["fixes"] == 4 and t["zone"] == "z"
+
+
+async def test_a_tag_no_module_reports_leaves_the_hub():
+    h = hub()
+    h.message("xrloc/living/tags/t1/location", location())
+    h.message("xrloc/living/status", orjson.dumps({"state": "online"}))
+    h.check_modules()
+    assert [t["id"] for t in h.tag_views()] == ["t1"]
+    h.tracks["t1"].last.t_s -= 31.0  # its last fix half a minute ago
+    h.check_modules(time.perf_counter())
+    assert h.tag_views() == [] and h.report()["fusion"]["forgotten"] == 1
