@@ -13,7 +13,8 @@ one on module ``a``'s own stream, one on the hub's. Printed:
   to the hub's send, across the broker);
 * broker messages per second in and out (mosquitto's own ``$SYS/broker/messages/received`` and
   ``sent`` counters, every second);
-* CPU of the hub process, the broker and each demo process (daemon and emulator), % of one core;
+* CPU of the hub process, the broker and each module's daemon (the demo process; its emulator runs
+  in a process of its own), % of one core;
 * the cost of one QoS-0 publish call with xrloc's client, beside aiomqtt's when it is installed.
 """
 
@@ -309,7 +310,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"  broker messages/s: {b['received']:.0f} received, {b['sent']:.0f} sent "
           f"(hub fixes on its stream: {r['hub_fixes_per_s']:.0f}/s)")
     print(f"  CPU, % of one core: hub {c['hub']} ({r['hub_cpu_us_per_fix']:g} us per fix), broker {c['broker']}; "
-          f"baseline: demo a {c['a']}, demo b {c['b']} (daemon + emulator each)")
+          f"baseline: the daemons of modules a {c['a']}, b {c['b']} (their emulators run apart)")
     pc = r["publish_call_us"]
     aio = "not installed" if pc["aiomqtt_us"] is None else f"{pc['aiomqtt_us']:g} us"
     print(f"  one QoS-0 publish: {pc['paho_on_loop_us']:g} us (Paho on the event loop, as xrloc runs it); "
