@@ -288,14 +288,7 @@ def config_from_mapping(doc: Mapping[str, Any], path: str | None = None,
         token = credential
     if env.get(TOKEN_ENV):
         token = env[TOKEN_ENV]
-    origins = srv.get("allowed_origins", [])
-    if not isinstance(origins, list):
-        raise ConfigError(path, "server.allowed_origins", f"expected a list of origins, got {origins!r}")
-    for i, o in enumerate(origins):
-        if not isinstance(o, str) or (o != "*" and normalise_origin(o) is None):
-            raise ConfigError(path, f"server.allowed_origins[{i}]",
-                              f"expected an origin like \"https://xr.example\" or \"http://tv.local:8000\" "
-                              f"(or \"*\" for any), got {o!r}")
+    origins = allowed_origins(srv, path)
     server = ServerConfig(
         host=_str(srv.get("host", d.host), path, "server.host"),
         port=_int(srv.get("port", d.port), path, "server.port", 0, 65535),
@@ -360,6 +353,19 @@ def _credential(env: Mapping[str, str], name: str) -> str | None:
         raise ConfigError(file, "api_token", "the credential is empty (deploy/install.sh writes one; remove "
                           "LoadCredential= from the unit to run without a token)")
     return text
+
+
+def allowed_origins(srv: Mapping[str, Any], path: str | None) -> list[str]:
+    """``[server] allowed_origins`` (the daemon's and the hub's)."""
+    origins = srv.get("allowed_origins", [])
+    if not isinstance(origins, list):
+        raise ConfigError(path, "server.allowed_origins", f"expected a list of origins, got {origins!r}")
+    for i, o in enumerate(origins):
+        if not isinstance(o, str) or (o != "*" and normalise_origin(o) is None):
+            raise ConfigError(path, f"server.allowed_origins[{i}]",
+                              f"expected an origin like \"https://xr.example\" or \"http://tv.local:8000\" "
+                              f"(or \"*\" for any), got {o!r}")
+    return origins
 
 
 def stream_config(doc: Mapping[str, Any], path: str | None) -> StreamConfig:

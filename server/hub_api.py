@@ -18,6 +18,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from xrloc_core import __version__
 
 from .api import CLIENT_JS, WsConnection, _offline_docs
+from .guard import OriginPolicy, RequestGuard
 
 if TYPE_CHECKING:
     from .hub import Hub
@@ -69,6 +70,9 @@ def create_hub_app(hub: "Hub") -> FastAPI:
                                  authorization=ws.headers.get("authorization", ""))
 
     _offline_docs(app)
+    # the daemon's guard: a browser page of another origin opens no stream (there are no writes)
+    srv = hub.config.server
+    app.add_middleware(RequestGuard, token=srv.api_token, origins=OriginPolicy(srv.allowed_origins, srv.host))
 
     @app.get("/client/xrloc.js", include_in_schema=False)
     async def client_js() -> FileResponse:

@@ -7,7 +7,8 @@
     module = "hub"
     publish = true               # the hub's own hello, status, events, zones and fused locations
 
-    [server]                     # as the daemon's: host, port, max_stream_clients, api_token, stream_token
+    [server]                     # as the daemon's: host, port, max_stream_clients, api_token, stream_token,
+                                 # allowed_origins
     host = "0.0.0.0"
     port = 8100
 
@@ -52,7 +53,7 @@ from xrloc_core.tables import reject_unknown, table
 from xrloc_core.zones import Zone
 
 from .config import (DEFAULT_MAX_STREAM_CLIENTS, MAX_STREAM_CLIENTS, TOKEN_ENV, StreamConfig, _bool, _float, _int,
-                     _str, stream_config)
+                     _str, allowed_origins, stream_config)
 from .mqtt import MqttSettings, mqtt_settings, topic_level
 from .site import pose_from_table, zones_from_config
 
@@ -86,6 +87,7 @@ class HubServer:
     api_token: str = ""
     max_stream_clients: int = DEFAULT_MAX_STREAM_CLIENTS
     stream_token: bool = False
+    allowed_origins: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -104,7 +106,8 @@ class HubConfig:
                 "server": {"host": self.server.host, "port": self.server.port,
                            "api_token": "***" if self.server.api_token else "",
                            "max_stream_clients": self.server.max_stream_clients,
-                           "stream_token": self.server.stream_token},
+                           "stream_token": self.server.stream_token,
+                           "allowed_origins": list(self.server.allowed_origins)},
                 "stream": {"origin": list(self.stream.origin), "yaw_deg": self.stream.yaw_deg,
                            "tag_z_sigma_m": self.stream.tag_z_sigma_m, "send_timeout_s": self.stream.send_timeout_s},
                 "hub": {"module_timeout_s": self.hub.module_timeout_s, "tag_timeout_s": self.hub.tag_timeout_s,
@@ -146,7 +149,8 @@ def hub_config_from_mapping(doc: Mapping[str, Any], path: str | None = None,
         modules.append(ModuleEntry(name, pose_from_table(pose_keys, path, key) if pose_keys else None))
 
     srv = table(doc, "server", path)
-    reject_unknown(srv, {"host", "port", "api_token", "max_stream_clients", "stream_token"}, "server", path)
+    reject_unknown(srv, {"host", "port", "api_token", "max_stream_clients", "stream_token", "allowed_origins"},
+                   "server", path)
     d = HubServer()
     token = _str(srv.get("api_token", d.api_token), path, "server.api_token", empty=True)
     if env.get(TOKEN_ENV):
@@ -155,7 +159,8 @@ def hub_config_from_mapping(doc: Mapping[str, Any], path: str | None = None,
                        port=_int(srv.get("port", d.port), path, "server.port", 0, 65535), api_token=token,
                        max_stream_clients=_int(srv.get("max_stream_clients", d.max_stream_clients), path,
                                                "server.max_stream_clients", 1, MAX_STREAM_CLIENTS),
-                       stream_token=_bool(srv.get("stream_token", d.stream_token), path, "server.stream_token"))
+                       stream_token=_bool(srv.get("stream_token", d.stream_token), path, "server.stream_token"),
+                       allowed_origins=tuple(allowed_origins(srv, path)))
     if server.stream_token and not server.api_token:
         raise ConfigError(path, "server.stream_token", f"needs a token to check: set {TOKEN_ENV} or server.api_token")
 

@@ -114,3 +114,27 @@ async def test_a_tag_no_module_reports_leaves_the_hub():
     h.tracks["t1"].last.t_s -= 31.0  # its last fix half a minute ago
     h.check_modules(time.perf_counter())
     assert h.tag_views() == [] and h.report()["fusion"]["forgotten"] == 1
+
+
+async def test_the_hub_serves_the_stream_and_refuses_a_foreign_pages_handshake():
+    import json
+
+    import httpx
+    import websockets
+
+    h = hub()
+    await h.start()  # the broker is unreachable: the subscriber backs off meanwhile
+    try:
+        ws_url = h.url.replace("http", "ws", 1) + "v1/stream"
+        async with websockets.connect(ws_url) as ws:
+            hello = json.loads(await ws.recv())
+            assert hello["protocol"] == "xrloc/1" and hello["role"] == "hub" and hello["array"]["frame"] == "site"
+        with pytest.raises(websockets.exceptions.InvalidStatus):
+            async with websockets.connect(ws_url, origin="https://elsewhere.example"):
+                pass
+        async with httpx.AsyncClient() as c:
+            st = (await c.get(h.url + "v1/status")).json()
+            assert st["mqtt"]["subscriber"]["state"] in ("connecting", "backoff")
+            assert (await c.get(h.url + "v1/tags/nope")).status_code == 404
+    finally:
+        await h.stop()
