@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import gc
 import logging
 import math
@@ -135,7 +134,12 @@ class Hub:
     def __init__(self, config: HubConfig) -> None:
         self.config = config
         cfg = config
-        self.tasks = TaskSet("xrloc-hub")
+        self.tasks = TaskSet("xrloc-hub", on_essential_end=self._essential_ended)
+        self.failure: str | None = None
+        """Set when an essential task (the web server) ended while running: the hub then stops
+        with exit status 1 (``Restart=on-failure`` restarts it)."""
+        self.failed = asyncio.Event()
+        self._running = False
         self.metrics = Metrics()
         self.lag = LoopLagMonitor(self.metrics)
         self.loop_errors = LoopErrors(self.metrics)
@@ -182,6 +186,7 @@ class Hub:
 
     async def start(self) -> None:
         self._started_s = time.time()
+        self._running = True
         try:
             self.tasks.spawn("loop-lag", self.lag.run())
             self.tasks.spawn("mqtt-subscriber", self.subscriber.run())
@@ -200,7 +205,17 @@ class Hub:
         gc.freeze()
         self._frozen = True
 
+    def _essential_ended(self, name: str, exc: BaseException | None) -> None:
+        if not self._running or self.failure is not None:
+            return  # stopping: every task ends now
+        how = "was cancelled" if isinstance(exc, asyncio.CancelledError) else \
+            "returned" if exc is None else f"crashed: {type(exc).__name__}: {exc}"
+        self.failure = f"task {name} {how}"
+        log.error("%s; stopping with a failure status", self.failure)
+        self.failed.set()
+
     async def stop(self) -> None:
+        self._running = False
         if self.publisher is not None:
             await self.publisher.goodbye()
         await self.web.stop()
@@ -482,7 +497,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", type=int, help="override server.port")
 
 
-async def run_hub(hub: Hub, on_ready=None, stop: asyncio.Event | None = None) -> None:
+async def run_hub(hub: Hub, on_ready=None, stop: asyncio.Event | None = None) -> int:
+    """Serve until SIGINT/SIGTERM or ``stop`` (0) or until an essential task ends (1)."""
     loop = asyncio.get_running_loop()
     stop = asyncio.Event() if stop is None else stop
     for sig in SIGNALS:
@@ -491,15 +507,17 @@ async def run_hub(hub: Hub, on_ready=None, stop: asyncio.Event | None = None) ->
         await hub.start()
         if on_ready is not None:
             on_ready(hub)
-        while not stop.is_set():
-            with contextlib.suppress(asyncio.TimeoutError):
-                await asyncio.wait_for(stop.wait(), 0.5)
-            if hub.web.exited:
-                break
+        waiters = [asyncio.ensure_future(stop.wait()), asyncio.ensure_future(hub.failed.wait())]
+        try:
+            await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for w in waiters:
+                w.cancel()
     finally:
         for sig in SIGNALS:
             loop.remove_signal_handler(sig)
         await hub.stop()
+    return 1 if hub.failure is not None else 0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -515,6 +533,5 @@ def run(args: argparse.Namespace) -> int:
         print(f"xrloc hub {__version__} serving on {h.url} (stream {h.url.replace('http', 'ws')}v1/stream), "
               f"merging {', '.join(x.name for x in config.modules)} from {m.url} {m.prefix}/", flush=True)
 
-    asyncio.run(run_hub(Hub(config), ready))
-    return 0
+    return asyncio.run(run_hub(Hub(config), ready))
 

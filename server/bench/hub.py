@@ -15,7 +15,7 @@ one on module ``a``'s own stream, one on the hub's. Printed:
   ``sent`` counters, every second);
 * CPU of the hub process, the broker and each module's daemon (the demo process; its emulator runs
   in a process of its own), % of one core;
-* the cost of one QoS-0 publish call with xrloc's client, beside aiomqtt's when it is installed.
+* the cost of one QoS-0 publish call with xrloc's client.
 """
 
 from __future__ import annotations
@@ -179,12 +179,11 @@ PAYLOAD = b"x" * 330
 """About a JSON location message."""
 
 
-async def _publish_cost(port: int) -> dict[str, float | None]:
-    """us per QoS-0 publish call: xrloc's client (Paho on the loop) and, when installed, aiomqtt's
-    ``await publish()`` (the same Paho underneath, a future per message)."""
+async def _publish_cost(port: int) -> dict[str, float]:
+    """us per QoS-0 publish call of xrloc's client (Paho on the loop)."""
     from ..mqtt import MqttClient, mqtt_settings
 
-    out: dict[str, float | None] = {}
+    out: dict[str, float] = {}
     c = MqttClient(mqtt_settings({"url": f"mqtt://127.0.0.1:{port}", "module": "cost"}, None, {}), "xrloc-bench-cost")
     await c.connect()
     try:
@@ -197,16 +196,6 @@ async def _publish_cost(port: int) -> dict[str, float | None]:
         await c.drained()
     finally:
         await c.disconnect()
-    try:
-        import aiomqtt
-    except ImportError:
-        out["aiomqtt_us"] = None
-        return out
-    async with aiomqtt.Client("127.0.0.1", port) as ac:
-        t0 = time.perf_counter()
-        for k in range(PUBLISH_N):
-            await ac.publish(f"bench/cost/{k % 10}", PAYLOAD)
-        out["aiomqtt_us"] = round((time.perf_counter() - t0) / PUBLISH_N * 1e6, 1)
     return out
 
 
@@ -311,8 +300,5 @@ def run(args: argparse.Namespace) -> int:
           f"(hub fixes on its stream: {r['hub_fixes_per_s']:.0f}/s)")
     print(f"  CPU, % of one core: hub {c['hub']} ({r['hub_cpu_us_per_fix']:g} us per fix), broker {c['broker']}; "
           f"baseline: the daemons of modules a {c['a']}, b {c['b']} (their emulators run apart)")
-    pc = r["publish_call_us"]
-    aio = "not installed" if pc["aiomqtt_us"] is None else f"{pc['aiomqtt_us']:g} us"
-    print(f"  one QoS-0 publish: {pc['paho_on_loop_us']:g} us (Paho on the event loop, as xrloc runs it); "
-          f"baseline: aiomqtt await publish() {aio}")
+    print(f"  one QoS-0 publish: {r['publish_call_us']['paho_on_loop_us']:g} us (Paho on the event loop, as xrloc runs it)")
     return 0
