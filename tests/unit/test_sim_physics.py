@@ -84,3 +84,13 @@ def test_the_scalar_interpolation_is_numpys():
 def test_physics_is_checked():
     with pytest.raises(ValueError, match="physics"):
         RoomSimulation(room_config(Scenario()), physics="fast")
+
+
+@pytest.mark.parametrize("physics", ["scalar", "reference"])
+def test_sixteen_bit_addresses_reach_the_reports(physics):
+    """With 16-bit addresses (extended reports) 300 tags blink under 300 distinct report addresses,
+    not their low bytes."""
+    cfg = room_config(Scenario(n_tags=300, rate_hz=1.0, trajectory="static", seed=2, mac=False, address_bits=16))
+    _, out = _run(cfg, 2, physics, until=1.2)
+    addresses = {o.report.address for o in out if isinstance(o, ReceiverOutput)}
+    assert len(addresses) > 256 and max(addresses) > 255, (len(addresses), max(addresses))

@@ -201,7 +201,7 @@ class BlinkPhysics:
         car = int(round(-offset_ppm * 1e-6 * self._carrier_hz / FREQ_OFFSET_MULTIPLIER_HZ))
         car = max(-(1 << 20), min((1 << 20) - 1, car))
         sqrt, cos, sin = math.sqrt, math.cos, math.sin
-        addr = address & 0xFF
+        addr = address & 0xFFFF  # 8 or 16 bits: the tag masks it to its address width
         sq = seq & 0xFF
         out = []
         for j in range(k):

@@ -52,7 +52,7 @@ IQ_MAX = 32000
 class RawReport(NamedTuple):
     """The register values one receiver reports for one blink (an immutable record).
 
-    ``address`` is the tag address byte, ``seq`` the blink sequence mod 256, ``rx_stamp`` the 40-bit tick
+    ``address`` is the tag address (8 or 16 bits), ``seq`` the blink sequence mod 256, ``rx_stamp`` the 40-bit tick
     count, ``rcphase`` 0..127, ``fp_i``/``fp_q`` the int16 first-path sample. The rest feeds the full
     diagnostic report: ``fp_index`` is 10.6 fixed point (taps * 64), ``cir`` is (32, 2) int16 (I, Q) with
     the first path at :data:`CIR_FIRST_PATH_TAP`.
@@ -124,7 +124,7 @@ def reports(address: int, seq: int, rx_time_s: np.ndarray, phase_rad: np.ndarray
     out = []
     for j in range(k):
         taps = _cir(int(fp_i[j]), int(fp_q[j]), float(amplitude[j]), int(std_noise[j]), rng) if cir else _NO_CIR
-        out.append(RawReport(int(idx[j]), address & 0xFF, seq & 0xFF, stamp_ticks(float(rx_time_s[j])),
+        out.append(RawReport(int(idx[j]), address & 0xFFFF, seq & 0xFF, stamp_ticks(float(rx_time_s[j])),
                              int(rcphase[j]), int(fp_i[j]), int(fp_q[j]), int(fp_index[j]), int(f[j, 0]),
                              int(f[j, 1]), int(f[j, 2]), int(cir_pwr[j]), n, int(std_noise[j]), car_int, taps))
     return out
