@@ -112,8 +112,13 @@ async def test_every_report_of_any_id_and_framing_is_used_and_every_other_frame_
         # the transport ports were ACKed up to the last frame (the delayed ACK comes within 3 ms)
         for i in (1, 2, 4):
             await _until(lambda i=i: devices[i].frames[-1].is_ack and devices[i].frames[-1].seq == BLINKS)
-        # the plain-only ports got their RESET and nothing else
-        assert [len(devices[i].frames) for i in (0, 3)] == [1, 1]
+        # the plain-only ports got their RESET and nothing that acknowledges a frame: at most the
+        # keep-alive ACK of "nothing received" (seq 0) that a silent peer gets every 0.5 s until it
+        # shows it speaks plain MIN (a slow host may take that long between the RESET and our first
+        # frame), and none once the plain frames came
+        for i in (0, 3):
+            rest = devices[i].frames[1:]
+            assert all(f.is_ack and f.seq == 0 for f in rest) and len(rest) <= 4, (i, rest)
         text = daemon.status.metrics().decode()
         assert 'xrloc_port_ignored_frames_total{port="rx3",reason="empty"} %d.0' % math.ceil(BLINKS / 5) in text
         assert 'xrloc_port_reports_total{kind="compact",port="rx4"} %d.0' % BLINKS in text
