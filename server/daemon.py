@@ -51,7 +51,7 @@ from .store import Store
 from .stream import WATCH_PERIOD_S, StreamHub, StreamService, StreamSettings, plain_message
 from .stream_messages import PROTOCOL
 from .tags import StoreFirstGateway, TagService
-from .tasks import LoopErrors, TaskSet, every
+from .tasks import LoopErrors, TaskSet, every, how_it_ended
 from .web import WebServer
 
 log = logging.getLogger(__name__)
@@ -345,9 +345,7 @@ class Daemon:
     def _essential_ended(self, name: str, exc: BaseException | None) -> None:
         if not self._running or self.failure is not None:
             return  # stopping: every task ends now
-        how = "was cancelled" if isinstance(exc, asyncio.CancelledError) else \
-            "returned" if exc is None else f"crashed: {type(exc).__name__}: {exc}"
-        self.failure = f"task {name} {how}"
+        self.failure = f"task {name} {how_it_ended(exc)}"
         log.error("%s; stopping with a failure status", self.failure)
         self.failed.set()
 

@@ -25,6 +25,13 @@ CANCEL_TIMEOUT_S = 5.0
 """How long shutdown waits for cancelled tasks; a task ignoring cancellation longer is a bug, logged."""
 
 
+def how_it_ended(exc: BaseException | None) -> str:
+    """A task's end in words, for the failure status of a service whose essential task ended."""
+    if isinstance(exc, asyncio.CancelledError):
+        return "was cancelled"
+    return "returned" if exc is None else f"crashed: {type(exc).__name__}: {exc}"
+
+
 class TaskSet:
     """Owner of a group of long-lived tasks (port supervisors, senders, monitors).
 
